@@ -1,0 +1,38 @@
+# acv_ros: one command sets everything up from nothing and runs the main job or the tests.
+PYTHON ?= python3.11
+VENV ?= .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+# DDS discovery stays on this machine in every process started from here.
+export ROS_AUTOMATIC_DISCOVERY_RANGE := LOCALHOST
+export RMW_IMPLEMENTATION ?= rmw_fastrtps_cpp
+
+.PHONY: all venv test lint typecheck demo clean
+
+all: test
+
+$(STAMP): requirements.txt setup.py
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install --quiet -r requirements.txt
+	$(BIN)/pip install --quiet --no-deps -e .
+	touch $@
+
+venv: $(STAMP)
+
+lint: venv
+	$(BIN)/ruff check acv_core acv_ros test launch setup.py
+
+typecheck: venv
+	$(BIN)/mypy
+
+test: venv
+	$(BIN)/python -m pytest
+	$(MAKE) lint
+	$(MAKE) typecheck
+
+demo: venv
+	$(BIN)/python -m acv_ros.demo --out out/demo
+
+clean:
+	rm -rf build install log out .pytest_cache .mypy_cache .ruff_cache *.egg-info
