@@ -1,0 +1,1 @@
+"""Small ``acv-stereo`` sub-commands (``infer``, ``info``)."""
