@@ -17,7 +17,8 @@ def describe(path: str | Path) -> str:
         lines = [f'bag:       {bag.path}']
         if bag.message_count:
             duration_s = (bag.end_time_ns - bag.start_time_ns) / 1e9
-            lines.append(f'start:     {bag.start_time_ns / 1e9:.9f} s')
+            sec, nsec = divmod(bag.start_time_ns, 1_000_000_000)
+            lines.append(f'start:     {sec}.{nsec:09d} s')
             lines.append(f'duration:  {duration_s:.3f} s')
         lines.append(f'messages:  {bag.message_count}')
         width = max((len(t) for t in bag.topics), default=0)

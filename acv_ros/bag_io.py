@@ -13,6 +13,7 @@ never leave this module.
 
 from __future__ import annotations
 
+import argparse
 import shutil
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
@@ -47,6 +48,8 @@ __all__ = [
     'BagMessage',
     'BagReader',
     'BagWriter',
+    'TopicNames',
+    'add_topic_arguments',
     'default_typestore',
     'qos_profile',
     'remove_bag',
@@ -75,6 +78,36 @@ _STORAGE_SUFFIXES = ('.mcap', '.db3')
 
 class BagError(AcvError):
     """A bag is missing, unreadable or corrupt, lacks a topic, or an output already exists."""
+
+
+@dataclass(frozen=True)
+class TopicNames:
+    """The four input topics of a stereo recording (stereo_image_proc's names by default)."""
+
+    left: str = '/left/image_rect'
+    right: str = '/right/image_rect'
+    left_info: str = '/left/camera_info'
+    right_info: str = '/right/camera_info'
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace) -> TopicNames:
+        return cls(args.left_topic, args.right_topic, args.left_info_topic, args.right_info_topic)
+
+    def as_tuple(self) -> tuple[str, str, str, str]:
+        return (self.left, self.right, self.left_info, self.right_info)
+
+
+def add_topic_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--left-topic``, ``--right-topic``, ``--left-info-topic``, ``--right-info-topic``."""
+    defaults = TopicNames()
+    group = parser.add_argument_group('topics')
+    for option, value in (
+        ('--left-topic', defaults.left),
+        ('--right-topic', defaults.right),
+        ('--left-info-topic', defaults.left_info),
+        ('--right-info-topic', defaults.right_info),
+    ):
+        group.add_argument(option, default=value, metavar='TOPIC', help=f'({value})')
 
 
 def default_typestore() -> Typestore:

@@ -1,0 +1,208 @@
+"""``acv-bag eval``: score a bag's ``/disparity`` against its ``/gt/disparity``.
+
+Frames are paired by header stamp. Pixels of the prediction that are marked invalid
+(below the message's ``min_disparity``) count as missing: they are outliers in the rate
+metrics, excluded from the EPE, and reported as the density. Metrics come from
+:func:`acv_core.metrics.disparity_metrics` per frame and are averaged over frames; where
+the bag has ``/gt/non_occluded`` the same is reported over non-occluded pixels.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from acv_core.metrics import disparity_metrics, valid_mask
+from acv_ros.bag_io import BagError, BagReader
+from acv_ros.conversions import image_to_array, stamp_to_ns
+
+__all__ = [
+    'EvalReport',
+    'configure_parser',
+    'disparity_to_array',
+    'evaluate_bag',
+    'run',
+]
+
+METRIC_KEYS = ('epe', 'd1', 'bad1', 'bad2', 'bad3')
+
+
+def float_image_to_array(image: Any) -> np.ndarray:
+    """An ``(H, W)`` float32 array from a ``32FC1`` image message (rclpy or rosbags)."""
+    encoding = str(image.encoding)
+    if encoding != '32FC1':
+        raise BagError(f'expected a 32FC1 image, got {encoding!r}')
+    height, width, step = int(image.height), int(image.width), int(image.step)
+    data = image.data
+    if isinstance(data, np.ndarray):
+        raw = data.reshape(-1).view(np.uint8)
+    else:
+        raw = np.frombuffer(bytes(data), dtype=np.uint8)
+    if step < 4 * width or raw.size < step * height:
+        raise BagError(
+            f'32FC1 image of {width}x{height} with step {step} has {raw.size} bytes'
+        )
+    rows = raw[: step * height].reshape(height, step)[:, : 4 * width]
+    dtype = np.dtype('>f4' if int(image.is_bigendian) else '<f4')
+    return np.ascontiguousarray(rows).view(dtype).astype(np.float32).reshape(height, width)
+
+
+def disparity_to_array(msg: Any) -> np.ndarray:
+    """A ``stereo_msgs/DisparityImage`` as ``(H, W)`` float32, NaN where invalid."""
+    values = float_image_to_array(msg.image)
+    invalid = ~np.isfinite(values) | (values < np.float32(msg.min_disparity))
+    return np.where(invalid, np.float32(np.nan), values)
+
+
+@dataclass
+class EvalReport:
+    """Frame-averaged metrics of one bag (rates in %, EPE in px)."""
+
+    frames: int = 0
+    missing_gt: int = 0
+    metrics: dict[str, float] = field(default_factory=dict)
+    metrics_noc: dict[str, float] = field(default_factory=dict)
+    density: float = math.nan
+    per_frame: list[dict[str, float]] = field(default_factory=list)
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            'frames': self.frames,
+            'frames_without_gt': self.missing_gt,
+            'density': self.density,
+            'all': self.metrics,
+            'noc': self.metrics_noc,
+        }
+
+    def format(self) -> str:
+        def row(name: str, values: dict[str, float]) -> str:
+            return (f'{name:<4} EPE {values["epe"]:.3f} px  D1 {values["d1"]:.2f} %  '
+                    f'bad1 {values["bad1"]:.2f} %  bad2 {values["bad2"]:.2f} %  '
+                    f'bad3 {values["bad3"]:.2f} %')
+
+        lines = [f'{self.frames} frames scored, density {self.density:.2f} %']
+        if self.missing_gt:
+            lines.append(f'{self.missing_gt} disparity frames had no ground truth')
+        lines.append(row('all', self.metrics))
+        if self.metrics_noc:
+            lines.append(row('noc', self.metrics_noc))
+        return '\n'.join(lines)
+
+
+def _mean(rows: list[dict[str, float]]) -> dict[str, float]:
+    out: dict[str, float] = {}
+    for key in METRIC_KEYS:
+        values = [r[key] for r in rows if math.isfinite(r[key])]
+        out[key] = float(np.mean(values)) if values else math.nan
+    return out
+
+
+class _Scorer:
+    """Scores frames as soon as their prediction, truth (and mask, if any) are all read."""
+
+    def __init__(self, has_noc: bool) -> None:
+        self.has_noc = has_noc
+        self.pending: dict[int, dict[str, np.ndarray]] = {}
+        self.rows: list[dict[str, float]] = []
+        self.rows_noc: list[dict[str, float]] = []
+        self.densities: list[float] = []
+        self.per_frame: list[dict[str, float]] = []
+
+    def add(self, stamp: int, kind: str, values: np.ndarray) -> None:
+        parts = self.pending.setdefault(stamp, {})
+        parts[kind] = values
+        if 'pred' in parts and 'gt' in parts and ('noc' in parts or not self.has_noc):
+            self.score(stamp, self.pending.pop(stamp))
+
+    def score(self, stamp: int, parts: dict[str, np.ndarray]) -> None:
+        pred, gt = parts['pred'], parts['gt']
+        if gt.shape != pred.shape:
+            raise BagError(
+                f'frame {stamp}: disparity is {pred.shape[1]}x{pred.shape[0]}, '
+                f'ground truth {gt.shape[1]}x{gt.shape[0]}'
+            )
+        row = disparity_metrics(pred, gt)
+        self.rows.append(row)
+        valid = valid_mask(gt)
+        if valid.any():
+            self.densities.append(100.0 * float(np.isfinite(pred[valid]).mean()))
+        frame = {'stamp_ns': float(stamp), **row}
+        if 'noc' in parts:
+            row_noc = disparity_metrics(pred, gt, parts['noc'])
+            self.rows_noc.append(row_noc)
+            frame.update({f'noc_{k}': v for k, v in row_noc.items()})
+        self.per_frame.append(frame)
+
+    def finish(self) -> int:
+        """Score what waits only for a mask; returns the predictions without ground truth."""
+        missing = 0
+        for stamp in sorted(self.pending):
+            parts = self.pending.pop(stamp)
+            if 'pred' in parts and 'gt' in parts:
+                self.score(stamp, parts)
+            elif 'pred' in parts:
+                missing += 1
+        self.per_frame.sort(key=lambda f: f['stamp_ns'])
+        return missing
+
+
+def evaluate_bag(
+    path: str | Path,
+    *,
+    disparity_topic: str = '/disparity',
+    gt_topic: str = '/gt/disparity',
+    noc_topic: str = '/gt/non_occluded',
+) -> EvalReport:
+    """Score every ``disparity_topic`` frame that has a ground-truth frame of the same stamp."""
+    with BagReader(path) as bag:
+        bag.require_topics([disparity_topic, gt_topic])
+        has_noc = noc_topic in bag.topics
+        kinds = {disparity_topic: 'pred', gt_topic: 'gt', noc_topic: 'noc'}
+        scorer = _Scorer(has_noc)
+        for message in bag.messages([t for t in kinds if t in bag.topics]):
+            msg = bag.deserialize(message)
+            kind = kinds[message.topic]
+            noc = kind == 'noc'
+            values = image_to_array(msg).pixels > 0 if noc else disparity_to_array(msg)
+            scorer.add(stamp_to_ns(msg.header.stamp), kind, values)
+    report = EvalReport(missing_gt=scorer.finish(), per_frame=scorer.per_frame)
+    report.frames = len(scorer.rows)
+    if not scorer.rows:
+        raise BagError(f'{path}: no {disparity_topic} frame has a {gt_topic} frame of its stamp')
+    report.metrics = _mean(scorer.rows)
+    report.metrics_noc = _mean(scorer.rows_noc) if scorer.rows_noc else {}
+    report.density = float(np.mean(scorer.densities)) if scorer.densities else math.nan
+    return report
+
+
+def configure_parser(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument('bag', type=Path, help='bag with the disparity and ground truth')
+    parser.add_argument('--disparity-topic', default='/disparity', metavar='TOPIC')
+    parser.add_argument('--gt-topic', default='/gt/disparity', metavar='TOPIC')
+    parser.add_argument('--noc-topic', default='/gt/non_occluded', metavar='TOPIC')
+    parser.add_argument('--json', action='store_true', help='print the report as JSON')
+    parser.add_argument('--per-frame', action='store_true', help='also list every frame')
+
+
+def run(args: argparse.Namespace) -> int:
+    report = evaluate_bag(args.bag, disparity_topic=args.disparity_topic,
+                          gt_topic=args.gt_topic, noc_topic=args.noc_topic)
+    if args.json:
+        data = report.as_dict()
+        if args.per_frame:
+            data['per_frame'] = report.per_frame
+        print(json.dumps(data, indent=2))
+        return 0
+    print(report.format())
+    if args.per_frame:
+        for frame in report.per_frame:
+            stamp = int(frame['stamp_ns'])
+            print(f'  {stamp // 1_000_000_000}.{stamp % 1_000_000_000:09d}  '
+                  f'EPE {frame["epe"]:.3f}  D1 {frame["d1"]:.2f} %')
+    return 0
