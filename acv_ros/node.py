@@ -1,0 +1,383 @@
+"""``stereo_node``: dense disparity, depth and confidence from a rectified stereo pair.
+
+A drop-in replacement for ``stereo_image_proc``'s disparity node.
+
+Subscribes (relative, remappable): ``left/image_rect``, ``left/camera_info``,
+``right/image_rect``, ``right/camera_info``. Publishes ``disparity``
+(``stereo_msgs/DisparityImage``), ``depth`` and ``confidence`` (``sensor_msgs/Image``
+32FC1) with the left image's header, and a status on ``/diagnostics``.
+
+The subscription callbacks only pair images and hand the newest pair to a worker thread
+(:class:`~acv_ros.sync.LatestPairWorker`); inference never blocks the executor, so parameter
+services, camera_info and diagnostics stay responsive, and a pair that waits while a newer
+one arrives is dropped and counted. Parameters are listed in :mod:`acv_ros.params`.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import sys
+import threading
+import time
+from types import FrameType
+from typing import Any
+
+import rclpy
+from rcl_interfaces.msg import SetParametersResult
+from rclpy.exceptions import ParameterException
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.signals import SignalHandlerOptions
+
+from acv_core.errors import AcvError
+from acv_ros import params as node_params
+from acv_ros import qos
+from acv_ros.conversions import FrameError
+from acv_ros.diagnostics import KeyedThrottle, PipelineStats
+from acv_ros.pipeline import (
+    PipelineResult,
+    StereoPipeline,
+    build_pipeline,
+    confidence_message,
+    depth_message,
+    disparity_message,
+)
+from acv_ros.sync import LatestPairWorker, StereoFrame, StereoSynchronizer
+
+__all__ = ['EXIT_STARTUP_ERROR', 'StereoNode', 'main']
+
+# Exit status when the node cannot start (bad weights, device, or parameter values).
+EXIT_STARTUP_ERROR = 2
+
+_LOG_PERIOD_S = 5.0
+_WORKER_STOP_TIMEOUT_S = 10.0
+_RUNTIME_FIELDS = {
+    'max_disparity': 'max_disparity_px',
+    'min_disparity': 'min_disparity',
+    'input_scale': 'input_scale',
+    'confidence_threshold': 'confidence_threshold',
+}
+
+
+class StereoNode(Node):
+    """The stereo matching node; ``matcher`` injects a ready matcher (tests, embedding).
+
+    Without ``matcher`` the node builds an :class:`acv_core.session.StereoMatcher` from its
+    ``model``, ``weights``, ``device``, ``precision`` and ``threads`` parameters; any
+    :class:`~acv_core.errors.AcvError` from that propagates out of the constructor.
+    """
+
+    def __init__(
+        self, node_name: str = 'stereo_node', *, matcher: Any = None, **kwargs: Any
+    ) -> None:
+        super().__init__(node_name, **kwargs)
+        self._pipeline: StereoPipeline | None = None
+        self._throttle = KeyedThrottle(_LOG_PERIOD_S)
+        try:
+            self._setup(matcher)
+        except BaseException:
+            self.destroy_node()
+            raise
+
+    # --- set-up ----------------------------------------------------------------------------
+
+    def _setup(self, matcher: Any) -> None:
+        # Registered before declaring: YAML files and -p overrides are checked as
+        # `ros2 param set` is.
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        for param in node_params.PARAMETERS:
+            self.declare_parameter(param.name, param.default, node_params.descriptor(param))
+        values = self._values()
+
+        self.stats = PipelineStats()
+        self._pipeline = build_pipeline(values, matcher=matcher, on_warning=self._warn_camera)
+        self.matcher = self._pipeline.matcher
+        self._sync_lock = threading.Lock()
+        self._sync = StereoSynchronizer(
+            approximate=values['approximate_sync'],
+            tolerance_s=values['approximate_sync_tolerance_seconds'],
+            queue_size=values['queue_size'],
+            drops=self.stats.drops,
+            right_drops=self.stats.right_drops,
+            on_problem=self._log_frame_problem,
+        )
+        self._last_stamps: dict[str, int] = {}
+        self._pairs_at_last_report = 0
+
+        overriding = qos.overriding_options()
+        self.disparity_pub = self.create_publisher(
+            _msg('stereo_msgs', 'DisparityImage'), 'disparity', qos.OUTPUT_QOS,
+            qos_overriding_options=overriding,
+        )
+        image_type = _msg('sensor_msgs', 'Image')
+        self.depth_pub = self.create_publisher(
+            image_type, 'depth', qos.OUTPUT_QOS, qos_overriding_options=overriding
+        )
+        self.confidence_pub = self.create_publisher(
+            image_type, 'confidence', qos.OUTPUT_QOS, qos_overriding_options=overriding
+        )
+        self.diagnostics_pub = self.create_publisher(
+            _msg('diagnostic_msgs', 'DiagnosticArray'), '/diagnostics', qos.DIAGNOSTICS_QOS
+        )
+
+        self._worker: LatestPairWorker[StereoFrame] = LatestPairWorker(
+            self._process_frame,
+            on_superseded=lambda _frame: self.stats.drops.add('superseded'),
+            on_error=self._on_worker_error,
+        )
+        self._worker.start()
+
+        input_qos = qos.input_qos(use_system_default=values['use_system_default_qos'])
+        info_type = _msg('sensor_msgs', 'CameraInfo')
+        self.create_subscription(
+            image_type, 'left/image_rect', self._on_left, input_qos,
+            qos_overriding_options=overriding,
+        )
+        self.create_subscription(
+            image_type, 'right/image_rect', self._on_right, input_qos,
+            qos_overriding_options=overriding,
+        )
+        self.create_subscription(
+            info_type, 'left/camera_info', self._on_left_info, input_qos,
+            qos_overriding_options=overriding,
+        )
+        self.create_subscription(
+            info_type, 'right/camera_info', self._on_right_info, input_qos,
+            qos_overriding_options=overriding,
+        )
+        self.create_timer(values['diagnostics_period_seconds'], self._publish_diagnostics)
+        self.get_logger().info(
+            f'ready: {_describe_matcher(matcher)}, max_disparity {values["max_disparity"]}, '
+            f'{"approximate" if values["approximate_sync"] else "exact"} sync, '
+            f'{"system default" if values["use_system_default_qos"] else "SensorData"} '
+            'input QoS'
+        )
+
+    def _values(self) -> dict[str, Any]:
+        return {p.name: self.get_parameter(p.name).value for p in node_params.PARAMETERS}
+
+    # --- parameters ------------------------------------------------------------------------
+
+    def _on_set_parameters(self, parameters: list[Parameter[Any]]) -> SetParametersResult:
+        candidate = node_params.defaults()
+        for param in node_params.PARAMETERS:
+            if self.has_parameter(param.name):
+                candidate[param.name] = self.get_parameter(param.name).value
+        changed = {p.name: p.value for p in parameters if p.name in candidate}
+        candidate.update(changed)
+        reason = node_params.validate(candidate)
+        if reason is not None:
+            self.get_logger().warning(f'parameter change rejected: {reason}')
+            return SetParametersResult(successful=False, reason=reason)
+        pipeline = self._pipeline
+        if pipeline is not None:
+            updates = {
+                _RUNTIME_FIELDS[name]: value
+                for name, value in changed.items()
+                if name in _RUNTIME_FIELDS
+            }
+            if updates:
+                pipeline.update(**updates)
+                shown = ', '.join(f'{name}={changed[name]}' for name in changed)
+                self.get_logger().info(f'applies to the next pair: {shown}')
+        return SetParametersResult(successful=True)
+
+    # --- input -----------------------------------------------------------------------------
+
+    def _on_left(self, msg: Any) -> None:
+        self.stats.count_left()
+        self._remember_stamp('left', msg)
+        with self._sync_lock:
+            frame = self._sync.add_left(msg)
+        self._submit(frame)
+
+    def _on_right(self, msg: Any) -> None:
+        self.stats.count_right()
+        self._remember_stamp('right', msg)
+        with self._sync_lock:
+            frame = self._sync.add_right(msg)
+        self._submit(frame)
+
+    def _on_left_info(self, msg: Any) -> None:
+        with self._sync_lock:
+            self._sync.add_left_info(msg)
+
+    def _on_right_info(self, msg: Any) -> None:
+        with self._sync_lock:
+            self._sync.add_right_info(msg)
+
+    def _submit(self, frame: StereoFrame | None) -> None:
+        if frame is not None:
+            self.stats.count_pair()
+            self._worker.submit(frame)
+
+    def _remember_stamp(self, side: str, msg: Any) -> None:
+        stamp = msg.header.stamp
+        self._last_stamps[side] = int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+    # --- worker ----------------------------------------------------------------------------
+
+    def _process_frame(self, frame: StereoFrame) -> None:
+        assert self._pipeline is not None
+        try:
+            result = self._pipeline.process(
+                frame.left, frame.right, frame.left_info, frame.right_info
+            )
+        except FrameError as exc:
+            self.stats.drops.add(exc.reason)
+            self._log_frame_problem(exc.reason, str(exc))
+            return
+        if self._worker.stopping:
+            return
+        self._publish(result, frame)
+
+    def _on_worker_error(self, frame: StereoFrame, exc: BaseException) -> None:
+        self.stats.drops.add('inference_error')
+        self._log_throttled(
+            'error', f'inference_error:{type(exc).__name__}',
+            f'frame dropped, inference failed: {type(exc).__name__}: {exc}',
+        )
+
+    def _publish(self, result: PipelineResult, frame: StereoFrame) -> None:
+        self.disparity_pub.publish(disparity_message(result))
+        if self.get_parameter('publish_depth').value:
+            self.depth_pub.publish(depth_message(result))
+        if self.get_parameter('publish_confidence').value:
+            self.confidence_pub.publish(confidence_message(result))
+        now_ns = self.get_clock().now().nanoseconds
+        self.stats.inference_ms.add(result.inference_ms)
+        self.stats.count_published(
+            processing_ms=(time.monotonic_ns() - frame.received_ns) / 1e6,
+            latency_ms=(now_ns - frame.stamp_ns) / 1e6,
+        )
+
+    # --- logging and diagnostics -----------------------------------------------------------
+
+    def _log_throttled(self, level: str, key: str, message: str) -> None:
+        allowed, suppressed = self._throttle.allow(key)
+        if not allowed:
+            return
+        if suppressed:
+            message += f' ({suppressed} more since the last report)'
+        logger = self.get_logger()
+        (logger.error if level == 'error' else logger.warning)(message)
+
+    def _log_frame_problem(self, reason: str, message: str) -> None:
+        level = 'error' if reason in ('bad_encoding', 'bad_step', 'short_data') else 'warning'
+        # A refused encoding is keyed by its name, so a second bad encoding is reported too.
+        key = f'{reason}:{message}' if reason == 'bad_encoding' else reason
+        self._log_throttled(level, key, f'frame dropped ({reason}): {message}')
+
+    def _warn_camera(self, key: str, message: str) -> None:
+        self._log_throttled('warning', f'camera_info:{key}', f'camera_info: {message}')
+
+    def _publish_diagnostics(self) -> None:
+        from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+
+        summary = self.stats.summary(in_progress=self._worker.in_flight)
+        with self._sync_lock:
+            queued = self._sync.queued
+            resets = self._sync.resets
+        status = DiagnosticStatus()
+        status.name = f'{self.get_name()}: stereo matching'
+        status.hardware_id = _describe_matcher(self.matcher)
+        values = summary.key_values()
+        values += [('queued', str(queued)), ('sync_resets', str(resets))]
+        status.values = [KeyValue(key=k, value=v) for k, v in values]
+        if summary.left_images == 0:
+            status.level = DiagnosticStatus.WARN
+            status.message = 'no input images'
+        elif summary.pairs == self._pairs_at_last_report and summary.input_rate_hz > 0.0:
+            status.level = DiagnosticStatus.WARN
+            status.message = self._no_pair_message(summary.drops)
+            self._log_throttled('warning', 'no_pairs', status.message)
+        else:
+            status.level = DiagnosticStatus.OK
+            status.message = (
+                f'{summary.input_rate_hz:.1f} Hz in, {summary.output_rate_hz:.1f} Hz out, '
+                f'{summary.dropped} dropped'
+            )
+        self._pairs_at_last_report = summary.pairs
+        array = DiagnosticArray()
+        array.header.stamp = self.get_clock().now().to_msg()
+        array.status = [status]
+        self.diagnostics_pub.publish(array)
+
+    def _no_pair_message(self, drops: dict[str, int]) -> str:
+        left, right = self._last_stamps.get('left'), self._last_stamps.get('right')
+        if right is None:
+            return 'no right images'
+        if left is None:
+            return 'no left images'
+        top = max(drops.items(), key=lambda item: item[1])[0] if drops else 'none'
+        return (
+            f'images arrive but no pairs are formed (most drops: {top}); newest stamps differ '
+            f'by {(left - right) / 1e6:.3f} ms (approximate_sync for unsynchronised cameras)'
+        )
+
+    # --- shutdown --------------------------------------------------------------------------
+
+    def stop(self, timeout: float | None = _WORKER_STOP_TIMEOUT_S) -> bool:
+        """Stop the worker after the frame in progress; False if it is still running."""
+        worker = getattr(self, '_worker', None)
+        return True if worker is None else worker.stop(timeout)
+
+
+def _msg(package: str, name: str) -> Any:
+    module = __import__(f'{package}.msg', fromlist=[name])
+    return getattr(module, name)
+
+
+def _describe_matcher(matcher: Any) -> str:
+    variant = getattr(matcher, 'variant', type(matcher).__name__)
+    device = getattr(matcher, 'device', '?')
+    precision = getattr(matcher, 'precision', '?')
+    return f'{variant} on {device} ({precision})'
+
+
+def main(args: list[str] | None = None) -> int:
+    """Run ``stereo_node`` until SIGINT or SIGTERM (exit 0); start-up errors exit non-zero."""
+    # Own handlers instead of rclpy's: both signals end the spin loop the same way, with no
+    # KeyboardInterrupt traceback and exit status 0. (``with rclpy.init()`` is Kilted-only.)
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    stop = threading.Event()
+
+    def request_stop(signum: int, _frame: FrameType | None) -> None:
+        stop.set()
+
+    previous = {
+        sig: signal.signal(sig, request_stop) for sig in (signal.SIGINT, signal.SIGTERM)
+    }
+    node: StereoNode | None = None
+    stopped_cleanly = True
+    try:
+        try:
+            node = StereoNode()
+        except (AcvError, ParameterException, OSError) as exc:
+            rclpy.logging.get_logger('stereo_node').fatal(f'cannot start: {exc}')
+            return EXIT_STARTUP_ERROR
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        while not stop.is_set() and rclpy.ok():
+            executor.spin_once(timeout_sec=0.1)
+        return 0
+    except (KeyboardInterrupt, ExternalShutdownException):
+        return 0
+    finally:
+        if node is not None:
+            stopped_cleanly = node.stop()
+            node.destroy_node()
+        rclpy.try_shutdown()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+        if not stopped_cleanly:
+            # Inference is still running in the worker thread; do not wait for it.
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(0)
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,47 @@
+"""QoS profiles of ``stereo_node`` (REP-2003).
+
+Subscriptions use SensorData QoS (best effort, keep last 5): a best-effort subscriber receives
+from best-effort cameras and from reliable bag players alike, a reliable one receives nothing
+from the former. ``use_system_default_qos`` switches them to the system default (reliable,
+keep last 10), and every endpoint accepts ``qos_overrides.<topic>.<publisher|subscription>.*``
+parameters at start-up (rclpy's ``QoSOverridingOptions``: history, depth, reliability).
+Outputs are reliable with depth 1, like ``stereo_image_proc``: any subscriber gets the newest
+result and a slow one does not make the node queue old frames.
+"""
+
+from __future__ import annotations
+
+from rclpy.qos import (
+    HistoryPolicy,
+    QoSProfile,
+    ReliabilityPolicy,
+    qos_profile_sensor_data,
+    qos_profile_system_default,
+)
+from rclpy.qos_overriding_options import QoSOverridingOptions
+
+__all__ = [
+    'DIAGNOSTICS_QOS',
+    'OUTPUT_QOS',
+    'input_qos',
+    'overriding_options',
+]
+
+OUTPUT_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE
+)
+
+# diagnostic_aggregator and rqt_robot_monitor subscribe reliably.
+DIAGNOSTICS_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE
+)
+
+
+def input_qos(*, use_system_default: bool = False) -> QoSProfile:
+    """The profile of the four input subscriptions."""
+    return qos_profile_system_default if use_system_default else qos_profile_sensor_data
+
+
+def overriding_options() -> QoSOverridingOptions:
+    """Allow history, depth and reliability to be overridden through parameters."""
+    return QoSOverridingOptions.with_default_policies()
