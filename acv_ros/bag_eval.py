@@ -10,8 +10,11 @@ the bag has ``/gt/non_occluded`` the same is reported over non-occluded pixels.
 from __future__ import annotations
 
 import argparse
+import heapq
 import json
 import math
+from collections.abc import Iterator
+from contextlib import ExitStack
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -152,25 +155,44 @@ class _Scorer:
         return missing
 
 
+def _stream(bag: BagReader, kinds: dict[str, str]) -> Iterator[tuple[int, str, np.ndarray]]:
+    """``(log time, kind, values)`` of the ``kinds`` topics that the bag has."""
+    for message in bag.messages([t for t in kinds if t in bag.topics]):
+        msg = bag.deserialize(message)
+        kind = kinds[message.topic]
+        values = image_to_array(msg).pixels > 0 if kind == 'noc' else disparity_to_array(msg)
+        yield stamp_to_ns(msg.header.stamp), kind, values
+
+
 def evaluate_bag(
     path: str | Path,
     *,
+    gt_path: str | Path | None = None,
     disparity_topic: str = '/disparity',
     gt_topic: str = '/gt/disparity',
     noc_topic: str = '/gt/non_occluded',
 ) -> EvalReport:
-    """Score every ``disparity_topic`` frame that has a ground-truth frame of the same stamp."""
-    with BagReader(path) as bag:
-        bag.require_topics([disparity_topic, gt_topic])
-        has_noc = noc_topic in bag.topics
-        kinds = {disparity_topic: 'pred', gt_topic: 'gt', noc_topic: 'noc'}
-        scorer = _Scorer(has_noc)
-        for message in bag.messages([t for t in kinds if t in bag.topics]):
-            msg = bag.deserialize(message)
-            kind = kinds[message.topic]
-            noc = kind == 'noc'
-            values = image_to_array(msg).pixels > 0 if noc else disparity_to_array(msg)
-            scorer.add(stamp_to_ns(msg.header.stamp), kind, values)
+    """Score every ``disparity_topic`` frame that has a ground-truth frame of the same stamp.
+
+    The ground truth is read from ``gt_path`` when given (e.g. the sample bag that was
+    processed), else from the same bag. Frames are scored as soon as both halves are read.
+    """
+    truth_kinds = {gt_topic: 'gt', noc_topic: 'noc'}
+    with ExitStack() as stack:
+        bag = stack.enter_context(BagReader(path))
+        if gt_path is None:
+            bag.require_topics([disparity_topic, gt_topic])
+            truth = bag
+            streams = [_stream(bag, {disparity_topic: 'pred', **truth_kinds})]
+        else:
+            bag.require_topics([disparity_topic])
+            truth = stack.enter_context(BagReader(gt_path))
+            truth.require_topics([gt_topic])
+            streams = [_stream(bag, {disparity_topic: 'pred'}), _stream(truth, truth_kinds)]
+        scorer = _Scorer(noc_topic in truth.topics)
+        # Both bags hold the frames in the same order: merging by stamp keeps few waiting.
+        for stamp, kind, values in heapq.merge(*streams, key=lambda item: item[0]):
+            scorer.add(stamp, kind, values)
     report = EvalReport(missing_gt=scorer.finish(), per_frame=scorer.per_frame)
     report.frames = len(scorer.rows)
     if not scorer.rows:
@@ -182,7 +204,9 @@ def evaluate_bag(
 
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument('bag', type=Path, help='bag with the disparity and ground truth')
+    parser.add_argument('bag', type=Path, help='bag with the disparity (and ground truth)')
+    parser.add_argument('--gt-bag', type=Path, metavar='BAG',
+                        help='read the ground truth from this bag instead')
     parser.add_argument('--disparity-topic', default='/disparity', metavar='TOPIC')
     parser.add_argument('--gt-topic', default='/gt/disparity', metavar='TOPIC')
     parser.add_argument('--noc-topic', default='/gt/non_occluded', metavar='TOPIC')
@@ -191,7 +215,7 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    report = evaluate_bag(args.bag, disparity_topic=args.disparity_topic,
+    report = evaluate_bag(args.bag, gt_path=args.gt_bag, disparity_topic=args.disparity_topic,
                           gt_topic=args.gt_topic, noc_topic=args.noc_topic)
     if args.json:
         data = report.as_dict()
