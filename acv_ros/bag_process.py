@@ -312,19 +312,26 @@ class _Processor:
             self.summary.skipped['inference_error'] += 1
             self.summary.examples.setdefault('inference_error', f'{type(exc).__name__}: {exc}')
             return
-        from rclpy.serialization import serialize_message
-
         header = _rclpy_header(frame.left.header)
-        self.writer.write_raw(self.outputs.disparity, log_time_ns,
-                              serialize_message(disparity_message(result, header)))
+        self._write(self.outputs.disparity, log_time_ns, disparity_message(result, header))
         if self.outputs.confidence is not None:
-            self.writer.write_raw(self.outputs.confidence, log_time_ns,
-                                  serialize_message(confidence_message(result, header)))
+            self._write(self.outputs.confidence, log_time_ns, confidence_message(result, header))
         if self.outputs.depth is not None:
-            self.writer.write_raw(self.outputs.depth, log_time_ns,
-                                  serialize_message(depth_message(result, header)))
+            self._write(self.outputs.depth, log_time_ns, depth_message(result, header))
         self.summary.processed += 1
         self.summary.inference_ms_total += result.inference_ms
+
+    def _write(self, topic: str, log_time_ns: int, message: Any) -> None:
+        """Store an rclpy message built by the node's builders, as canonical CDR.
+
+        rclpy's serializer leaves alignment padding uninitialised; one pass through the
+        rosbags codec zeroes it, so that the same input gives the same output bytes.
+        """
+        from rclpy.serialization import serialize_message
+
+        msgtype = self.writer.topics[topic]
+        decoded = self.writer.typestore.deserialize_cdr(serialize_message(message), msgtype)
+        self.writer.write(topic, log_time_ns, decoded)
 
     def finish(self, *, interrupted: bool) -> None:
         """Count what the synchroniser still holds, and what was never read."""

@@ -110,10 +110,9 @@ def test_corrupt_storage_files_raise_bag_error(tmp_path, storage, damage):
         data_file.write_bytes(blob[: len(blob) // 2])
     else:
         data_file.write_bytes(blob[:64] + bytes(range(256)) * 8 + blob[64 + 2048:])
-    with pytest.raises(BagError) as info:
-        with BagReader(path) as bag:
-            for message in bag.messages():
-                bag.deserialize(message)
+    with pytest.raises(BagError) as info, BagReader(path) as bag:
+        for message in bag.messages():
+            bag.deserialize(message)
     assert str(path) in str(info.value)
 
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from test_bag_helpers import NS, read_topic, stamp_ns
+from test_bag_support import NS, read_topic, stamp_ns
 
 from acv_core.synthetic import SceneConfig, generate_pair
 from acv_ros.bag_cli import main

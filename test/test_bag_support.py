@@ -1,9 +1,10 @@
-"""Shared helpers of the bag tool tests (no tests here): fake matcher, Humble bags, DDS env."""
+"""A deterministic fake matcher, Humble-era bags and readers for the bag tool tests.
+
+Imported by the other test modules (pytest puts this folder on ``sys.path``); it holds no tests.
+"""
 
 from __future__ import annotations
 
-import os
-import random
 import sqlite3
 from collections.abc import Sequence
 from pathlib import Path
@@ -18,8 +19,6 @@ from acv_ros.bag_io import BagReader, TopicNames
 from acv_ros.bag_process import build_pipeline
 from acv_ros.bag_sample import SampleCamera, camera_info_message, image_message
 
-REPO = Path(__file__).resolve().parent.parent
-BIN = REPO / '.venv' / 'bin'
 NS = 1_000_000_000
 
 # The QoS string a Humble recorder stores per topic (best effort sensor data).
@@ -163,17 +162,3 @@ def humble_stereo_bag(path: Path, topics: TopicNames, frames: int, **kwargs: Any
         for side, t, msg, msgtype in rows
     ])
     return [msg for side, _t, msg, _type in rows if side == 'left']
-
-
-def ros_env(**extra: str) -> dict[str, str]:
-    """The environment of a process that uses DDS: this machine only, a domain of its own."""
-    env = dict(os.environ)
-    env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
-    env['ROS_DOMAIN_ID'] = str(random.SystemRandom().randint(1, 100))
-    env.setdefault('RMW_IMPLEMENTATION', 'rmw_fastrtps_cpp')
-    env['PYTHONUNBUFFERED'] = '1'
-    shm_profile = REPO / 'config' / 'fastdds_shm.xml'
-    if shm_profile.exists():
-        env['FASTDDS_DEFAULT_PROFILES_FILE'] = str(shm_profile)
-    env.update(extra)
-    return env
