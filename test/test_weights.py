@@ -366,3 +366,77 @@ def test_load_model_without_shipped_weights(
     monkeypatch.setattr(weights_mod, 'DATA_DIR', tmp_path)
     with pytest.raises(WeightsError, match='no default weights are shipped for acvnet'):
         weights_mod.load_model('acvnet', None)
+
+
+# -- the real networks ---------------------------------------------------------------------
+
+
+def _random_official_checkpoint(path: Path) -> dict[str, torch.Tensor]:
+    """An official-layout ACVNet checkpoint with random weights; returns the plain state."""
+    from acv_core.models import build_model
+
+    generator = torch.Generator().manual_seed(1)
+    state = {}
+    for key, value in build_model('acvnet').state_dict().items():
+        if value.is_floating_point():
+            noise = torch.rand(value.shape, generator=generator)
+            # Positive running variances keep BatchNorm finite.
+            state[key] = noise + 0.5 if key.endswith('running_var') else (noise - 0.5) * 0.2
+        else:
+            state[key] = value
+    torch.save({'epoch': 63, 'model': {f'module.{k}': v for k, v in state.items()}}, path)
+    return state
+
+
+def test_official_acvnet_checkpoint_loads_strictly_and_runs(tmp_path: Path) -> None:
+    from acv_core.models import run_network
+
+    path = tmp_path / 'sceneflow.ckpt'
+    state = _random_official_checkpoint(path)
+    model, metadata = weights_mod.load_model('acvnet', path, max_disparity_px=64)
+    assert metadata is None
+    assert not model.training
+    loaded = model.state_dict()
+    assert list(loaded) == list(state)
+    assert all(torch.equal(loaded[k], state[k]) for k in state)
+    image = torch.randn(1, 3, 32, 64)
+    with torch.inference_mode():
+        out = run_network(model, image, image.roll(-2, dims=3), max_disparity_px=64)
+    assert out.disparity.shape == (1, 32, 64)
+    assert torch.isfinite(out.disparity).all()
+
+
+def test_official_checkpoint_with_a_missing_key_is_refused(tmp_path: Path) -> None:
+    path = tmp_path / 'cut.ckpt'
+    state = _random_official_checkpoint(path)
+    dropped = next(k for k in state if k.startswith('classif'))
+    checkpoint = torch.load(path, weights_only=True)
+    del checkpoint['model'][f'module.{dropped}']
+    torch.save(checkpoint, path)
+    with pytest.raises(
+        WeightsError, match=rf'cut\.ckpt: weights do not fit acvnet: 1 missing keys: {dropped}'
+    ):
+        weights_mod.load_model('acvnet', path)
+
+
+def test_fast_weights_without_metadata_do_not_run_as_acvnet(tmp_path: Path) -> None:
+    from acv_core.models import build_model
+
+    path = tmp_path / 'fast_no_meta.safetensors'
+    save_file(
+        {k: v.contiguous() for k, v in build_model('acvnet_fast').state_dict().items()}, str(path)
+    )
+    with pytest.raises(WeightsError, match=r'weights do not fit acvnet: .* missing keys'):
+        weights_mod.load_model('acvnet', path)
+
+
+def test_load_model_takes_max_disparity_from_metadata(tmp_path: Path) -> None:
+    from acv_core.models import build_model
+
+    path = tmp_path / 'fast.safetensors'
+    save_weights(path, build_model('acvnet_fast', max_disparity_px=128), META)
+    model, metadata = weights_mod.load_model('acvnet_fast', path)
+    assert metadata == META
+    assert model.max_disparity_px == 128
+    model, _ = weights_mod.load_model('acvnet_fast', path, max_disparity_px=256)
+    assert model.max_disparity_px == 256
