@@ -1,0 +1,278 @@
+"""ACVNet-Fast: the real-time ACVNet of Xu et al., CVPR 2022 (section "ACVNet-Fast").
+
+No official code or weights exist for this network; it is built from the paper, reusing
+the ACVNet building blocks of :mod:`acv_core.blocks`. What the paper states:
+
+* the multi-level adaptive patch matching (MAPM) volume is built at 1/8 resolution and
+  regularised by two 3D convolutions and an hourglass into attention weights at 1/8;
+* the attention weights are upsampled to 1/2 resolution and regressed to d_att;
+* h = 6 hypotheses are sampled uniformly in (d_att - h/2, d_att + h/2);
+* a sparse concatenation volume and sparse attention weights are built at the hypotheses
+  and multiplied into a sparse ACV of 2*Nc x 6 x H/2 x W/2;
+* two 3D convolutions and one hourglass aggregate it, and the disparity is regressed;
+* loss = 0.5 * SmoothL1(d_att) + 1.0 * SmoothL1(d).
+
+Choices made where the paper is silent (rows of the specification's ACVNet-Fast table):
+
+====  ==============================  ===================================================
+ #    Detail                          Choice here, and why
+====  ==============================  ===================================================
+ 1    trunk depth                     ACVNet's trunk (firstconv, layer1..layer4, same
+                                      names) with 3/4/3/3 residual blocks instead of
+                                      3/16/3/3: the paper says "fewer layers"; 4 blocks in
+                                      layer2 keep the trunk at about a quarter of the
+                                      run time while layer3/4 at 1/8 (row 2) enlarge the
+                                      receptive field.
+ 2    1/8 correlation features        layer3 starts with stride 2 (its 1x1 downsample
+                                      exists anyway), so layer3/layer4 run at 1/8; the
+                                      layer2 output is 2x2 average-pooled; 320 channels,
+                                      40 groups of 8 and MAPM split 8/16/16 as in ACVNet.
+ 3    1/2 features                    layer1 output through ``concatconv``: conv-BN-ReLU
+                                      3x3 (32 -> 32) then a 1x1 conv (32 -> Nc), the
+                                      structure of ACVNet's concatconv.
+ 4    widths                          Nc = 32 (the sparse ACV has 64 channels), 3D width
+                                      32: the same dres0 / head / hourglass(32) shapes as
+                                      ACVNet.
+ 5    attention branch at 1/8         D/8 disparities; ``dres1_att`` (40 -> 32 -> 32, no
+                                      final ReLU), ``dres2_att`` = hourglass(32) with
+                                      stride 2 (D/8 -> D/32) and attention window (2, 4, 4),
+                                      ``classif_att`` head -> logits (B, 1, D/8, H/8, W/8).
+                                      The window covers the same 64-pixel disparity extent
+                                      as ACVNet's (4, 4, 4) at 1/4.
+ 6    attention to 1/2                trilinear upsampling of the logits to (D/2, H/2, W/2),
+                                      align_corners=False, softmax over disparity, soft-
+                                      argmin: d_att in half-resolution pixels.
+ 7    hypotheses                      d_k = clamp(d_att + k - 2.5, 0, D/2 - 1), k = 0..5:
+                                      offsets +-0.5, +-1.5, +-2.5 (spacing 1 half-res px
+                                      = 2 input px), strictly inside (d_att - 3, d_att + 3).
+                                      d_att is detached: no gradient through positions.
+ 8    attention at the hypotheses     the upsampled logits are linearly interpolated at
+                                      each d_k and a softmax over the 6 values gives the
+                                      sparse attention (the specification's alternative).
+                                      An earlier prototype sampled the full-range softmax
+                                      without renormalising: those weights are of order
+                                      1/(D/2) and vary by orders of magnitude between
+                                      pixels, the sparse volume was badly scaled and the
+                                      refinement never learned. Gradients flow through the
+                                      sampled logits into the attention branch.
+ 9    sparse concatenation volume     left features repeated for every hypothesis (never
+                                      zeroed), right features sampled at x - d_k by linear
+                                      interpolation along x, zeros outside the image.
+ 10   aggregation                     ``dres0`` (64 -> 32 -> 32, both with ReLU), then
+                                      ``dres1`` = hourglass(32) with stride (1, 2, 2), so
+                                      the 6-deep hypothesis axis is kept, attention window
+                                      (6, 4, 4) over all hypotheses, then ``classif``.
+ 11   regression                      softmax over the 6 logits, d = sum_k p_k * d_k.
+ 12   1/2 -> full resolution          bilinear x2 upsampling (align_corners=False) of the
+                                      half-resolution disparity, multiplied by 2; d_att is
+                                      brought to full resolution the same way.
+ 13   outputs, training stages        train: :class:`FastTrainOutput` (d_att, d), weights
+                                      0.5 / 1.0; eval: d and its confidence. The ACVNet
+                                      stages are available: ``attention_only`` (only the
+                                      attention branch; train output (d_att, None), weight
+                                      1.0), ``freeze_attention`` (trunk and attention
+                                      branch without gradients; output (None, d)).
+====  ==============================  ===================================================
+
+Further details:
+
+* Attention padding: the windowed attention masks padded tokens whenever H or W of the
+  bottleneck is padded (the 1/8 branch pads e.g. 12x39 to 12x40 for 384x1248); the
+  official one-sided-padding quirk is an ACVNet compatibility matter only.
+* Left and right images go through separate trunk / concatconv calls, as in ACVNet, so
+  train-mode batch statistics are per image.
+* Confidence: at half resolution, ``sum_k p_k * max(0, 1 - |d_k - d| / 1.5)`` over the final
+  6-hypothesis distribution (1.5 half-res px = 3 input px, the KITTI error threshold),
+  bilinearly upsampled. It is 1 when the mass sits on the estimate and small for flat or
+  split distributions. It does not see errors of d_att larger than the hypothesis span.
+* Input limits: H and W multiples of 32 (two stride-2 levels below 1/8), maximum
+  disparity a multiple of 64 (the 1/8 hourglass bottleneck has D/32 bins, window 2).
+  :func:`acv_core.models.run_network` pads images and rounds the disparity range.
+* Precision: correlation, sampling, upsampling and regression run in float32 even under
+  bf16 autocast (sub-pixel positions do not survive bf16).
+* Initialisation as ACVNet (:func:`acv_core.blocks.init_weights`).
+"""
+
+from __future__ import annotations
+
+import contextlib
+from typing import NamedTuple
+
+import torch
+from torch import Tensor, nn
+from torch.profiler import record_function
+
+from acv_core.blocks import (
+    NUM_GROUPS,
+    DisparityPrediction,
+    FeatureTrunk,
+    Hourglass3d,
+    StereoNetwork,
+    binned_confidence,
+    classifier_head,
+    conv_bn_2d,
+    conv_pair_3d,
+    hypothesis_confidence,
+    init_weights,
+    regress_disparity,
+    sample_along_disparity,
+    sparse_concat_volume,
+    uniform_hypotheses,
+    upsample_disparity,
+    upsample_logits,
+    upsample_map,
+)
+
+__all__ = [
+    'LOSS_WEIGHTS',
+    'ACVNetFast',
+    'FastTrainOutput',
+    'acvnet_fast',
+]
+
+#: Loss weight of each :class:`FastTrainOutput` field (paper: lambda_att = 0.5, lambda = 1.0).
+LOSS_WEIGHTS: dict[str, float] = {'d_att': 0.5, 'd': 1.0}
+
+CORRELATION_SCALE = 8
+CONCAT_SCALE = 2
+#: Half-width of the confidence triangle, in input pixels.
+CONFIDENCE_RADIUS_PX = 3.0
+
+
+class FastTrainOutput(NamedTuple):
+    """Train-mode predictions, (B, H, W) input pixels; None for what a stage skips."""
+
+    d_att: Tensor | None
+    d: Tensor | None
+
+
+class ACVNetFast(StereoNetwork):
+    """ACVNet-Fast; see the module docstring for the architecture and its choices.
+
+    ``forward(left, right, *, max_disparity_px=None)`` takes normalised (B, 3, H, W) images
+    with H, W multiples of 32. Eval returns a :class:`DisparityPrediction`, train mode a
+    :class:`FastTrainOutput`.
+    """
+
+    variant = 'acvnet_fast'
+    stride = 32
+    disparity_step = 64
+
+    def __init__(
+        self,
+        *,
+        max_disparity_px: int = 192,
+        layer_blocks: tuple[int, int, int, int] = (3, 4, 3, 3),
+        concat_channels: int = 32,
+        aggregation_channels: int = 32,
+        num_hypotheses: int = 6,
+        hypothesis_spacing: float = 1.0,
+        attention_window: tuple[int, int, int] = (2, 4, 4),
+        aggregation_window: tuple[int, int, int] = (6, 4, 4),
+        attention_only: bool = False,
+        freeze_attention: bool = False,
+    ) -> None:
+        super().__init__(
+            max_disparity_px=max_disparity_px,
+            attention_only=attention_only,
+            freeze_attention=freeze_attention,
+        )
+        self.num_hypotheses = num_hypotheses
+        self.hypothesis_spacing = hypothesis_spacing
+        width = aggregation_channels
+
+        self.feature_extraction = FeatureTrunk(layer_blocks=layer_blocks, layer3_stride=2)
+        self.concatconv = nn.Sequential(
+            conv_bn_2d(32, 32),
+            nn.ReLU(inplace=True),
+            nn.Conv2d(32, concat_channels, kernel_size=1, padding=0, stride=1, bias=False),
+        )
+        self.add_patch_matching()
+
+        self.dres1_att = conv_pair_3d(NUM_GROUPS, width, final_relu=False)
+        self.dres2_att = Hourglass3d(
+            width, stride=(2, 2, 2), window=attention_window, official_mask=False
+        )
+        self.classif_att = classifier_head(width)
+
+        self.dres0 = conv_pair_3d(2 * concat_channels, width, final_relu=True)
+        self.dres1 = Hourglass3d(
+            width, stride=(1, 2, 2), window=aggregation_window, official_mask=False
+        )
+        self.classif = classifier_head(width)
+        init_weights(self)
+
+    def forward(
+        self, left: Tensor, right: Tensor, *, max_disparity_px: int | None = None
+    ) -> DisparityPrediction | FastTrainOutput:
+        max_disp = self.check_inputs(left, right, max_disparity_px)
+        height, width = left.shape[-2:]
+        half_size = (height // CONCAT_SCALE, width // CONCAT_SCALE)
+        half_bins = max_disp // CONCAT_SCALE
+        frozen = torch.no_grad() if self.freeze_attention else contextlib.nullcontext()
+        with frozen:
+            features_left, features_right, patch_volume = self.match_features(
+                left, right, max_disp // CORRELATION_SCALE
+            )
+            with record_function('attention'):
+                cost = self.dres2_att(self.dres1_att(patch_volume))
+                attention_logits = upsample_logits(
+                    self.classif_att(cost), (half_bins, *half_size)
+                )  # (B, D/2, H/2, W/2)
+                d_att_half, att_prob = regress_disparity(attention_logits)
+
+        if self.attention_only:
+            d_att = upsample_disparity(d_att_half, (height, width))
+            if self.training:
+                return FastTrainOutput(d_att=d_att, d=None)
+            confidence = binned_confidence(
+                att_prob, d_att_half, CONFIDENCE_RADIUS_PX / CONCAT_SCALE
+            )
+            return DisparityPrediction(d_att, upsample_map(confidence, (height, width)))
+
+        with record_function('features'):
+            concat_left = self.concatconv(features_left.half)
+            concat_right = self.concatconv(features_right.half)
+        with record_function('cost_volumes'):
+            hypotheses = uniform_hypotheses(
+                d_att_half, self.num_hypotheses, self.hypothesis_spacing, half_bins - 1
+            )  # (B, 6, H/2, W/2)
+            sparse_attention = torch.softmax(
+                sample_along_disparity(attention_logits, hypotheses), dim=1
+            )
+            volume = sparse_concat_volume(concat_left, concat_right, hypotheses, sparse_attention)
+        with record_function('aggregation'):
+            cost = self.dres1(self.dres0(volume))
+            logits = self.classif(cost).squeeze(1).float()  # (B, 6, H/2, W/2)
+        with record_function('regression'):
+            d_half, prob = regress_disparity(logits, hypotheses)
+            d = upsample_disparity(d_half, (height, width))
+            if self.training:
+                if self.freeze_attention:
+                    return FastTrainOutput(d_att=None, d=d)
+                return FastTrainOutput(d_att=upsample_disparity(d_att_half, (height, width)), d=d)
+            confidence = hypothesis_confidence(
+                prob, hypotheses, d_half, CONFIDENCE_RADIUS_PX / CONCAT_SCALE
+            )
+            return DisparityPrediction(d, upsample_map(confidence, (height, width)))
+
+
+def acvnet_fast(
+    *,
+    max_disparity_px: int = 192,
+    attention_only: bool = False,
+    freeze_attention: bool = False,
+) -> ACVNetFast:
+    """ACVNet-Fast with every hyperparameter spelled out."""
+    return ACVNetFast(
+        max_disparity_px=max_disparity_px,
+        layer_blocks=(3, 4, 3, 3),
+        concat_channels=32,
+        aggregation_channels=32,
+        num_hypotheses=6,
+        hypothesis_spacing=1.0,
+        attention_window=(2, 4, 4),
+        aggregation_window=(6, 4, 4),
+        attention_only=attention_only,
+        freeze_attention=freeze_attention,
+    )
