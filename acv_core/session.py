@@ -166,31 +166,34 @@ def _check_image(name: str, image: Any) -> npt.NDArray[Any]:
     """Validate one view on its own; return it as an ndarray."""
     if not isinstance(image, np.ndarray):
         raise InputError(f'{name} image: expected a numpy.ndarray, got {type(image).__name__}')
-    if image.dtype not in _DTYPES:
+    array: npt.NDArray[Any] = image
+    if not array.dtype.isnative:  # e.g. big-endian 16-bit data
+        array = array.astype(array.dtype.newbyteorder('='))
+    if array.dtype not in _DTYPES:
         raise InputError(
-            f'{name} image: expected dtype uint8, uint16, float32 or float64, got {image.dtype}'
+            f'{name} image: expected dtype uint8, uint16, float32 or float64, got {array.dtype}'
         )
-    if image.ndim not in (2, 3) or (image.ndim == 3 and image.shape[2] not in (1, 3)):
+    if array.ndim not in (2, 3) or (array.ndim == 3 and array.shape[2] not in (1, 3)):
         raise InputError(
-            f'{name} image: expected shape H x W, H x W x 1 or H x W x 3, got {image.shape}'
+            f'{name} image: expected shape H x W, H x W x 1 or H x W x 3, got {array.shape}'
         )
-    if image.size == 0:
-        raise InputError(f'{name} image: expected a non-empty image, got shape {image.shape}')
-    height, width = image.shape[:2]
+    if array.size == 0:
+        raise InputError(f'{name} image: expected a non-empty image, got shape {array.shape}')
+    height, width = array.shape[:2]
     if height < MIN_IMAGE_PX or width < MIN_IMAGE_PX:
         raise InputError(
             f'{name} image: expected at least {MIN_IMAGE_PX} x {MIN_IMAGE_PX} pixels, '
             f'got {height} x {width}'
         )
-    if image.dtype.kind == 'f':
-        if not np.isfinite(image).all():
+    if array.dtype.kind == 'f':
+        if not np.isfinite(array).all():
             raise InputError(f'{name} image: expected finite values, got NaN or infinity')
-        low, high = float(image.min()), float(image.max())
+        low, high = float(array.min()), float(array.max())
         if low < 0.0 or high > 1.0:
             raise InputError(
                 f'{name} image: expected float intensities in [0, 1], got [{low:g}, {high:g}]'
             )
-    return image
+    return array
 
 
 def _check_pair(left: Any, right: Any) -> tuple[npt.NDArray[Any], npt.NDArray[Any]]:
@@ -311,8 +314,10 @@ class StereoMatcher:
 
     def _to_tensor(self, image: npt.NDArray[Any], color_order: str) -> Tensor:
         """(1, 3, H, W) float32 on the device, normalised like the official code."""
-        if not image.flags.c_contiguous:
-            image = np.ascontiguousarray(image)  # e.g. a reversed-channel view
+        if not (image.flags.c_contiguous and image.flags.writeable):
+            # A reversed-channel view, or a read-only buffer (e.g. a message's bytes), which
+            # torch.from_numpy would warn about on every frame.
+            image = np.array(image, order='C', copy=True)
         # Move the compact integer image, convert on the device.
         pixels = torch.from_numpy(image).to(self._device, non_blocking=True)
         if pixels.ndim == 3 and pixels.shape[2] == 1:
@@ -321,9 +326,9 @@ class StereoMatcher:
             batch = pixels.unsqueeze(0).unsqueeze(0).expand(1, 3, -1, -1)
         else:
             batch = pixels.permute(2, 0, 1).unsqueeze(0)
-            if color_order == 'bgr':
-                batch = batch.flip(1)
         x = batch.to(dtype=torch.float32, memory_format=torch.contiguous_format, copy=True)
+        if color_order == 'bgr' and pixels.ndim == 3:
+            x = x.flip(1)  # on float32: flip has no kernels for every integer type and device
         if image.dtype == np.uint8:
             x.div_(_UINT8_MAX)
         elif image.dtype == np.uint16:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -331,3 +332,21 @@ def test_cpu_bf16_detection(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> 
     monkeypatch.setattr(torch.cpu, '_is_amx_tile_supported', lambda: False, raising=False)
     monkeypatch.setattr(torch.cpu, '_is_avx512_bf16_supported', lambda: False, raising=False)
     assert not cpu_has_fast_bf16(tmp_path / 'absent')
+
+
+def test_read_only_big_endian_and_strided_inputs(matcher: StereoMatcher) -> None:
+    left, _ = _pair()
+    expected = matcher._to_tensor(left, 'rgb')
+    frozen = np.frombuffer(left.tobytes(), dtype=np.uint8).reshape(left.shape)
+    assert not frozen.flags.writeable
+    with warnings.catch_warnings():
+        warnings.simplefilter('error')  # torch warns about non-writable arrays
+        assert torch.equal(matcher._to_tensor(frozen, 'rgb'), expected)
+    big_endian = (left.astype(np.uint16) * 257).astype('>u2')
+    checked, _ = session_mod._check_pair(big_endian, big_endian)
+    torch.testing.assert_close(matcher._to_tensor(checked, 'rgb'), expected, rtol=0, atol=1e-6)
+    bgr16 = np.ascontiguousarray((left.astype(np.uint16) * 257)[..., ::-1])
+    torch.testing.assert_close(matcher._to_tensor(bgr16, 'bgr'), expected, rtol=0, atol=1e-6)
+    wide = np.zeros((HEIGHT, WIDTH * 2, 3), dtype=np.uint8)
+    wide[:, ::2] = left
+    assert torch.equal(matcher._to_tensor(wide[:, ::2], 'rgb'), expected)
