@@ -10,8 +10,9 @@ from __future__ import annotations
 
 import argparse
 import sys
+import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -43,10 +44,10 @@ class PlayStats:
         return sum(self.published.values())
 
 
-def _sleep_until(deadline: float, context: Any) -> bool:
-    """Sleep until ``time.monotonic() >= deadline``; False if rclpy shut down meanwhile."""
+def _sleep_until(deadline: float, running: Callable[[], bool]) -> bool:
+    """Sleep until ``time.monotonic() >= deadline``; False if asked to stop meanwhile."""
     while True:
-        if not context.ok():
+        if not running():
             return False
         remaining = deadline - time.monotonic()
         if remaining <= 0:
@@ -64,12 +65,14 @@ def play(
     qos: str = 'reliable',
     wait_for_subscribers: float = 0.0,
     start_offset_s: float = 0.0,
-    log: Any = None,
+    log: Callable[[str], None] | None = None,
+    stop: threading.Event | None = None,
 ) -> PlayStats:
     """Publish the bag through ``node`` (an rclpy Node); returns what was published.
 
     ``wait_for_subscribers`` > 0 waits up to that many seconds for every played topic to
     have a subscriber before the first message (so nothing is lost to discovery).
+    Setting ``stop`` (or shutting rclpy down) ends playback after the current message.
     """
     if rate <= 0:
         raise BagError(f'--rate must be > 0, got {rate}')
@@ -93,9 +96,14 @@ def play(
         if not publishers:
             raise BagError(f'{bag_path}: none of the topics can be published')
         context = node.context
+        stop_event = stop if stop is not None else threading.Event()
+
+        def running() -> bool:
+            return context.ok() and not stop_event.is_set()
+
         if wait_for_subscribers > 0:
             deadline = time.monotonic() + wait_for_subscribers
-            while time.monotonic() < deadline and context.ok():
+            while time.monotonic() < deadline and running():
                 if all(p.get_subscription_count() > 0 for p in publishers.values()):
                     break
                 time.sleep(MAX_SLEEP_S)
@@ -103,7 +111,7 @@ def play(
             if waiting:
                 say(f'no subscriber after {wait_for_subscribers:g} s on: {", ".join(waiting)}')
         start_ns = bag.start_time_ns + int(start_offset_s * 1e9)
-        while context.ok():
+        while running():
             t0_wall = time.monotonic()
             first_ns: int | None = None
             for msg in bag.messages(list(publishers)):
@@ -112,13 +120,13 @@ def play(
                 if first_ns is None:
                     first_ns = msg.log_time_ns
                 due = t0_wall + (msg.log_time_ns - first_ns) / 1e9 / rate
-                if not _sleep_until(due, context):
+                if not _sleep_until(due, running):
                     stats.interrupted = True
                     return stats
                 try:
                     publishers[msg.topic].publish(msg.raw)
                 except Exception:
-                    if context.ok():
+                    if running():
                         raise
                     stats.interrupted = True
                     return stats
@@ -126,16 +134,16 @@ def play(
             stats.loops += 1
             if not loop or first_ns is None:
                 break
-        _drain(publishers.values(), context)
+        _drain(publishers.values(), running)
     return stats
 
 
-def _drain(publishers: Any, context: Any) -> None:
+def _drain(publishers: Any, running: Callable[[], bool]) -> None:
     """Give reliable subscribers the chance to acknowledge the last messages."""
     from rclpy.duration import Duration
 
     for publisher in publishers:
-        if not context.ok():
+        if not running():
             return
         publisher.wait_for_all_acked(Duration(seconds=DRAIN_TIMEOUT_S))
 
@@ -166,7 +174,7 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    with ros_node('acv_bag_player') as node:
+    with ros_node('acv_bag_player') as (node, stop):
         stats = play(
             args.bag,
             node=node,
@@ -177,6 +185,7 @@ def run(args: argparse.Namespace) -> int:
             wait_for_subscribers=args.wait_for_subscribers,
             start_offset_s=args.start_offset,
             log=lambda text: print(f'acv-bag play: {text}', file=sys.stderr),
+            stop=stop,
         )
     counts = ', '.join(f'{t}: {n}' for t, n in stats.published.items())
     state = 'interrupted' if stats.interrupted else 'done'

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -86,12 +87,13 @@ def record(
     max_messages: int | None = None,
     qos: str = 'auto',
     log: Callable[[str], None] | None = None,
+    stop: threading.Event | None = None,
 ) -> RecordStats:
     """Record ``topics`` (name -> type or None to take it from the graph) into ``out``.
 
     ``qos='auto'`` subscribes best effort when any publisher of the topic is best effort
     and reliable otherwise (waiting for a publisher to decide); ``sensor`` / ``reliable``
-    force it.
+    force it. Setting ``stop`` (from a signal handler or another thread) ends the recording.
     """
     import rclpy
     from rclpy.executors import ExternalShutdownException
@@ -107,11 +109,12 @@ def record(
     started = time.monotonic()
 
     with BagWriter(out, storage=storage, overwrite=overwrite) as writer:
-        stop: list[str] = []
+        stop_event = stop if stop is not None else threading.Event()
+        reasons: list[str] = []
 
         def make_callback(topic: str) -> Callable[[bytes, Any], None]:
             def on_message(raw: bytes, info: Any) -> None:
-                if stop or not writer.is_open:
+                if reasons or not writer.is_open:
                     return
                 stamp_ns = int(info.get('received_timestamp', 0) or 0) if info else 0
                 if stamp_ns <= 0:
@@ -119,7 +122,7 @@ def record(
                 writer.write_raw(topic, stamp_ns, raw)
                 stats.counts[topic] += 1
                 if max_messages is not None and stats.total >= max_messages:
-                    stop.append(f'{max_messages} messages recorded')
+                    reasons.append(f'{max_messages} messages recorded')
 
             return on_message
 
@@ -157,18 +160,21 @@ def record(
 
         next_poll = 0.0
         try:
-            while not stop:
+            while not reasons:
+                if stop_event.is_set():
+                    reasons.append('interrupted')
+                    break
                 now = time.monotonic()
                 if pending and now >= next_poll:
                     subscribe_ready()
                     next_poll = now + GRAPH_POLL_S
                 if duration_s is not None and now - started >= duration_s:
-                    stop.append(f'duration of {duration_s:g} s reached')
+                    reasons.append(f'duration of {duration_s:g} s reached')
                     break
                 rclpy.spin_once(node, timeout_sec=SPIN_TIMEOUT_S)
         except (KeyboardInterrupt, ExternalShutdownException):
-            stop.append('interrupted')
-        stats.stop_reason = stop[0] if stop else 'interrupted'
+            reasons.append('interrupted')
+        stats.stop_reason = reasons[0] if reasons else 'interrupted'
         for sub in subscriptions:
             node.destroy_subscription(sub)
     stats.never_seen = sorted(pending)
@@ -200,7 +206,7 @@ def run(args: argparse.Namespace) -> int:
         raise BagError(f'--duration must be > 0, got {args.duration}')
     if args.max_messages is not None and args.max_messages <= 0:
         raise BagError(f'--max-messages must be > 0, got {args.max_messages}')
-    with ros_node('acv_bag_recorder') as node:
+    with ros_node('acv_bag_recorder') as (node, stop):
         stats = record(
             args.out,
             node=node,
@@ -211,6 +217,7 @@ def run(args: argparse.Namespace) -> int:
             max_messages=args.max_messages,
             qos=args.qos,
             log=lambda text: print(f'acv-bag record: {text}', file=sys.stderr),
+            stop=stop,
         )
     counts = ', '.join(f'{t}: {n}' for t, n in stats.counts.items()) or 'nothing'
     print(

@@ -7,8 +7,11 @@ without a ROS middleware being loaded.
 from __future__ import annotations
 
 import importlib
+import signal
+import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
+from types import FrameType
 from typing import Any
 
 from acv_ros.bag_io import BagError
@@ -50,17 +53,30 @@ def rclpy_qos(kind: str, *, depth: int) -> Any:
 
 
 @contextmanager
-def ros_node(name: str) -> Iterator[Any]:
-    """rclpy initialised (with its SIGINT/SIGTERM handling) and one node, shut down at exit."""
+def ros_node(name: str) -> Iterator[tuple[Any, threading.Event]]:
+    """rclpy initialised with one node, and an event that SIGINT or SIGTERM set.
+
+    rclpy's own signal handlers are not installed: the caller's loop sees the event, stops
+    cleanly (closing its bag) and the command exits 0, with no KeyboardInterrupt.
+    """
     import rclpy
     from rclpy.node import Node
+    from rclpy.signals import SignalHandlerOptions
 
-    rclpy.init()
+    stop = threading.Event()
+
+    def request_stop(signum: int, _frame: FrameType | None) -> None:
+        stop.set()
+
+    previous = {sig: signal.signal(sig, request_stop) for sig in (signal.SIGINT, signal.SIGTERM)}
     node = None
     try:
+        rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
         node = Node(name)
-        yield node
+        yield node, stop
     finally:
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)

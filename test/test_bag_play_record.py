@@ -1,0 +1,137 @@
+"""``acv-bag play`` and ``acv-bag record`` over DDS on this machine (raw CDR both ways)."""
+
+from __future__ import annotations
+
+import signal
+import time
+
+import numpy as np
+import pytest
+from test_bag_support import BAG_CLI, Process, dds_env, read_topic
+from test_node_support import random_domain_id
+
+from acv_ros.bag_io import BagError, BagReader
+from acv_ros.bag_record import parse_topic_specs
+from acv_ros.bag_sample import write_sample
+
+pytestmark = [pytest.mark.ros, pytest.mark.timeout(240)]
+
+FRAMES = 5
+TOPICS = ['/left/image_rect', '/right/image_rect', '/left/camera_info', '/right/camera_info']
+START_TIMEOUT_S = 60.0
+LOOP_S = 4.0
+
+
+@pytest.fixture(scope='module')
+def sample(tmp_path_factory):
+    path = tmp_path_factory.mktemp('play') / 'sample'
+    write_sample(path, pairs=FRAMES, size=(64, 48), max_disparity_px=12)
+    return path
+
+
+def _record(tmp_path, env, topics, *extra):
+    out = tmp_path / 'recorded'
+    proc = Process([*BAG_CLI, 'record', str(out), '--topics', *topics, *extra], env,
+                   tmp_path / 'record.log')
+    return out, proc
+
+
+def _play(tmp_path, env, bag, *extra, name='play'):
+    return Process([*BAG_CLI, 'play', str(bag), '--wait-for-subscribers', str(START_TIMEOUT_S),
+                    *extra], env, tmp_path / f'{name}.log')
+
+
+def test_play_to_record_round_trip_keeps_bytes_and_timing(tmp_path, sample):
+    env = dds_env(random_domain_id())
+    # Types given: the recorder subscribes (reliable) before any publisher exists.
+    typed = [f'{t}={"sensor_msgs/msg/Image" if "image" in t else "sensor_msgs/msg/CameraInfo"}'
+             for t in TOPICS]
+    out, recorder = _record(tmp_path, env, typed, '--qos', 'reliable')
+    try:
+        assert recorder.wait_for('recording /right/camera_info', START_TIMEOUT_S), recorder.text()
+        player = _play(tmp_path, env, sample, '--topics', *TOPICS, '--rate', '0.5')
+        assert player.popen.wait(120) == 0, player.text()
+        assert 'published 20 messages' in player.text()
+    finally:
+        code = recorder.stop(signal.SIGINT)
+    assert code == 0, recorder.text()
+    assert 'interrupted; wrote 20 messages' in recorder.text()
+    for topic in TOPICS:
+        original = read_topic(sample, topic)
+        recorded = read_topic(out, topic)
+        # Raw CDR both ways: the very bytes of the recording arrive (DDS pads the payload
+        # to a multiple of 4 bytes with zeros).
+        assert len(recorded) == len(original) == FRAMES
+        for (_t, _m, got), (_u, _n, sent) in zip(recorded, original, strict=True):
+            assert got[: len(sent)] == sent and got[len(sent):] == bytes(-len(sent) % 4)
+        # Original spacing (100 ms) divided by the rate (0.5).
+        gaps = np.diff([t for t, _m, _r in recorded]) / 1e6
+        assert np.all(np.abs(gaps - 200.0) < 60.0), gaps
+    with BagReader(out) as bag:
+        assert bag.offered_qos('/left/image_rect')  # the publisher's QoS is recorded
+
+
+def test_auto_qos_types_from_the_graph_and_max_messages(tmp_path, sample):
+    env = dds_env(random_domain_id())
+    out, recorder = _record(tmp_path, env, ['/left/image_rect'], '--max-messages', '3')
+    try:
+        # The recorder waits for a publisher to learn the type and QoS, the player for it.
+        player = _play(tmp_path, env, sample, '--topics', '/left/image_rect', '--qos', 'sensor',
+                       '--loop')
+        assert recorder.popen.wait(120) == 0, recorder.text()
+    finally:
+        recorder.stop()
+        player_code = player.stop(signal.SIGINT)
+    assert player_code == 0, player.text()
+    assert 'interrupted' in player.text() or 'done' in player.text()
+    text = recorder.text()
+    assert 'recording /left/image_rect (sensor_msgs/msg/Image, sensor QoS)' in text
+    assert '3 messages recorded' in text
+    assert len(read_topic(out, '/left/image_rect')) == 3
+
+
+def test_loop_repeats_and_sigterm_closes_the_recording(tmp_path, sample):
+    env = dds_env(random_domain_id())
+    out, recorder = _record(tmp_path, env, ['/left/camera_info=sensor_msgs/msg/CameraInfo'],
+                            '--qos', 'reliable')
+    player = None
+    try:
+        assert recorder.wait_for('recording', START_TIMEOUT_S), recorder.text()
+        player = _play(tmp_path, env, sample, '--topics', '/left/camera_info', '--loop',
+                       '--rate', '4')
+        time.sleep(LOOP_S)  # a few passes over the five frames
+    finally:
+        if player is not None:
+            assert player.stop(signal.SIGINT) == 0, player.text()
+        code = recorder.stop(signal.SIGTERM)
+    assert code == 0, recorder.text()
+    count = len(read_topic(out, '/left/camera_info'))
+    assert count > 2 * FRAMES, recorder.text()
+
+
+def test_duration_stops_recording_and_unseen_topics_are_reported(tmp_path):
+    env = dds_env(random_domain_id())
+    out, recorder = _record(tmp_path, env, ['/nobody/publishes'], '--duration', '1')
+    assert recorder.popen.wait(60) == 0, recorder.text()
+    recorder.stop()
+    text = recorder.text()
+    assert 'duration of 1 s reached; wrote 0 messages' in text
+    assert 'never published: /nobody/publishes' in text
+    with BagReader(out) as bag:
+        assert bag.message_count == 0
+
+
+def test_player_refuses_missing_topics_with_one_line(tmp_path, sample):
+    env = dds_env(random_domain_id())
+    player = _play(tmp_path, env, sample, '--topics', '/nope')
+    assert player.popen.wait(60) == 2
+    player.stop()
+    lines = [line for line in player.text().splitlines() if line.strip()]
+    assert len(lines) == 1 and 'missing topic(s) /nope' in lines[0]
+
+
+def test_topic_specs():
+    assert parse_topic_specs(['/a', '/b=pkg/msg/T']) == {'/a': None, '/b': 'pkg/msg/T'}
+    for bad in ('a', '/a='):
+        with pytest.raises(BagError):
+            parse_topic_specs([bad])
