@@ -275,7 +275,11 @@ def load_weights(
 
 
 def check_state_dict(model: nn.Module, state: Mapping[str, Tensor], *, source: str) -> None:
-    """Raise :class:`WeightsError` unless ``state`` has exactly the model's keys and shapes."""
+    """Raise :class:`WeightsError` unless ``state`` fits ``model`` exactly.
+
+    Every key present, none extra, every shape equal, floating-point where the network is
+    (and integer where it is not), and no NaN or infinity in any floating-point tensor.
+    """
     expected = model.state_dict()
     missing = [key for key in expected if key not in state]
     unexpected = [key for key in state if key not in expected]
@@ -284,6 +288,17 @@ def check_state_dict(model: nn.Module, state: Mapping[str, Tensor], *, source: s
         for key, value in expected.items()
         if key in state and state[key].shape != value.shape
     ]
+    # A float parameter stored as integers (or the reverse) would be cast silently.
+    wrong_kind = [
+        f'{key} (file {state[key].dtype}, network {value.dtype})'
+        for key, value in expected.items()
+        if key in state and state[key].is_floating_point() != value.is_floating_point()
+    ]
+    not_finite = [
+        key
+        for key, value in state.items()
+        if key in expected and value.is_floating_point() and not bool(value.isfinite().all())
+    ]
     problems = []
     if missing:
         problems.append(f'{len(missing)} missing keys: {_first(missing)}')
@@ -291,6 +306,10 @@ def check_state_dict(model: nn.Module, state: Mapping[str, Tensor], *, source: s
         problems.append(f'{len(unexpected)} unexpected keys: {_first(unexpected)}')
     if wrong_shape:
         problems.append(f'{len(wrong_shape)} wrong shapes: {_first(wrong_shape)}')
+    if wrong_kind:
+        problems.append(f'{len(wrong_kind)} wrong dtypes: {_first(wrong_kind)}')
+    if not_finite:
+        problems.append(f'{len(not_finite)} tensors with NaN or infinity: {_first(not_finite)}')
     if problems:
         name = getattr(model, 'variant', type(model).__name__)
         raise WeightsError(f'{source}: weights do not fit {name}: ' + '; '.join(problems))
@@ -370,8 +389,9 @@ def load_model(
         shipped = default_weights_path(variant)
         if shipped is None:
             raise WeightsError(
-                f'no default weights are shipped for {variant}; pass a weights file '
-                f'({SAFETENSORS_SUFFIX} or an official checkpoint)'
+                f'no default weights are shipped for {variant}; give a weights file '
+                f'(--weights PATH, or the weights argument): {SAFETENSORS_SUFFIX} or an '
+                'official .ckpt/.pth checkpoint'
             )
         weights = shipped
     state, metadata = load_weights(weights, variant=variant)

@@ -233,6 +233,24 @@ def test_wrong_shapes_named_with_both_shapes() -> None:
     assert 'and 1 more' in message  # five are named, the sixth is counted
 
 
+def test_wrong_dtype_kind_and_non_finite_values_named() -> None:
+    state = dict(TinyNet().state_dict())
+    state['bn.num_batches_tracked'] = torch.zeros((), dtype=torch.float32)
+    state['conv.weight'] = state['conv.weight'].to(torch.int32)
+    with pytest.raises(WeightsError) as info:
+        check_state_dict(TinyNet(), state, source='w.pth')
+    message = str(info.value)
+    assert '2 wrong dtypes: conv.weight (file torch.int32, network torch.float32)' in message
+    assert 'bn.num_batches_tracked (file torch.float32, network torch.int64)' in message
+    state = dict(TinyNet().state_dict())
+    state['bn.running_var'] = torch.full((4,), float('nan'))
+    with pytest.raises(WeightsError, match=r'1 tensors with NaN or infinity: bn\.running_var'):
+        check_state_dict(TinyNet(), state, source='w.pth')
+    # Half precision is fine: it is cast on load.
+    half = {k: v.half() if v.is_floating_point() else v for k, v in TinyNet().state_dict().items()}
+    check_state_dict(TinyNet(), half, source='w.pth')
+
+
 def test_all_problems_reported_together() -> None:
     state = dict(TinyNet(channels=8).state_dict())
     del state['conv.bias']
