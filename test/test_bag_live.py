@@ -3,17 +3,14 @@ with ``acv-bag process`` on the same bag: the same pairs come back with the same
 
 from __future__ import annotations
 
-import signal
-import sys
-import time
-
 import numpy as np
 import pytest
-from test_bag_support import BAG_CLI, Process, dds_env, read_topic, stamp_ns
-from test_node_support import make_random_weights, random_domain_id, start_node_process
+from test_bag_support import read_topic, stamp_ns
+from test_node_support import make_random_weights, random_domain_id
 
 from acv_ros import params as node_params
 from acv_ros.bag_eval import float_image_to_array
+from acv_ros.bag_live import dds_environment, run_live
 from acv_ros.bag_process import build_pipeline, process_bag
 from acv_ros.bag_sample import write_sample
 
@@ -27,11 +24,9 @@ MAX_DISPARITY_PX = 16
 #: machine is busy (the node drops a pair only when two newer ones arrive during inference).
 PERIOD_PER_INFERENCE = 3.0
 MIN_PERIOD_S = 0.3
-START_TIMEOUT_S = 120.0
 #: The network's settings in both paths: bf16 would differ between runs on other CPUs.
 NETWORK = {'max_disparity': MAX_DISPARITY_PX, 'precision': 'fp32', 'device': 'cpu',
            'threads': 1}
-INPUTS = ['/left/image_rect', '/right/image_rect', '/left/camera_info', '/right/camera_info']
 
 
 def test_live_round_trip_equals_offline_processing(tmp_path):
@@ -48,32 +43,13 @@ def test_live_round_trip_equals_offline_processing(tmp_path):
     period_s = max(MIN_PERIOD_S, PERIOD_PER_INFERENCE * inference_s)
     rate = SAMPLE_PERIOD_S / period_s
 
-    domain = random_domain_id()
-    env = dds_env(domain)
-    node = start_node_process(domain, {**NETWORK, 'weights': str(weights)}, env=env,
-                              executable=[sys.executable, '-m', 'acv_ros.node'],
-                              log_path=tmp_path / 'node.log')
     live = tmp_path / 'live'
-    recorder = Process([*BAG_CLI, 'record', str(live), '--topics', '/disparity'], env,
-                       tmp_path / 'record.log')
-    player = None
-    try:
-        # The recorder subscribes once the node's publisher exists (the node is up).
-        assert recorder.wait_for('recording /disparity', START_TIMEOUT_S), (
-            recorder.text() + (tmp_path / 'node.log').read_text())
-        player = Process([*BAG_CLI, 'play', str(sample), '--topics', *INPUTS,
-                          '--rate', f'{rate:.6f}', '--wait-for-subscribers',
-                          str(START_TIMEOUT_S)], env, tmp_path / 'play.log')
-        assert player.popen.wait(START_TIMEOUT_S + PAIRS * period_s * 3) == 0, player.text()
-        time.sleep(2 * period_s + 1.0)  # the last pair's inference and delivery
-    finally:
-        if player is not None:
-            player.stop()
-        assert recorder.stop(signal.SIGINT) == 0, recorder.text()
-        node.send_signal(signal.SIGINT)
-        node_code = node.wait(60)
-    node_log = (tmp_path / 'node.log').read_text()
-    assert node_code == 0, node_log
+    run = run_live(sample, live, node_parameters={**NETWORK, 'weights': str(weights)},
+                   rate=rate, log_dir=tmp_path, settle_s=2 * period_s + 1.0,
+                   env=dds_environment(random_domain_id()))
+    node_log = run.logs['node']
+    assert (run.node_exit, run.recorder_exit, run.player_exit) == (0, 0, 0), run.logs
+    assert run.played_pairs == PAIRS
     assert 'Traceback' not in node_log
 
     expected = {stamp_ns(msg): msg for _t, msg, _r in read_topic(offline, '/disparity')}

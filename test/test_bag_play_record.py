@@ -7,10 +7,11 @@ import time
 
 import numpy as np
 import pytest
-from test_bag_support import BAG_CLI, Process, dds_env, read_topic
+from test_bag_support import read_topic
 from test_node_support import random_domain_id
 
 from acv_ros.bag_io import BagError, BagReader
+from acv_ros.bag_live import BAG_COMMAND, ChildProcess, dds_environment
 from acv_ros.bag_record import parse_topic_specs
 from acv_ros.bag_sample import write_sample
 
@@ -31,18 +32,18 @@ def sample(tmp_path_factory):
 
 def _record(tmp_path, env, topics, *extra):
     out = tmp_path / 'recorded'
-    proc = Process([*BAG_CLI, 'record', str(out), '--topics', *topics, *extra], env,
+    proc = ChildProcess([*BAG_COMMAND, 'record', str(out), '--topics', *topics, *extra], env,
                    tmp_path / 'record.log')
     return out, proc
 
 
 def _play(tmp_path, env, bag, *extra, name='play'):
-    return Process([*BAG_CLI, 'play', str(bag), '--wait-for-subscribers', str(START_TIMEOUT_S),
-                    *extra], env, tmp_path / f'{name}.log')
+    return ChildProcess([*BAG_COMMAND, 'play', str(bag), '--wait-for-subscribers',
+                         str(START_TIMEOUT_S), *extra], env, tmp_path / f'{name}.log')
 
 
 def test_play_to_record_round_trip_keeps_bytes_and_timing(tmp_path, sample):
-    env = dds_env(random_domain_id())
+    env = dds_environment(random_domain_id())
     # Types given: the recorder subscribes (reliable) before any publisher exists.
     typed = [f'{t}={"sensor_msgs/msg/Image" if "image" in t else "sensor_msgs/msg/CameraInfo"}'
              for t in TOPICS]
@@ -50,7 +51,7 @@ def test_play_to_record_round_trip_keeps_bytes_and_timing(tmp_path, sample):
     try:
         assert recorder.wait_for('recording /right/camera_info', START_TIMEOUT_S), recorder.text()
         player = _play(tmp_path, env, sample, '--topics', *TOPICS, '--rate', '0.5')
-        assert player.popen.wait(120) == 0, player.text()
+        assert player.wait(120) == 0, player.text()
         assert 'published 20 messages' in player.text()
     finally:
         code = recorder.stop(signal.SIGINT)
@@ -72,13 +73,13 @@ def test_play_to_record_round_trip_keeps_bytes_and_timing(tmp_path, sample):
 
 
 def test_auto_qos_types_from_the_graph_and_max_messages(tmp_path, sample):
-    env = dds_env(random_domain_id())
+    env = dds_environment(random_domain_id())
     out, recorder = _record(tmp_path, env, ['/left/image_rect'], '--max-messages', '3')
     try:
         # The recorder waits for a publisher to learn the type and QoS, the player for it.
         player = _play(tmp_path, env, sample, '--topics', '/left/image_rect', '--qos', 'sensor',
                        '--loop')
-        assert recorder.popen.wait(120) == 0, recorder.text()
+        assert recorder.wait(120) == 0, recorder.text()
     finally:
         recorder.stop()
         player_code = player.stop(signal.SIGINT)
@@ -91,7 +92,7 @@ def test_auto_qos_types_from_the_graph_and_max_messages(tmp_path, sample):
 
 
 def test_loop_repeats_and_sigterm_closes_the_recording(tmp_path, sample):
-    env = dds_env(random_domain_id())
+    env = dds_environment(random_domain_id())
     out, recorder = _record(tmp_path, env, ['/left/camera_info=sensor_msgs/msg/CameraInfo'],
                             '--qos', 'reliable')
     player = None
@@ -110,9 +111,9 @@ def test_loop_repeats_and_sigterm_closes_the_recording(tmp_path, sample):
 
 
 def test_duration_stops_recording_and_unseen_topics_are_reported(tmp_path):
-    env = dds_env(random_domain_id())
+    env = dds_environment(random_domain_id())
     out, recorder = _record(tmp_path, env, ['/nobody/publishes'], '--duration', '1')
-    assert recorder.popen.wait(60) == 0, recorder.text()
+    assert recorder.wait(60) == 0, recorder.text()
     recorder.stop()
     text = recorder.text()
     assert 'duration of 1 s reached; wrote 0 messages' in text
@@ -122,9 +123,9 @@ def test_duration_stops_recording_and_unseen_topics_are_reported(tmp_path):
 
 
 def test_player_refuses_missing_topics_with_one_line(tmp_path, sample):
-    env = dds_env(random_domain_id())
+    env = dds_environment(random_domain_id())
     player = _play(tmp_path, env, sample, '--topics', '/nope')
-    assert player.popen.wait(60) == 2
+    assert player.wait(60) == 2
     player.stop()
     lines = [line for line in player.text().splitlines() if line.strip()]
     assert len(lines) == 1 and 'missing topic(s) /nope' in lines[0]

@@ -5,18 +5,13 @@ Imported by the other test modules (pytest puts this folder on ``sys.path``); it
 
 from __future__ import annotations
 
-import signal
 import sqlite3
-import subprocess
-import sys
-import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from rosbags.typesys import Stores, get_typestore
-from test_node_support import REPO, ros_env
 
 from acv_core.session import StereoResult
 from acv_ros import params as node_params
@@ -167,49 +162,3 @@ def humble_stereo_bag(path: Path, topics: TopicNames, frames: int, **kwargs: Any
         for side, t, msg, msgtype in rows
     ])
     return [msg for side, _t, msg, _type in rows if side == 'left']
-
-
-# --- processes on DDS --------------------------------------------------------------------
-
-BAG_CLI = [sys.executable, '-m', 'acv_ros.bag_cli']
-
-
-def dds_env(domain_id: int) -> dict[str, str]:
-    """The node tests' environment plus the shared-memory transport profile."""
-    profile = str(REPO / 'config' / 'fastdds_shm.xml')
-    return ros_env(domain_id, FASTDDS_DEFAULT_PROFILES_FILE=profile)
-
-
-class Process:
-    """A child process whose combined output goes to a log file that tests can poll."""
-
-    def __init__(self, args: Sequence[str], env: dict[str, str], log: Path) -> None:
-        self.log = log
-        self._out = open(log, 'wb')  # noqa: SIM115 -- closed in stop()
-        self.popen = subprocess.Popen(list(args), env=env, stdout=self._out,
-                                      stderr=subprocess.STDOUT, cwd=str(REPO))
-
-    def text(self) -> str:
-        return self.log.read_text(errors='replace')
-
-    def wait_for(self, needle: str, timeout_s: float) -> bool:
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            if needle in self.text():
-                return True
-            if self.popen.poll() is not None:
-                break
-            time.sleep(0.1)
-        return needle in self.text()
-
-    def stop(self, signum: int = signal.SIGINT, timeout_s: float = 30.0) -> int:
-        """Send ``signum`` (if still running) and wait; kill after ``timeout_s``."""
-        if self.popen.poll() is None:
-            self.popen.send_signal(signum)
-        try:
-            code = self.popen.wait(timeout_s)
-        except subprocess.TimeoutExpired:
-            self.popen.kill()
-            code = self.popen.wait()
-        self._out.close()
-        return code
