@@ -149,7 +149,7 @@ class StereoNode(Node):
         )
         self.create_timer(values['diagnostics_period_seconds'], self._publish_diagnostics)
         self.get_logger().info(
-            f'ready: {_describe_matcher(matcher)}, max_disparity {values["max_disparity"]}, '
+            f'ready: {_describe_matcher(self.matcher)}, max_disparity {values["max_disparity"]}, '
             f'{"approximate" if values["approximate_sync"] else "exact"} sync, '
             f'{"system default" if values["use_system_default_qos"] else "SensorData"} '
             'input QoS'
@@ -169,7 +169,8 @@ class StereoNode(Node):
         candidate.update(changed)
         reason = node_params.validate(candidate)
         if reason is not None:
-            self.get_logger().warning(f'parameter change rejected: {reason}')
+            if self._pipeline is not None:  # at start-up the exception says it once
+                self.get_logger().warning(f'parameter change rejected: {reason}')
             return SetParametersResult(successful=False, reason=reason)
         pipeline = self._pipeline
         if pipeline is not None:
@@ -281,7 +282,7 @@ class StereoNode(Node):
             queued = self._sync.queued
             resets = self._sync.resets
         status = DiagnosticStatus()
-        status.name = f'{self.get_name()}: stereo matching'
+        status.name = f'{self.get_fully_qualified_name()}: stereo matching'
         status.hardware_id = _describe_matcher(self.matcher)
         values = summary.key_values()
         values += [('queued', str(queued)), ('sync_resets', str(resets))]
@@ -317,6 +318,17 @@ class StereoNode(Node):
             f'by {(left - right) / 1e6:.3f} ms (approximate_sync for unsynchronised cameras)'
         )
 
+    @property
+    def pipeline_config(self) -> Any:
+        """The :class:`~acv_ros.pipeline.PipelineConfig` the next pair is processed with."""
+        assert self._pipeline is not None
+        return self._pipeline.config
+
+    @property
+    def in_flight(self) -> int:
+        """Pairs waiting for or in inference (0, 1 or 2)."""
+        return self._worker.in_flight
+
     # --- shutdown --------------------------------------------------------------------------
 
     def stop(self, timeout: float | None = _WORKER_STOP_TIMEOUT_S) -> bool:
@@ -337,11 +349,23 @@ def _describe_matcher(matcher: Any) -> str:
     return f'{variant} on {device} ({precision})'
 
 
+def _reason(exc: BaseException) -> str:
+    """One line saying why the node cannot start."""
+    text = str(exc) or type(exc).__name__
+    if isinstance(exc, ParameterException):
+        # rclpy words it '... Reason: <reason>: <parameter name>'.
+        text = text.split('Reason: ', 1)[-1]
+        head, _, name = text.rpartition(': ')
+        if head and name in node_params.defaults():
+            text = f'parameter {name}: {head}'
+    return ' '.join(text.split())
+
+
 def main(args: list[str] | None = None) -> int:
     """Run ``stereo_node`` until SIGINT or SIGTERM (exit 0); start-up errors exit non-zero."""
-    # Own handlers instead of rclpy's: both signals end the spin loop the same way, with no
-    # KeyboardInterrupt traceback and exit status 0. (``with rclpy.init()`` is Kilted-only.)
-    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    # Own handlers instead of rclpy's, installed first: both signals end the spin loop the
+    # same way, with exit status 0 and no KeyboardInterrupt traceback, even while the
+    # network is still loading. (No ``with rclpy.init()``: that form is missing on Jazzy.)
     stop = threading.Event()
 
     def request_stop(signum: int, _frame: FrameType | None) -> None:
@@ -350,18 +374,20 @@ def main(args: list[str] | None = None) -> int:
     previous = {
         sig: signal.signal(sig, request_stop) for sig in (signal.SIGINT, signal.SIGTERM)
     }
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     node: StereoNode | None = None
     stopped_cleanly = True
     try:
         try:
             node = StereoNode()
         except (AcvError, ParameterException, OSError) as exc:
-            rclpy.logging.get_logger('stereo_node').fatal(f'cannot start: {exc}')
+            rclpy.logging.get_logger('stereo_node').fatal(f'cannot start: {_reason(exc)}')
             return EXIT_STARTUP_ERROR
         executor = SingleThreadedExecutor()
         executor.add_node(node)
         while not stop.is_set() and rclpy.ok():
             executor.spin_once(timeout_sec=0.1)
+        node.get_logger().info('shutting down')
         return 0
     except (KeyboardInterrupt, ExternalShutdownException):
         return 0

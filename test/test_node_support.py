@@ -220,10 +220,11 @@ def start_node_process(
     executable: list[str] | None = None,
     env: dict[str, str] | None = None,
     log_path: Path | None = None,
+    extra_args: list[str] | None = None,
 ) -> subprocess.Popen[bytes]:
     """Start ``stereo_node`` in its own process with ``-p`` overrides."""
     command = executable or [sys.executable, '-m', 'acv_ros.node']
-    args = [*command, '--ros-args', '-r', f'__node:={node_name}']
+    args = [*command, '--ros-args', '-r', f'__node:={node_name}', *(extra_args or [])]
     for name, value in params.items():
         shown = str(value).lower() if isinstance(value, bool) else value
         if isinstance(value, str):
@@ -262,3 +263,248 @@ def make_random_weights(
         ),
     )
     return path
+
+
+def parameter_value(value: Any) -> Any:
+    """An ``rcl_interfaces/ParameterValue`` holding ``value`` with its ROS type."""
+    from rcl_interfaces.msg import ParameterType, ParameterValue
+
+    if isinstance(value, bool):
+        return ParameterValue(type=ParameterType.PARAMETER_BOOL, bool_value=value)
+    if isinstance(value, int):
+        return ParameterValue(type=ParameterType.PARAMETER_INTEGER, integer_value=value)
+    if isinstance(value, float):
+        return ParameterValue(type=ParameterType.PARAMETER_DOUBLE, double_value=value)
+    return ParameterValue(type=ParameterType.PARAMETER_STRING, string_value=str(value))
+
+
+def stamp_ns(msg: Any) -> int:
+    return msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+
+
+class DdsPeer:
+    """The test side of a stereo node: input publishers, output subscribers, parameter clients.
+
+    ``namespace`` is the node's namespace and ``node_name`` its name; ``extra_nodes`` are
+    spun by the same background executor (a StereoNode in this process).
+    """
+
+    OUTPUTS = ('disparity', 'depth', 'confidence')
+
+    def __init__(
+        self,
+        context: Any,
+        namespace: str,
+        node_name: str = 'stereo_node',
+        *,
+        extra_nodes: tuple[Any, ...] = (),
+    ) -> None:
+        import threading
+
+        import rclpy
+        from diagnostic_msgs.msg import DiagnosticArray
+        from rcl_interfaces.srv import GetParameters, SetParameters
+        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.qos import qos_profile_sensor_data
+        from sensor_msgs.msg import CameraInfo, Image
+        from stereo_msgs.msg import DisparityImage
+
+        self.namespace = namespace
+        self.status_name = f'{namespace}/{node_name}: stereo matching'
+        self.node = rclpy.create_node(f'peer_{namespace.strip("/")}', context=context)
+        self.executor = SingleThreadedExecutor(context=context)
+        for node in (*extra_nodes, self.node):
+            self.executor.add_node(node)
+        self.lock = threading.Lock()
+        self.received: dict[str, list[tuple[float, Any]]] = {
+            topic: [] for topic in (*self.OUTPUTS, 'diagnostics')
+        }
+        self.published_stamps: list[int] = []
+        self.pubs = {
+            topic: self.node.create_publisher(
+                kind, f'{namespace}/{topic}', qos_profile_sensor_data
+            )
+            for topic, kind in (
+                ('left/image_rect', Image), ('right/image_rect', Image),
+                ('left/camera_info', CameraInfo), ('right/camera_info', CameraInfo),
+            )
+        }
+        for topic, kind in zip(self.OUTPUTS, (DisparityImage, Image, Image), strict=True):
+            self.node.create_subscription(kind, f'{namespace}/{topic}', self._keep(topic), 10)
+        self.node.create_subscription(
+            DiagnosticArray, '/diagnostics', self._keep('diagnostics'), 10
+        )
+        service = f'{namespace}/{node_name}'
+        self.set_client = self.node.create_client(SetParameters, f'{service}/set_parameters')
+        self.get_client = self.node.create_client(GetParameters, f'{service}/get_parameters')
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._spin, daemon=True)
+        self._thread.start()
+
+    def _keep(self, topic: str) -> Callable[[Any], None]:
+        def keep(msg: Any) -> None:
+            with self.lock:
+                self.received[topic].append((time.time(), msg))
+        return keep
+
+    def _spin(self) -> None:
+        while not self._stop.is_set():
+            self.executor.spin_once(timeout_sec=0.05)
+
+    def messages(self, topic: str) -> list[Any]:
+        with self.lock:
+            return [msg for _, msg in self.received[topic]]
+
+    def count(self, topic: str) -> int:
+        with self.lock:
+            return len(self.received[topic])
+
+    @staticmethod
+    def wait(predicate: Callable[[], Any], timeout_s: float = 10.0) -> bool:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if predicate():
+                return True
+            time.sleep(0.01)
+        return bool(predicate())
+
+    def connected(self) -> bool:
+        return (
+            all(p.get_subscription_count() > 0 for p in self.pubs.values())
+            and self.node.count_publishers(f'{self.namespace}/disparity') > 0
+            and self.node.count_publishers(f'{self.namespace}/depth') > 0
+            and self.set_client.service_is_ready()
+            and self.get_client.service_is_ready()
+        )
+
+    def publish_pair(
+        self,
+        ns: int,
+        left: np.ndarray,
+        right: np.ndarray | None = None,
+        encoding: str = 'bgr8',
+        *,
+        infos: bool = True,
+    ) -> None:
+        right = left if right is None else right
+        height, width = left.shape[:2]
+        self.published_stamps.append(ns)
+        if infos:
+            left_info, right_info = ros_infos(width, height, ns)
+            self.pubs['left/camera_info'].publish(left_info)
+            self.pubs['right/camera_info'].publish(right_info)
+        self.pubs['left/image_rect'].publish(ros_image(left, encoding, ns, 'cam_left_optical'))
+        self.pubs['right/image_rect'].publish(ros_image(right, encoding, ns, 'cam_right_optical'))
+
+    def publish_until(
+        self, predicate: Callable[[], Any], publish: Callable[[int], None],
+        *, period_s: float = 0.25, timeout_s: float = 30.0,
+    ) -> bool:
+        """Publish (a new stamp each attempt: a repeated one is stale) until ``predicate``."""
+        deadline = time.monotonic() + timeout_s
+        attempt = 0
+        while time.monotonic() < deadline:
+            publish(attempt)
+            attempt += 1
+            if self.wait(predicate, period_s):
+                return True
+        return False
+
+    def request_disparity(
+        self, first_ns: int, left: np.ndarray, right: np.ndarray | None = None,
+        encoding: str = 'bgr8', *, period_s: float = 0.5, timeout_s: float = 90.0,
+    ) -> tuple[list[int], Any]:
+        """Publish new stamps until the disparity of one of them arrives: (stamps, msg)."""
+        stamps: list[int] = []
+
+        def answer() -> Any:
+            for msg in self.messages('disparity'):
+                if stamp_ns(msg) in stamps:
+                    return msg
+            return None
+
+        def publish(attempt: int) -> None:
+            stamps.append(first_ns + attempt)
+            self.publish_pair(stamps[-1], left, right, encoding)
+
+        assert self.publish_until(
+            lambda: answer() is not None, publish, period_s=period_s, timeout_s=timeout_s
+        ), 'no disparity received'
+        return stamps, answer()
+
+    def set_params(self, **values: Any) -> list[Any]:
+        from rcl_interfaces.msg import Parameter as ParameterMsg
+        from rcl_interfaces.srv import SetParameters
+
+        request = SetParameters.Request()
+        for name, value in values.items():
+            request.parameters.append(ParameterMsg(name=name, value=parameter_value(value)))
+        future = self.set_client.call_async(request)
+        assert self.wait(future.done, 30.0), 'set_parameters timed out'
+        return list(future.result().results)
+
+    def get_param(self, name: str) -> Any:
+        from rcl_interfaces.msg import ParameterType
+        from rcl_interfaces.srv import GetParameters
+
+        future = self.get_client.call_async(GetParameters.Request(names=[name]))
+        assert self.wait(future.done, 30.0), 'get_parameters timed out'
+        value = future.result().values[0]
+        return {
+            ParameterType.PARAMETER_INTEGER: value.integer_value,
+            ParameterType.PARAMETER_DOUBLE: value.double_value,
+            ParameterType.PARAMETER_BOOL: value.bool_value,
+            ParameterType.PARAMETER_STRING: value.string_value,
+        }[value.type]
+
+    def latest_status(self) -> dict[str, str] | None:
+        """The key/values of the node's newest /diagnostics status."""
+        for diagnostics in reversed(self.messages('diagnostics')):
+            for status in diagnostics.status:
+                if status.name == self.status_name:
+                    return {kv.key: kv.value for kv in status.values}
+        return None
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(5)
+        self.executor.shutdown()
+        self.node.destroy_node()
+
+
+def check_disparity_fields(
+    msg: Any, *, height: int, width: int, max_disparity_px: float, min_disparity: float = 0.0,
+    frame_id: str = 'cam_left_optical',
+) -> np.ndarray:
+    """Assert every DisparityImage field for the realistic calibration; returns the values."""
+    import pytest
+
+    offset = CX_LEFT - CX_RIGHT
+    assert msg.header.frame_id == frame_id
+    assert msg.image.header == msg.header
+    assert (msg.image.encoding, msg.image.is_bigendian) == ('32FC1', 0)
+    assert (msg.image.height, msg.image.width, msg.image.step) == (height, width, 4 * width)
+    assert msg.f == FX
+    assert msg.t == pytest.approx(BASELINE_M)
+    assert msg.min_disparity == min_disparity
+    assert msg.max_disparity == pytest.approx(max_disparity_px - offset)
+    assert 0.0 < msg.delta_d <= 1.0
+    window = msg.valid_window
+    assert (window.x_offset, window.y_offset, window.width, window.height) == (0, 0, width, height)
+    disparity = np.frombuffer(msg.image.data, dtype='<f4').reshape(height, width)
+    assert np.isfinite(disparity).all()
+    invalid = disparity < msg.min_disparity
+    # One value for invalid pixels, strictly below min_disparity; valid ones within range.
+    assert np.all(disparity[invalid] == msg.min_disparity - 1.0)
+    assert np.all(disparity[~invalid] <= msg.max_disparity + 1e-3)
+    return disparity
+
+
+def check_depth(depth_msg: Any, disparity_msg: Any, disparity: np.ndarray) -> None:
+    """Depth shares the header and is f t / d where d > 0, NaN elsewhere."""
+    assert depth_msg.header == disparity_msg.header
+    assert depth_msg.encoding == '32FC1'
+    depth = np.frombuffer(depth_msg.data, dtype='<f4').reshape(disparity.shape)
+    positive = disparity > 0
+    np.testing.assert_allclose(depth[positive], FX * BASELINE_M / disparity[positive], rtol=1e-5)
+    assert np.isnan(depth[~positive]).all()

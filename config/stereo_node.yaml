@@ -1,0 +1,25 @@
+# Parameters of stereo_node, with their defaults (`ros2 param describe /stereo_node <name>`
+# shows each range). Loaded by launch/stereo_node.launch.py; use it directly with
+#   ros2 run acv_ros stereo_node --ros-args --params-file config/stereo_node.yaml
+# "/**" applies it whatever the node is named or namespaced.
+/**:
+  ros__parameters:
+    # Start-up only (read-only while running).
+    model: acvnet_fast              # acvnet_fast | acvnet
+    weights: ''                     # empty: the weights shipped for the model
+    device: auto                    # auto | cpu | cuda | cuda:N
+    precision: auto                 # auto | fp32 | bf16 | fp16 (fp16: CUDA only)
+    threads: 0                      # PyTorch CPU threads; 0 keeps the PyTorch default
+    approximate_sync: false         # false: left and right stamps must be identical
+    approximate_sync_tolerance_seconds: 0.0   # with approximate_sync; 0: closest partner
+    queue_size: 5                   # images waiting per side for a partner, 1..100
+    use_system_default_qos: false   # false: SensorData (best effort) subscriptions
+    diagnostics_period_seconds: 1.0 # /diagnostics period, 0.1..60
+
+    # Changeable at runtime (`ros2 param set`); they apply to the next pair processed.
+    max_disparity: 192              # 1..512 input pixels, > min_disparity
+    min_disparity: 0                # 0..511; invalid pixels are published as min_disparity - 1
+    input_scale: 1.0                # 0.1..1.0; outputs stay at input resolution
+    confidence_threshold: 0.0       # 0..1; less confident pixels are published as invalid
+    publish_confidence: true
+    publish_depth: true

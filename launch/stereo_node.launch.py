@@ -1,0 +1,86 @@
+"""Launch ``stereo_node`` with the parameters of ``config/stereo_node.yaml``.
+
+Every input and output topic is a launch argument, so the node plugs into an existing
+camera driver or bag player without a remapping file::
+
+    ros2 launch acv_ros stereo_node.launch.py \
+        left_image:=/camera/left/image_rect right_image:=/camera/right/image_rect \
+        left_camera_info:=/camera/left/camera_info right_camera_info:=/camera/right/camera_info
+
+``params_file:=my.yaml`` replaces the parameter file, ``namespace:=/stereo`` moves the node,
+``use_sim_time:=true`` follows ``/clock`` (``ros2 bag play --clock``), and
+``shm_profile:=true`` loads ``config/fastdds_shm.xml`` for this node (its peers need the same
+profile; see the README).
+"""
+
+from __future__ import annotations
+
+import os
+
+from ament_index_python.packages import get_package_share_directory
+from launch_ros.actions import Node
+
+from launch import LaunchDescription, actions, conditions, substitutions
+
+DeclareLaunchArgument = actions.DeclareLaunchArgument
+SetEnvironmentVariable = actions.SetEnvironmentVariable
+IfCondition = conditions.IfCondition
+LaunchConfiguration = substitutions.LaunchConfiguration
+
+PACKAGE = 'acv_ros'
+
+# (launch argument, the node's own topic name, description)
+TOPICS = (
+    ('left_image', 'left/image_rect', 'left rectified image'),
+    ('right_image', 'right/image_rect', 'right rectified image'),
+    ('left_camera_info', 'left/camera_info', 'left camera_info'),
+    ('right_camera_info', 'right/camera_info', 'right camera_info'),
+    ('disparity', 'disparity', 'stereo_msgs/DisparityImage output'),
+    ('depth', 'depth', 'depth output (32FC1, metres)'),
+    ('confidence', 'confidence', 'confidence output (32FC1, 0..1)'),
+)
+
+
+def generate_launch_description() -> LaunchDescription:
+    share = get_package_share_directory(PACKAGE)
+    arguments = [
+        DeclareLaunchArgument(
+            'params_file',
+            default_value=os.path.join(share, 'config', 'stereo_node.yaml'),
+            description='parameter file of stereo_node',
+        ),
+        DeclareLaunchArgument('namespace', default_value='', description='node namespace'),
+        DeclareLaunchArgument('node_name', default_value='stereo_node', description='node name'),
+        DeclareLaunchArgument(
+            'use_sim_time', default_value='false', description='follow /clock'
+        ),
+        DeclareLaunchArgument(
+            'shm_profile',
+            default_value='false',
+            description='load the Fast DDS profile with a 32 MB shared-memory segment',
+        ),
+    ]
+    arguments += [
+        DeclareLaunchArgument(name, default_value=topic, description=f'{text} topic')
+        for name, topic, text in TOPICS
+    ]
+    profile = os.path.join(share, 'config', 'fastdds_shm.xml')
+    use_profile = IfCondition(LaunchConfiguration('shm_profile'))
+    environment = [
+        SetEnvironmentVariable('FASTDDS_DEFAULT_PROFILES_FILE', profile, condition=use_profile),
+        SetEnvironmentVariable('FASTRTPS_DEFAULT_PROFILES_FILE', profile, condition=use_profile),
+    ]
+    node = Node(
+        package=PACKAGE,
+        executable='stereo_node',
+        name=LaunchConfiguration('node_name'),
+        namespace=LaunchConfiguration('namespace'),
+        parameters=[
+            LaunchConfiguration('params_file'),
+            {'use_sim_time': LaunchConfiguration('use_sim_time')},
+        ],
+        remappings=[(topic, LaunchConfiguration(name)) for name, topic, _ in TOPICS],
+        output='screen',
+        emulate_tty=True,
+    )
+    return LaunchDescription([*arguments, *environment, node])
