@@ -22,11 +22,19 @@ class KeyedThrottle:
     """Lets a message through at most once per ``period_s`` for each key.
 
     Unlike rclpy's ``throttle_duration_sec`` (one budget per call site), different keys (a
-    bad encoding name, a camera_info check) do not silence each other.
+    bad encoding name, a camera_info check) do not silence each other. At most ``max_keys``
+    are remembered (the stalest is forgotten), so arbitrary keys cannot grow memory.
     """
 
-    def __init__(self, period_s: float = 5.0, *, clock: Callable[[], float] = time.monotonic):
+    def __init__(
+        self,
+        period_s: float = 5.0,
+        *,
+        clock: Callable[[], float] = time.monotonic,
+        max_keys: int = 256,
+    ) -> None:
         self.period_s = period_s
+        self.max_keys = max_keys
         self._clock = clock
         self._last: dict[str, float] = {}
         self._suppressed: dict[str, int] = {}
@@ -40,7 +48,12 @@ class KeyedThrottle:
             if last is not None and now - last < self.period_s:
                 self._suppressed[key] = self._suppressed.get(key, 0) + 1
                 return False, 0
-            self._last[key] = now
+            self._last.pop(key, None)
+            self._last[key] = now  # insertion order = order of last report
+            while len(self._last) > self.max_keys:
+                stalest = next(iter(self._last))
+                del self._last[stalest]
+                self._suppressed.pop(stalest, None)
             return True, self._suppressed.pop(key, 0)
 
 

@@ -25,6 +25,7 @@ from typing import Any
 
 import rclpy
 from rcl_interfaces.msg import SetParametersResult
+from rclpy.clock import Clock, ClockType
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
@@ -104,6 +105,7 @@ class StereoNode(Node):
             on_problem=self._log_frame_problem,
         )
         self._last_stamps: dict[str, int] = {}
+        self._camera_warnings: tuple[str, ...] = ()
         self._pairs_at_last_report = 0
 
         overriding = qos.overriding_options()
@@ -147,7 +149,11 @@ class StereoNode(Node):
             info_type, 'right/camera_info', self._on_right_info, input_qos,
             qos_overriding_options=overriding,
         )
-        self.create_timer(values['diagnostics_period_seconds'], self._publish_diagnostics)
+        # Steady time: diagnostics keep coming with use_sim_time and a paused or looping bag.
+        self.create_timer(
+            values['diagnostics_period_seconds'], self._publish_diagnostics,
+            clock=Clock(clock_type=ClockType.STEADY_TIME),
+        )
         self.get_logger().info(
             f'ready: {_describe_matcher(self.matcher)}, max_disparity {values["max_disparity"]}, '
             f'{"approximate" if values["approximate_sync"] else "exact"} sync, '
@@ -230,6 +236,7 @@ class StereoNode(Node):
             self.stats.drops.add(exc.reason)
             self._log_frame_problem(exc.reason, str(exc))
             return
+        self._camera_warnings = tuple(w.message for w in result.warnings)
         if self._worker.stopping:
             return
         self._publish(result, frame)
@@ -285,7 +292,12 @@ class StereoNode(Node):
         status.name = f'{self.get_fully_qualified_name()}: stereo matching'
         status.hardware_id = _describe_matcher(self.matcher)
         values = summary.key_values()
-        values += [('queued', str(queued)), ('sync_resets', str(resets))]
+        camera_warnings = self._camera_warnings
+        values += [
+            ('queued', str(queued)),
+            ('sync_resets', str(resets)),
+            ('camera_info_warnings', '; '.join(camera_warnings) or 'none'),
+        ]
         status.values = [KeyValue(key=k, value=v) for k, v in values]
         if summary.left_images == 0:
             status.level = DiagnosticStatus.WARN
@@ -295,11 +307,11 @@ class StereoNode(Node):
             status.message = self._no_pair_message(summary.drops)
             self._log_throttled('warning', 'no_pairs', status.message)
         else:
-            status.level = DiagnosticStatus.OK
+            status.level = DiagnosticStatus.WARN if camera_warnings else DiagnosticStatus.OK
             status.message = (
                 f'{summary.input_rate_hz:.1f} Hz in, {summary.output_rate_hz:.1f} Hz out, '
                 f'{summary.dropped} dropped'
-            )
+            ) + ('; suspicious camera_info' if camera_warnings else '')
         self._pairs_at_last_report = summary.pairs
         array = DiagnosticArray()
         array.header.stamp = self.get_clock().now().to_msg()

@@ -174,8 +174,9 @@ PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec(
         'use_system_default_qos',
         False,
-        'Subscribe with the system default QoS (reliable) instead of SensorData (best '
-        'effort). qos_overrides.<topic>.subscription.* parameters refine either.',
+        'Subscribe with the RMW default QoS instead of SensorData (best effort, keep last '
+        '5), as stereo_image_proc does; qos_overrides.<topic>.subscription.* parameters '
+        'refine either.',
         read_only=True,
     ),
     ParamSpec(

@@ -2,9 +2,11 @@
 
 Subscriptions use SensorData QoS (best effort, keep last 5): a best-effort subscriber receives
 from best-effort cameras and from reliable bag players alike, a reliable one receives nothing
-from the former. ``use_system_default_qos`` switches them to the system default (reliable,
-keep last 10), and every endpoint accepts ``qos_overrides.<topic>.<publisher|subscription>.*``
-parameters at start-up (rclpy's ``QoSOverridingOptions``: history, depth, reliability).
+from the former. ``use_system_default_qos`` switches them to the RMW's defaults, as in
+``stereo_image_proc`` (with Fast DDS a reader's default is still best effort), and every
+endpoint accepts ``qos_overrides.<topic>.<publisher|subscription>.{history,depth,reliability}``
+parameters at start-up (rclpy's ``QoSOverridingOptions``), e.g.
+``-p qos_overrides./left/image_rect.subscription.reliability:=reliable``.
 Outputs are reliable with depth 1, like ``stereo_image_proc``: any subscriber gets the newest
 result and a slow one does not make the node queue old frames.
 """

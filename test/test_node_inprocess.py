@@ -232,3 +232,78 @@ def test_slow_inference_drops_superseded_pairs_and_never_blocks(make_harness: An
     # Every output is at most about two inference times old when it is published.
     assert summary.processing_ms[2] < 2 * 300 + 300
     assert time.monotonic() - start < 10
+
+
+def test_qos_defaults_and_overrides(make_harness: Any) -> None:
+    from rclpy.parameter import Parameter
+    from rclpy.qos import ReliabilityPolicy
+
+    def reliability(node: StereoNode, topic: str) -> Any:
+        infos = node.get_subscriptions_info_by_topic(topic)
+        ours = [i for i in infos if i.node_name == node.get_name()]
+        assert len(ours) == 1
+        return ours[0].qos_profile.reliability
+
+    default = make_harness()
+    for topic in ('left/image_rect', 'right/image_rect', 'left/camera_info',
+                  'right/camera_info'):
+        assert reliability(default.stereo, f'{default.namespace}/{topic}') == (
+            ReliabilityPolicy.BEST_EFFORT
+        )
+    system = make_harness(use_system_default_qos=True)
+    key = f'qos_overrides.{system.namespace}/left/image_rect.subscription.reliability'
+    assert system.stereo.get_parameter(key).value == 'system_default'
+    default_key = key.replace(system.namespace, default.namespace)
+    assert default.stereo.get_parameter(default_key).value == 'best_effort'
+
+    name = f'stereo_test_{next(_COUNTER)}'
+    topic = f'/{name}_ns/right/image_rect'
+    node = StereoNode(
+        name, matcher=RampMatcher(), context=default.stereo.context, namespace=f'/{name}_ns',
+        parameter_overrides=[
+            Parameter(f'qos_overrides.{topic}.subscription.reliability', value='reliable')
+        ],
+    )
+    try:
+        assert reliability(node, topic) == ReliabilityPolicy.RELIABLE
+        assert reliability(node, f'/{name}_ns/left/image_rect') == ReliabilityPolicy.BEST_EFFORT
+    finally:
+        node.stop(5)
+        node.destroy_node()
+
+
+def test_bag_loop_resets_the_synchroniser(make_harness: Any) -> None:
+    harness = make_harness(diagnostics_period_seconds=0.2)
+    image = pixels()
+    harness.request_disparity(50_000_000_000, image)
+    # The bag starts again: stamps go back by 50 s and frames must keep coming.
+    stamps, msg = harness.request_disparity(1_000, image)
+    assert stamp_ns(msg) in stamps
+    assert harness.wait(
+        lambda: (s := harness.latest_status()) is not None and int(s['sync_resets']) == 1, 5.0
+    )
+
+
+def test_suspicious_camera_info_is_reported_in_diagnostics(make_harness: Any) -> None:
+    from test_node_support import ros_image, ros_infos
+
+    harness = make_harness(diagnostics_period_seconds=0.2)
+    image = pixels()
+    left_info, right_info = ros_infos(W, H)
+    right_info.p = list(left_info.p)  # baseline 0: the right P copied from the left
+
+    def publish(k: int) -> None:
+        harness.pubs['left/camera_info'].publish(left_info)
+        harness.pubs['right/camera_info'].publish(right_info)
+        harness.pubs['left/image_rect'].publish(ros_image(image, 'bgr8', 10 + k))
+        harness.pubs['right/image_rect'].publish(ros_image(image, 'bgr8', 10 + k))
+
+    assert harness.publish_until(lambda: harness.count('disparity') > 0, publish)
+    depth = harness.messages('disparity')[0]
+    assert depth.t == 0.0
+
+    def warned() -> bool:
+        status = harness.latest_status()
+        return status is not None and 'baseline' in status['camera_info_warnings']
+
+    assert harness.wait(warned, 5.0)
