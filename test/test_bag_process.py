@@ -352,3 +352,54 @@ def test_missing_parent_or_existing_output_checked_before_loading_a_network(
     assert 'exists already' in capsys.readouterr().err
     with pytest.raises(BagError):
         process_bag(samples['mcap'], tmp_path / 'a' / 'b', pipeline=fake_pipeline())
+
+
+def _write_rows(path, rows, topics=None):
+    """rows: (side, log time, rosbags message, type) as stereo_messages gives them."""
+    topics = topics or TopicNames()
+    names = dict(zip(('left', 'right', 'left_info', 'right_info'), topics.as_tuple(),
+                     strict=True))
+    with BagWriter(path) as writer:
+        for side, _t, _m, msgtype in rows[:4]:
+            writer.add_topic(names[side], msgtype)
+        for side, t, msg, _type in sorted(rows, key=lambda row: row[1]):
+            writer.write(names[side], t, msg)
+    return path
+
+
+@pytest.mark.parametrize(('period_ns', 'processed', 'skipped'), [
+    (NS // 2, 8, {}),  # 2 s back: the synchroniser resets, the second pass is processed
+    (NS // 20, 4, {'stale': 4}),  # 0.15 s back: older than what was paired, stale
+])
+def test_a_bag_recorded_from_a_looping_player(tmp_path, period_ns, processed, skipped):
+    ts = get_typestore(Stores.ROS2_KILTED)
+    rows = stereo_messages(ts, 4, size=SIZE, period_ns=period_ns)
+    again = stereo_messages(ts, 4, size=SIZE, period_ns=period_ns, start_ns=100 * NS)
+    shift = 10 * NS  # the second pass is logged later, with the same header stamps
+    source = _write_rows(tmp_path / 'loop', rows + [(s, t + shift, m, y) for s, t, m, y in again])
+    summary = process_bag(source, tmp_path / 'out', pipeline=fake_pipeline())
+    assert (summary.processed, dict(summary.skipped)) == (processed, skipped)
+    assert summary.accounted == summary.pairs_found == 8
+
+
+def test_camera_info_arriving_late_and_a_zero_baseline(tmp_path):
+    ts = get_typestore(Stores.ROS2_KILTED)
+    rows = stereo_messages(ts, 6, size=SIZE, period_ns=NS // 2)
+    late_ns = 2 * NS  # the first camera_info comes with the fifth frame
+    moved = []
+    for side, t, msg, msgtype in rows:
+        if side.endswith('info'):
+            msg.p[3] = 0.0  # right P copied from the left: no baseline
+        moved.append((side, t + late_ns if side.endswith('info') else t, msg, msgtype))
+    source = _write_rows(tmp_path / 'late', moved)
+    warnings: dict[str, str] = {}
+    pipeline = build_pipeline(bag_process.node_params.defaults(), matcher=FakeMatcher(),
+                              on_warning=warnings.setdefault)
+    summary = process_bag(source, tmp_path / 'out', pipeline=pipeline)
+    assert (summary.processed, dict(summary.skipped)) == (2, {'no_camera_info': 4})
+    assert summary.accounted == summary.pairs_found == 6
+    assert 'camera_info' in summary.examples['no_camera_info']
+    assert 'baseline_nonpositive' in warnings
+    outputs = read_topic(tmp_path / 'out', '/disparity')
+    assert [stamp_ns(m) for _t, m, _r in outputs] == [100 * NS + 2 * NS, 100 * NS + 5 * NS // 2]
+    assert all(m.t == 0.0 for _t, m, _r in outputs)

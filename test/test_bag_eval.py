@@ -1,0 +1,138 @@
+"""``acv-bag eval``: golden numbers computed by hand, invalid pixels, pairing by stamp."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+from rosbags.typesys import Stores, get_typestore
+
+from acv_ros.bag_cli import main
+from acv_ros.bag_eval import disparity_to_array, evaluate_bag, float_image_to_array
+from acv_ros.bag_io import BagError, BagWriter
+from acv_ros.bag_sample import SampleCamera, disparity_image_message, image_message
+
+NS = 1_000_000_000
+SIZE = (40, 32)
+CAMERA = SampleCamera.for_size(*SIZE)
+
+
+def _write(path, frames, *, noc=None, topics=('/disparity', '/gt/disparity')):
+    """frames: list of (stamp_ns, prediction or None, ground truth or None)."""
+    ts = get_typestore(Stores.ROS2_KILTED)
+    with BagWriter(path, typestore=ts) as writer:
+        for topic in topics:
+            writer.add_topic(topic, 'stereo_msgs/msg/DisparityImage')
+        if noc is not None:
+            writer.add_topic('/gt/non_occluded', 'sensor_msgs/msg/Image')
+        for stamp, pred, gt in frames:
+            if gt is not None:
+                writer.write(topics[1], stamp + 1, disparity_image_message(
+                    ts, gt, CAMERA, stamp, max_disparity=64.0))
+            if noc is not None:
+                writer.write('/gt/non_occluded', stamp + 2, image_message(
+                    ts, np.where(noc, 255, 0).astype(np.uint8), 'mono8', stamp, 'left'))
+            if pred is not None:
+                msg = disparity_image_message(ts, pred, CAMERA, stamp, max_disparity=64.0)
+                msg.min_disparity = 1.0
+                writer.write(topics[0], stamp + 3, msg)
+    return path
+
+
+def _gt():
+    return np.full((SIZE[1], SIZE[0]), 20.0, np.float32)
+
+
+def test_golden_numbers(tmp_path):
+    gt = _gt()
+    pred = gt.copy()
+    # 1280 pixels: 640 exact, 320 off by 1.5 px, 160 off by 2.5 px, 160 off by 5 px.
+    pred.reshape(-1)[640:960] += 1.5
+    pred.reshape(-1)[960:1120] -= 2.5
+    pred.reshape(-1)[1120:] += 5.0
+    report = evaluate_bag(_write(tmp_path / 'bag', [(NS, pred, gt)]))
+    assert report.frames == 1 and report.missing_gt == 0
+    assert report.metrics['epe'] == pytest.approx((320 * 1.5 + 160 * 2.5 + 160 * 5) / 1280)
+    assert report.metrics['bad1'] == pytest.approx(50.0)
+    assert report.metrics['bad2'] == pytest.approx(25.0)
+    assert report.metrics['bad3'] == pytest.approx(12.5)
+    assert report.metrics['d1'] == pytest.approx(12.5)  # 5 px > 3 px and > 5 % of 20 px
+    assert report.density == pytest.approx(100.0)
+    assert report.metrics_noc == {}
+
+
+def test_invalid_predictions_lower_the_density_and_count_as_outliers(tmp_path):
+    gt = _gt()
+    pred = gt.copy()
+    pred[:, :10] = 0.0  # below the message's min_disparity (1): invalid
+    report = evaluate_bag(_write(tmp_path / 'bag', [(NS, pred, gt)]))
+    assert report.density == pytest.approx(75.0)
+    assert report.metrics['epe'] == pytest.approx(0.0)
+    assert report.metrics['bad3'] == pytest.approx(25.0)
+
+
+def test_frames_pair_by_stamp_average_and_non_occluded(tmp_path):
+    gt = _gt()
+    noc = np.zeros(gt.shape, bool)
+    noc[:, 20:] = True
+    off_left = gt.copy()
+    off_left[:, :20] += 4.0
+    frames = [(NS, gt + 1.0, gt), (2 * NS, off_left, gt), (3 * NS, gt, None)]
+    report = evaluate_bag(_write(tmp_path / 'bag', frames, noc=noc))
+    assert report.frames == 2 and report.missing_gt == 1
+    assert report.metrics['epe'] == pytest.approx((1.0 + 2.0) / 2)
+    assert report.metrics_noc['epe'] == pytest.approx((1.0 + 0.0) / 2)
+    assert [f['stamp_ns'] for f in report.per_frame] == [NS, 2 * NS]
+
+
+def test_ground_truth_from_another_bag(tmp_path):
+    gt = _gt()
+    truth = _write(tmp_path / 'truth', [(NS, None, gt), (2 * NS, None, gt)])
+    pred = _write(tmp_path / 'pred', [(2 * NS, gt + 0.5, None)])
+    report = evaluate_bag(pred, gt_path=truth)
+    assert report.frames == 1 and report.metrics['epe'] == pytest.approx(0.5)
+
+
+def test_errors(tmp_path):
+    gt = _gt()
+    bag = _write(tmp_path / 'bag', [(NS, None, gt)], topics=('/x', '/gt/disparity'))
+    with pytest.raises(BagError, match=r'missing topic\(s\) /disparity'):
+        evaluate_bag(bag)
+    apart = _write(tmp_path / 'apart', [(NS, gt, None), (2 * NS, None, gt)])
+    with pytest.raises(BagError, match='no /disparity frame has a /gt/disparity frame'):
+        evaluate_bag(apart)
+
+
+def test_cli_json(tmp_path, capsys):
+    gt = _gt()
+    bag = _write(tmp_path / 'bag', [(NS, gt + 2.0, gt)])
+    assert main(['eval', str(bag), '--json', '--per-frame']) == 0
+    data = json.loads(capsys.readouterr().out)
+    assert data['frames'] == 1 and data['all']['epe'] == pytest.approx(2.0)
+    assert len(data['per_frame']) == 1
+    assert main(['eval', str(bag)]) == 0
+    assert 'EPE 2.000 px' in capsys.readouterr().out
+
+
+def test_float_image_decoding(tmp_path):
+    ts = get_typestore(Stores.ROS2_KILTED)
+    values = np.arange(12, dtype=np.float32).reshape(3, 4)
+    msg = disparity_image_message(ts, values, CAMERA, NS, max_disparity=64.0)
+    np.testing.assert_array_equal(float_image_to_array(msg.image), values)
+    # Big-endian data with row padding decodes the same.
+    padded = np.zeros((3, 6), '>f4')
+    padded[:, :4] = values
+    msg.image.data = padded.view(np.uint8).reshape(-1)
+    msg.image.step, msg.image.is_bigendian = 24, 1
+    np.testing.assert_array_equal(float_image_to_array(msg.image), values)
+    msg.min_disparity = 5.0
+    decoded = disparity_to_array(msg)
+    assert math.isnan(decoded[0, 0]) and decoded[1, 1] == 5.0
+    msg.image.data = msg.image.data[:10]
+    with pytest.raises(BagError, match='bytes'):
+        float_image_to_array(msg.image)
+    msg.image.encoding = 'mono8'
+    with pytest.raises(BagError, match='32FC1'):
+        float_image_to_array(msg.image)
