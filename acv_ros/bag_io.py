@@ -19,7 +19,7 @@ from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Literal
 
 from rosbags.highlevel import AnyReader
 from rosbags.interfaces import (
@@ -71,7 +71,7 @@ MESSAGE_TYPES = (
 )
 
 #: rosbag2 format version written (the newest that rosbags writes, read by Jazzy and later).
-BAG_VERSION = 9
+BAG_VERSION: Literal[9] = 9
 
 _STORAGE_SUFFIXES = ('.mcap', '.db3')
 

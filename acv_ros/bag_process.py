@@ -260,9 +260,9 @@ class _Processor:
             for topic, msgtype in self.bag.topics.items():
                 self.writer.add_topic(topic, msgtype, qos=self.bag.offered_qos(topic))
         self.writer.add_topic(self.outputs.disparity, DISPARITY_TYPE, qos=[OUTPUT_QOS])
-        for topic in (self.outputs.confidence, self.outputs.depth):
-            if topic is not None:
-                self.writer.add_topic(topic, IMAGE_TYPE, qos=[OUTPUT_QOS])
+        for extra in (self.outputs.confidence, self.outputs.depth):
+            if extra is not None:
+                self.writer.add_topic(extra, IMAGE_TYPE, qos=[OUTPUT_QOS])
 
     def feed(self, message: BagMessage) -> bool:
         """Handle one input message; True when it was a left image (progress)."""
@@ -503,6 +503,12 @@ def run(args: argparse.Namespace) -> int:
         _check_types(bag, topics)
     if args.output.exists() and not args.overwrite:
         raise BagError(f'{args.output}: exists already; pass --overwrite to replace it')
+    if not args.output.parent.is_dir():
+        raise BagError(f'{args.output}: parent directory {args.output.parent} does not exist')
+    outputs = OutputTopics(args.disparity_topic, args.confidence, args.depth)
+    for topic in (outputs.disparity, outputs.confidence, outputs.depth):
+        if topic is not None and not topic.startswith('/'):
+            raise BagError(f'output topic {topic!r} must be absolute (start with /)')
 
     warnings: dict[str, str] = {}
 
@@ -515,7 +521,7 @@ def run(args: argparse.Namespace) -> int:
         args.output,
         pipeline=pipeline,
         topics=topics,
-        outputs=OutputTopics(args.disparity_topic, args.confidence, args.depth),
+        outputs=outputs,
         storage=args.storage,
         overwrite=args.overwrite,
         copy_inputs=args.copy_inputs,

@@ -41,6 +41,8 @@ PERIOD_PER_INFERENCE = 2.5
 #: Errors at and above this many pixels are shown saturated in the strip.
 ERROR_SCALE_PX = 4.0
 EXIT_ERROR = 2
+#: Frame rate of the sample's stamps; the player slows it down to the node's pace.
+SAMPLE_RATE_HZ = 10.0
 _LABEL_HEIGHT = 22
 
 
@@ -187,11 +189,12 @@ def run(args: argparse.Namespace) -> int:
 
     _say(f'1/4 writing {args.pairs} synthetic {size[0]}x{size[1]} stereo pairs to {sample}')
     write_sample(sample, pairs=args.pairs, size=size, seed=args.seed,
-                 max_disparity_px=args.scene_max_disparity, overwrite=True)
+                 max_disparity_px=args.scene_max_disparity, rate_hz=SAMPLE_RATE_HZ,
+                 overwrite=True)
 
     inference_s = _time_inference(sample, weights, args)
     period_s = PERIOD_PER_INFERENCE * inference_s + 0.2
-    rate = 0.1 / period_s  # the sample is stamped at 10 Hz
+    rate = 1.0 / (SAMPLE_RATE_HZ * period_s)
     _say(f'2/4 {VARIANT} takes {inference_s * 1e3:.0f} ms per pair here: playing one pair '
          f'every {period_s:.1f} s through stereo_node ({weights})')
     parameters = {'weights': str(weights), 'model': VARIANT, 'max_disparity': args.max_disparity,
