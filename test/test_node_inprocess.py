@@ -7,6 +7,7 @@ test_node_process.py runs the real network in a separate process.
 
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Iterator
 from typing import Any
@@ -64,6 +65,7 @@ def context() -> Iterator[Any]:
 
 
 _COUNTER = iter(range(1000))
+_PID = os.getpid()  # keeps a concurrent run of this suite apart
 
 
 @pytest.fixture
@@ -71,7 +73,8 @@ def make_harness(context: Any) -> Iterator[Any]:
     made: list[Harness] = []
 
     def make(delay_s: float = 0.0, **params: Any) -> Harness:
-        h = Harness(context, f'stereo_test_{next(_COUNTER)}', RampMatcher(delay_s), **params)
+        name = f'stereo_test_{_PID}_{next(_COUNTER)}'
+        h = Harness(context, name, RampMatcher(delay_s), **params)
         made.append(h)
         return h
 
@@ -256,7 +259,7 @@ def test_qos_defaults_and_overrides(make_harness: Any) -> None:
     default_key = key.replace(system.namespace, default.namespace)
     assert default.stereo.get_parameter(default_key).value == 'best_effort'
 
-    name = f'stereo_test_{next(_COUNTER)}'
+    name = f'stereo_test_{_PID}_{next(_COUNTER)}'
     topic = f'/{name}_ns/right/image_rect'
     node = StereoNode(
         name, matcher=RampMatcher(), context=default.stereo.context, namespace=f'/{name}_ns',
@@ -307,3 +310,19 @@ def test_suspicious_camera_info_is_reported_in_diagnostics(make_harness: Any) ->
         return status is not None and 'baseline' in status['camera_info_warnings']
 
     assert harness.wait(warned, 5.0)
+
+
+def test_parameter_change_during_inference_applies_to_the_next_pair(make_harness: Any) -> None:
+    harness = make_harness(delay_s=0.5)
+    image = pixels()
+    harness.request_disparity(1, image, period_s=1.0)  # camera_info in place
+    done = harness.count('disparity')
+    harness.publish_pair(1_000_000, image)
+    assert harness.wait(lambda: len(harness.matcher.calls) >= 2, 5.0)  # inference running
+    assert harness.set_params(max_disparity=24)[0].successful
+    assert harness.wait(lambda: harness.count('disparity') > done, 5.0)
+    in_progress = harness.messages('disparity')[done]
+    assert stamp_ns(in_progress) == 1_000_000
+    assert in_progress.max_disparity == 192.0 - OFFSET  # started before the change
+    _, msg = harness.request_disparity(2_000_000, image, period_s=1.0)
+    assert msg.max_disparity == 24.0 - OFFSET

@@ -8,6 +8,7 @@ latency are all checked on what the real node publishes.
 
 from __future__ import annotations
 
+import os
 import signal
 import subprocess
 import time
@@ -91,7 +92,8 @@ def launch(context: Any, domain_id: int, tmp_path: Path) -> Iterator[Any]:
     started: list[Running] = []
 
     def start(params: dict[str, Any]) -> Running:
-        namespace = f'/acv_proc_{next(_NAMESPACES)}'
+        # The pid keeps a concurrent run of this suite (same domain by chance) apart.
+        namespace = f'/acv_proc_{os.getpid()}_{next(_NAMESPACES)}'
         log = tmp_path / f'{namespace.strip("/")}.log'
         process = start_node_process(
             domain_id, params, log_path=log, extra_args=['-r', f'__ns:={namespace}']
@@ -167,7 +169,12 @@ def test_burst_at_30_hz_against_slow_inference(launch: Any, weights: Path) -> No
     node = launch(base_params(weights, max_disparity=64))
     peer = node.peer
     left, right = textured_pair(H, W, 6)
-    peer.request_disparity(time.time_ns(), left, right)  # warm-up, and camera_info in place
+    # Warm-up (and camera_info in place), stamped like the burst with publish times.
+    assert peer.publish_until(
+        lambda: peer.count('disparity') > 0,
+        lambda _: peer.publish_pair(time.time_ns(), left, right),
+        period_s=0.5, timeout_s=90.0,
+    )
     before = peer.count('disparity')
 
     # Stamps are the wall-clock publish times, so ages can be measured on arrival.
