@@ -43,6 +43,8 @@ ERROR_SCALE_PX = 4.0
 EXIT_ERROR = 2
 #: Frame rate of the sample's stamps; the player slows it down to the node's pace.
 SAMPLE_RATE_HZ = 10.0
+#: max_disparity of the untrained network (and of weights that do not say theirs).
+UNTRAINED_MAX_DISPARITY_PX = 64
 _LABEL_HEIGHT = 22
 
 
@@ -70,12 +72,23 @@ def _weights(args: argparse.Namespace, out: Path) -> tuple[Path, bool]:
          'scores below are meaningless. Pass --weights FILE to use trained weights.')
     torch.manual_seed(0)
     path = out / f'untrained_{VARIANT}.safetensors'
-    model = build_model(VARIANT, max_disparity_px=args.max_disparity)
+    max_disparity = args.max_disparity or UNTRAINED_MAX_DISPARITY_PX
+    model = build_model(VARIANT, max_disparity_px=max_disparity)
     save_weights(path, model, WeightsMetadata(
-        variant=VARIANT, max_disparity_px=args.max_disparity,
+        variant=VARIANT, max_disparity_px=max_disparity,
         training_data='none: random initialisation (demo without shipped weights)',
         version='untrained'))
     return path, False
+
+
+def _max_disparity(args: argparse.Namespace, weights: Path) -> int:
+    """--max-disparity, else the value the weights were trained at."""
+    if args.max_disparity:
+        return int(args.max_disparity)
+    from acv_core.weights import load_weights
+
+    _state, metadata = load_weights(weights, variant=VARIANT)
+    return metadata.max_disparity_px if metadata is not None else UNTRAINED_MAX_DISPARITY_PX
 
 
 def _first_pair(sample: Path) -> tuple[Any, Any]:
@@ -169,8 +182,9 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument('--size', default='320x192', metavar='WxH', help='(320x192)')
     parser.add_argument('--scene-max-disparity', type=float, default=48.0, metavar='PX',
                         help='largest disparity in the synthetic scenes (48)')
-    parser.add_argument('--max-disparity', type=int, default=64, metavar='PX',
-                        help="the node's max_disparity (64)")
+    parser.add_argument('--max-disparity', type=int, metavar='PX',
+                        help="the node's max_disparity (default: what the weights were trained "
+                        f'at, {UNTRAINED_MAX_DISPARITY_PX} for an untrained network)')
     parser.add_argument('--seed', type=int, default=0)
     parser.add_argument('--weights', type=Path, help=f'{VARIANT} weights (default: shipped)')
     parser.add_argument('--device', default='cpu')
@@ -185,6 +199,7 @@ def run(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     size = parse_size(args.size)
     weights, trained = _weights(args, out)
+    args.max_disparity = _max_disparity(args, weights)
     sample, live = out / 'sample', out / 'live'
 
     _say(f'1/4 writing {args.pairs} synthetic {size[0]}x{size[1]} stereo pairs to {sample}')

@@ -35,9 +35,10 @@ def test_picture_strip_layout_and_error_colours():
 def test_without_shipped_weights_an_untrained_network_is_announced(tmp_path, monkeypatch,
                                                                     capsys):
     monkeypatch.setattr('acv_core.weights.default_weights_path', lambda variant: None)
-    args = argparse.Namespace(weights=None, max_disparity=32)
+    args = argparse.Namespace(weights=None, max_disparity=None)
     path, trained = demo._weights(args, tmp_path)
     assert not trained and path.is_file() and 'untrained' in path.name
+    assert demo._max_disparity(args, path) == demo.UNTRAINED_MAX_DISPARITY_PX
     out = capsys.readouterr().out
     assert 'UNTRAINED' in out and '--weights' in out
 
