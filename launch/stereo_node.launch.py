@@ -18,14 +18,11 @@ from __future__ import annotations
 import os
 
 from ament_index_python.packages import get_package_share_directory
+from launch.actions import DeclareLaunchArgument, SetEnvironmentVariable
+from launch.conditions import IfCondition
+from launch.launch_description import LaunchDescription
+from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
-
-from launch import LaunchDescription, actions, conditions, substitutions
-
-DeclareLaunchArgument = actions.DeclareLaunchArgument
-SetEnvironmentVariable = actions.SetEnvironmentVariable
-IfCondition = conditions.IfCondition
-LaunchConfiguration = substitutions.LaunchConfiguration
 
 PACKAGE = 'acv_ros'
 

@@ -8,7 +8,7 @@ import subprocess
 import sys
 import xml.etree.ElementTree as ET
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import pytest
 import yaml
@@ -153,6 +153,81 @@ def test_launch_description_builds(tmp_path: Path, monkeypatch: pytest.MonkeyPat
     spec.loader.exec_module(module)
     description = module.generate_launch_description()
     assert description.entities
+
+
+class _Recorder:
+    """Stands in for a launch class: remembers its arguments."""
+
+    made: ClassVar[list[_Recorder]] = []
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        self.args, self.kwargs = args, kwargs
+        _Recorder.made.append(self)
+
+
+def _stub(name: str, **classes: str) -> Any:
+    import types
+
+    module = types.ModuleType(name)
+    for attribute, kind in classes.items():
+        setattr(module, attribute, type(kind, (_Recorder,), {}))
+    return module
+
+
+def test_launch_file_runs_against_recording_stubs(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Without ROS launch installed: execute the file against stand-ins and check the Node."""
+    stubs = {
+        'ament_index_python': _stub('ament_index_python'),
+        'ament_index_python.packages': _stub('ament_index_python.packages'),
+        'launch': _stub('launch'),
+        'launch.actions': _stub(
+            'launch.actions', DeclareLaunchArgument='DeclareLaunchArgument',
+            SetEnvironmentVariable='SetEnvironmentVariable',
+        ),
+        'launch.conditions': _stub('launch.conditions', IfCondition='IfCondition'),
+        'launch.launch_description': _stub(
+            'launch.launch_description', LaunchDescription='LaunchDescription'
+        ),
+        'launch.substitutions': _stub(
+            'launch.substitutions', LaunchConfiguration='LaunchConfiguration'
+        ),
+        'launch_ros': _stub('launch_ros'),
+        'launch_ros.actions': _stub('launch_ros.actions', Node='Node'),
+    }
+    stubs['ament_index_python.packages'].get_package_share_directory = lambda package: (
+        str(tmp_path / 'share' / package)
+    )
+    for name, module in stubs.items():
+        monkeypatch.setitem(sys.modules, name, module)
+    _Recorder.made.clear()
+    spec = importlib.util.spec_from_file_location('stereo_node_launch_stubbed', LAUNCH)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    module.generate_launch_description()
+
+    def made(kind: str) -> list[_Recorder]:
+        return [r for r in _Recorder.made if type(r).__name__ == kind]
+
+    arguments = {r.args[0]: r.kwargs['default_value'] for r in made('DeclareLaunchArgument')}
+    assert arguments['params_file'] == str(tmp_path / 'share/acv_ros/config/stereo_node.yaml')
+    assert arguments['left_image'] == 'left/image_rect'
+    assert arguments['use_sim_time'] == 'false'
+    (node,) = made('Node')
+    assert node.kwargs['package'] == 'acv_ros'
+    assert node.kwargs['executable'] == 'stereo_node'
+    remapped = {source: target.args[0] for source, target in node.kwargs['remappings']}
+    assert remapped['right/camera_info'] == 'right_camera_info'
+    assert len(remapped) == 7
+    params_file, overrides = node.kwargs['parameters']
+    assert params_file.args == ('params_file',)
+    assert overrides['use_sim_time'].args == ('use_sim_time',)
+    (description,) = made('LaunchDescription')
+    assert node in description.args[0]
+    profiles = {r.args[0]: r.args[1] for r in made('SetEnvironmentVariable')}
+    assert profiles['FASTDDS_DEFAULT_PROFILES_FILE'].endswith('config/fastdds_shm.xml')
 
 
 def test_fastdds_profile_has_a_32_mb_shared_memory_segment() -> None:
