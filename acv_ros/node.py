@@ -24,6 +24,7 @@ from types import FrameType
 from typing import Any
 
 import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.clock import Clock, ClockType
 from rclpy.exceptions import ParameterException
@@ -31,6 +32,8 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.signals import SignalHandlerOptions
+from sensor_msgs.msg import CameraInfo, Image
+from stereo_msgs.msg import DisparityImage
 
 from acv_core.errors import AcvError
 from acv_ros import params as node_params
@@ -53,6 +56,8 @@ __all__ = ['EXIT_STARTUP_ERROR', 'StereoNode', 'main']
 EXIT_STARTUP_ERROR = 2
 
 _LOG_PERIOD_S = 5.0
+# Drop reasons logged as errors (the sender is wrong); the others are warnings.
+_INPUT_ERRORS = frozenset({'bad_encoding', 'bad_step', 'short_data', 'bad_input', 'bad_message'})
 _WORKER_STOP_TIMEOUT_S = 10.0
 _RUNTIME_FIELDS = {
     'max_disparity': 'max_disparity_px',
@@ -79,6 +84,7 @@ class StereoNode(Node):
         try:
             self._setup(matcher)
         except BaseException:
+            self.stop(1.0)
             self.destroy_node()
             raise
 
@@ -110,18 +116,16 @@ class StereoNode(Node):
 
         overriding = qos.overriding_options()
         self.disparity_pub = self.create_publisher(
-            _msg('stereo_msgs', 'DisparityImage'), 'disparity', qos.OUTPUT_QOS,
-            qos_overriding_options=overriding,
+            DisparityImage, 'disparity', qos.OUTPUT_QOS, qos_overriding_options=overriding
         )
-        image_type = _msg('sensor_msgs', 'Image')
         self.depth_pub = self.create_publisher(
-            image_type, 'depth', qos.OUTPUT_QOS, qos_overriding_options=overriding
+            Image, 'depth', qos.OUTPUT_QOS, qos_overriding_options=overriding
         )
         self.confidence_pub = self.create_publisher(
-            image_type, 'confidence', qos.OUTPUT_QOS, qos_overriding_options=overriding
+            Image, 'confidence', qos.OUTPUT_QOS, qos_overriding_options=overriding
         )
         self.diagnostics_pub = self.create_publisher(
-            _msg('diagnostic_msgs', 'DiagnosticArray'), '/diagnostics', qos.DIAGNOSTICS_QOS
+            DiagnosticArray, '/diagnostics', qos.DIAGNOSTICS_QOS
         )
 
         self._worker: LatestPairWorker[StereoFrame] = LatestPairWorker(
@@ -132,23 +136,15 @@ class StereoNode(Node):
         self._worker.start()
 
         input_qos = qos.input_qos(use_system_default=values['use_system_default_qos'])
-        info_type = _msg('sensor_msgs', 'CameraInfo')
-        self.create_subscription(
-            image_type, 'left/image_rect', self._on_left, input_qos,
-            qos_overriding_options=overriding,
-        )
-        self.create_subscription(
-            image_type, 'right/image_rect', self._on_right, input_qos,
-            qos_overriding_options=overriding,
-        )
-        self.create_subscription(
-            info_type, 'left/camera_info', self._on_left_info, input_qos,
-            qos_overriding_options=overriding,
-        )
-        self.create_subscription(
-            info_type, 'right/camera_info', self._on_right_info, input_qos,
-            qos_overriding_options=overriding,
-        )
+        for kind, topic, callback in (
+            (Image, 'left/image_rect', self._on_left),
+            (Image, 'right/image_rect', self._on_right),
+            (CameraInfo, 'left/camera_info', self._on_left_info),
+            (CameraInfo, 'right/camera_info', self._on_right_info),
+        ):
+            self.create_subscription(
+                kind, topic, callback, input_qos, qos_overriding_options=overriding
+            )
         # Steady time: diagnostics keep coming with use_sim_time and a paused or looping bag.
         self.create_timer(
             values['diagnostics_period_seconds'], self._publish_diagnostics,
@@ -273,7 +269,7 @@ class StereoNode(Node):
         (logger.error if level == 'error' else logger.warning)(message)
 
     def _log_frame_problem(self, reason: str, message: str) -> None:
-        level = 'error' if reason in ('bad_encoding', 'bad_step', 'short_data') else 'warning'
+        level = 'error' if reason in _INPUT_ERRORS else 'warning'
         # A refused encoding is keyed by its name, so a second bad encoding is reported too.
         key = f'{reason}:{message}' if reason == 'bad_encoding' else reason
         self._log_throttled(level, key, f'frame dropped ({reason}): {message}')
@@ -282,8 +278,6 @@ class StereoNode(Node):
         self._log_throttled('warning', f'camera_info:{key}', f'camera_info: {message}')
 
     def _publish_diagnostics(self) -> None:
-        from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-
         summary = self.stats.summary(in_progress=self._worker.in_flight)
         with self._sync_lock:
             queued = self._sync.queued
@@ -347,11 +341,6 @@ class StereoNode(Node):
         """Stop the worker after the frame in progress; False if it is still running."""
         worker = getattr(self, '_worker', None)
         return True if worker is None else worker.stop(timeout)
-
-
-def _msg(package: str, name: str) -> Any:
-    module = __import__(f'{package}.msg', fromlist=[name])
-    return getattr(module, name)
 
 
 def _describe_matcher(matcher: Any) -> str:

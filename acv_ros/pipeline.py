@@ -31,6 +31,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from acv_core.errors import InputError
 from acv_ros.camera import CameraWarning, StereoCamera
 from acv_ros.conversions import FrameError, float_image_fields, image_to_array, to_uint8_buffer
 from acv_ros.diagnostics import KeyedThrottle
@@ -175,8 +176,9 @@ class StereoPipeline:
     ) -> PipelineResult:
         """Process one frame; raises :class:`~acv_ros.conversions.FrameError` with a reason.
 
-        Errors from the matcher itself (bad input sizes, device failures) propagate as
-        they are; the node counts them as ``'inference_error'``.
+        Images the matcher refuses (e.g. below its minimum size) raise ``'bad_input'``;
+        other errors from the matcher (device failures) propagate as they are, and the node
+        counts them as ``'inference_error'``.
         """
         started = time.perf_counter()
         cfg = config if config is not None else self._config
@@ -199,13 +201,16 @@ class StereoPipeline:
             self._on_warning(warning.key, warning.message)
 
         color_order = 'bgr' if left_image.color_order == 'bgr' else 'rgb'
-        matched = self.matcher.match(
-            left_image.pixels,
-            right_image.pixels,
-            color_order=color_order,
-            max_disparity_px=cfg.max_disparity_px,
-            input_scale=cfg.input_scale,
-        )
+        try:
+            matched = self.matcher.match(
+                left_image.pixels,
+                right_image.pixels,
+                color_order=color_order,
+                max_disparity_px=cfg.max_disparity_px,
+                input_scale=cfg.input_scale,
+            )
+        except InputError as exc:  # e.g. smaller than the network's minimum size
+            raise FrameError('bad_input', str(exc)) from exc
         return self._finish(left, camera, cfg, matched, started)
 
     def _finish(

@@ -46,6 +46,7 @@ DROP_REASONS: tuple[str, ...] = (
     'empty_image',
     'bad_message',
     'superseded',
+    'bad_input',
     'inference_error',
 )
 

@@ -263,3 +263,16 @@ def test_config_validation() -> None:
         PipelineConfig(input_scale=0.0)
     with pytest.raises(ValueError, match='confidence_threshold'):
         PipelineConfig(confidence_threshold=1.5)
+
+
+def test_images_the_matcher_refuses_are_bad_input() -> None:
+    from acv_core.errors import InputError
+
+    class Picky(RampMatcher):
+        def match(self, left, right, **kwargs):
+            raise InputError('left image: expected at least 32 x 32 pixels, got 8 x 160')
+
+    with pytest.raises(FrameError) as info:
+        StereoPipeline(Picky()).process(*frame())
+    assert info.value.reason == 'bad_input'
+    assert '32 x 32' in str(info.value)
