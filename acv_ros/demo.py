@@ -187,9 +187,10 @@ def _parser() -> argparse.ArgumentParser:
                         f'at, {UNTRAINED_MAX_DISPARITY_PX} for an untrained network)')
     parser.add_argument('--seed', type=int, default=0)
     parser.add_argument('--weights', type=Path, help=f'{VARIANT} weights (default: shipped)')
-    parser.add_argument('--device', default='cpu')
-    parser.add_argument('--precision', default='fp32',
-                        help='fp32 (default), bf16 or auto, in the node and the timing run')
+    parser.add_argument('--device', default='auto', help='auto (default), cpu, cuda or cuda:N')
+    parser.add_argument('--precision', default='auto',
+                        help='auto (default: bf16 on CPUs with AMX/AVX512-BF16, fp16 on CUDA, '
+                        'else fp32), fp32, bf16 or fp16')
     parser.add_argument('--threads', type=int, default=0, help='PyTorch threads (0: default)')
     return parser
 
