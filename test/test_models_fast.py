@@ -1,0 +1,125 @@
+"""ACVNet-Fast: structure, training stages, gradients and the eval output."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from acv_core.acvnet_fast import ACVNetFast, FastTrainOutput, acvnet_fast
+from acv_core.blocks import DisparityPrediction
+from acv_core.errors import InputError
+
+
+@pytest.fixture(autouse=True)
+def _few_threads() -> None:
+    torch.set_num_threads(2)
+
+
+def small_pair(seed: int = 0, height: int = 32, width: int = 64):
+    generator = torch.Generator().manual_seed(seed)
+    return (
+        torch.randn(1, 3, height, width, generator=generator),
+        torch.randn(1, 3, height, width, generator=generator),
+    )
+
+
+def test_structure_follows_the_specification() -> None:
+    model = acvnet_fast()
+    trunk = model.feature_extraction
+    assert [len(layer) for layer in (trunk.layer1, trunk.layer2, trunk.layer3, trunk.layer4)] == [
+        3,
+        4,
+        3,
+        3,
+    ]
+    assert trunk.layer3[0].conv1[0][0].stride == (2, 2)
+    assert model.dres2_att.attention_block.window == (2, 4, 4)
+    assert model.dres1.attention_block.window == (6, 4, 4)
+    assert model.dres1.conv1[0][0].stride == (1, 2, 2)
+    assert model.dres1.conv5[0].output_padding == (0, 1, 1)
+    assert model.concatconv[2].out_channels == 32
+    assert model.dres0[0][0].in_channels == 64
+    assert model.num_hypotheses == 6
+
+
+def test_parameter_shapes_do_not_depend_on_the_max_disparity() -> None:
+    small = acvnet_fast(max_disparity_px=64).state_dict()
+    large = acvnet_fast(max_disparity_px=512).state_dict()
+    assert [(k, v.shape) for k, v in small.items()] == [(k, v.shape) for k, v in large.items()]
+
+
+def test_gradients_reach_every_parameter() -> None:
+    model = acvnet_fast(max_disparity_px=64).train()
+    left, right = small_pair()
+    out = model(left, right)
+    assert isinstance(out, FastTrainOutput)
+    assert out.d_att is not None and out.d is not None
+    assert out.d_att.shape == out.d.shape == (1, 32, 64)
+    (0.5 * out.d_att.mean() + out.d.mean()).backward()
+    missing = [n for n, p in model.named_parameters() if p.grad is None or not p.grad.any()]
+    assert missing == []
+
+
+def test_final_loss_alone_trains_the_attention_branch_through_the_sampled_logits() -> None:
+    model = acvnet_fast(max_disparity_px=64).train()
+    left, right = small_pair(1)
+    out = model(left, right)
+    assert out.d is not None
+    out.d.mean().backward()
+    grad = model.classif_att[2].weight.grad
+    assert grad is not None and grad.any()
+
+
+def test_attention_only_stage() -> None:
+    model = acvnet_fast(max_disparity_px=64, attention_only=True).train()
+    left, right = small_pair(2)
+    out = model(left, right)
+    assert isinstance(out, FastTrainOutput)
+    assert out.d is None and out.d_att is not None
+    out.d_att.mean().backward()
+    assert model.concatconv[2].weight.grad is None
+    assert model.classif[2].weight.grad is None
+    assert model.dres1_att[0][0].weight.grad is not None
+    model.eval()
+    with torch.inference_mode():
+        prediction = model(left, right)
+    assert isinstance(prediction, DisparityPrediction)
+    assert prediction.disparity.shape == (1, 32, 64)
+    assert prediction.confidence.min() >= 0 and prediction.confidence.max() <= 1
+
+
+def test_freeze_attention_stage() -> None:
+    model = acvnet_fast(max_disparity_px=64, freeze_attention=True).train()
+    left, right = small_pair(3)
+    out = model(left, right)
+    assert isinstance(out, FastTrainOutput)
+    assert out.d_att is None and out.d is not None
+    out.d.mean().backward()
+    frozen = ('feature_extraction', 'patch', 'dres1_att', 'dres2_att', 'classif_att')
+    for name, param in model.named_parameters():
+        trainable = param.grad is not None and bool(param.grad.any())
+        assert trainable != name.startswith(frozen), name
+
+
+def test_both_stage_flags_are_refused_in_training() -> None:
+    model = acvnet_fast(max_disparity_px=64, attention_only=True, freeze_attention=True)
+    left, right = small_pair()
+    with pytest.raises(InputError, match='attention_only and freeze_attention'):
+        model(left, right)
+
+
+def test_eval_output_and_range() -> None:
+    model = acvnet_fast(max_disparity_px=64).eval()
+    left, right = small_pair(4)
+    with torch.inference_mode():
+        out = model(left, right)
+    assert isinstance(out, DisparityPrediction)
+    assert out.disparity.shape == out.confidence.shape == (1, 32, 64)
+    # Half-resolution hypotheses lie in [0, 31] -> full resolution [0, 62].
+    assert out.disparity.min() >= 0 and out.disparity.max() <= 62
+    assert out.confidence.min() >= 0 and out.confidence.max() <= 1
+
+
+def test_constructor_rejects_bad_max_disparity() -> None:
+    with pytest.raises(InputError, match='multiple of 64'):
+        ACVNetFast(max_disparity_px=96)
