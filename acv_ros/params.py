@@ -222,24 +222,24 @@ def validate(values: Mapping[str, Any]) -> str | None:
 
 
 def _check_one(param: ParamSpec, value: Any) -> str | None:
-    expected = type(param.default)
     # bool is an int subclass in Python; ROS keeps them apart.
-    if type(value) is not expected:
+    if type(value) is not type(param.default):
         return (
             f'{param.name} must be {param.allowed()}, got {type(value).__name__} {value!r}'
         )
-    if param.int_range is not None and not param.int_range[0] <= value <= param.int_range[1]:
-        return f'{param.name} must be {param.allowed()}, got {value}'
-    if param.float_range is not None and not (
-        math.isfinite(value) and param.float_range[0] <= value <= param.float_range[1]
-    ):
-        return f'{param.name} must be {param.allowed()}, got {value}'
+    shown = f'{param.name} must be {param.allowed()}, got {value!r}'
+    if param.int_range is not None:
+        low, high = param.int_range
+        if not low <= int(value) <= high:
+            return shown
+    if param.float_range is not None:
+        number = float(value)
+        if not (math.isfinite(number) and param.float_range[0] <= number <= param.float_range[1]):
+            return shown
     if param.choices is not None and value not in param.choices:
-        return f'{param.name} must be {param.allowed()}, got {value!r}'
-    if param.name == 'device' and not _DEVICE_PATTERN.match(value):
+        return shown
+    if param.name == 'device' and not _DEVICE_PATTERN.match(str(value)):
         return f'device must be auto, cpu, cuda or cuda:N, got {value!r}'
-    if param.name == 'input_scale' and value <= 0.0:
-        return f'input_scale must be positive, got {value}'
     return None
 
 

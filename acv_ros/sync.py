@@ -343,13 +343,12 @@ class LatestPairWorker(Generic[T]):
             with self._condition:
                 while self._pending is None and not self._stopping:
                     self._condition.wait()
-                if self._stopping:
-                    return
                 item = self._pending
+                if self._stopping or item is None:
+                    return
                 self._pending = None
                 self._busy = True
             try:
-                assert item is not None
                 self._process(item)
             except BaseException as exc:  # reported; the worker keeps going
                 if self._on_error is not None:
