@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from test_bag_support import read_topic, stamp_ns
+from test_bag_support import keep_torch_threads, read_topic, stamp_ns  # noqa: F401
 from test_node_support import make_random_weights, random_domain_id
 
 from acv_ros import params as node_params
@@ -14,7 +14,8 @@ from acv_ros.bag_live import dds_environment, run_live
 from acv_ros.bag_process import build_pipeline, process_bag
 from acv_ros.bag_sample import write_sample
 
-pytestmark = [pytest.mark.ros, pytest.mark.slow, pytest.mark.timeout(900)]
+pytestmark = [pytest.mark.ros, pytest.mark.slow, pytest.mark.timeout(900),
+              pytest.mark.usefixtures('keep_torch_threads')]
 
 PAIRS = 20
 SIZE = (64, 48)

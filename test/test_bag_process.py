@@ -13,6 +13,7 @@ from test_bag_support import (
     FakeMatcher,
     fake_pipeline,
     humble_stereo_bag,
+    keep_torch_threads,  # noqa: F401 -- a fixture, used through pytestmark
     read_topic,
     stamp_ns,
     stereo_messages,
@@ -27,6 +28,8 @@ from acv_ros.bag_process import OutputTopics, build_pipeline, process_bag
 from acv_ros.bag_sample import write_sample
 from acv_ros.conversions import image_to_array
 from acv_ros.pipeline import PipelineConfig, StereoPipeline
+
+pytestmark = pytest.mark.usefixtures('keep_torch_threads')
 
 SIZE = (64, 48)
 PAIRS = 3
@@ -308,6 +311,7 @@ def test_interrupt_leaves_a_valid_partial_bag(tmp_path, signum):
     write_sample(source, pairs=6, size=SIZE)
     pipeline = StereoPipeline(_SignalAfter(2, signum), config=PipelineConfig())
     out = tmp_path / 'out'
+    before = signal.getsignal(signal.SIGINT)
     summary = process_bag(source, out, pipeline=pipeline, handle_signals=True)
     assert summary.interrupted and summary.processed == 2
     assert dict(summary.skipped) == {'not_read': 4}
@@ -316,7 +320,7 @@ def test_interrupt_leaves_a_valid_partial_bag(tmp_path, signum):
     lines = '\n'.join(summary.lines(out))
     assert 'interrupted at bag time 1700000000.' in lines and '2 of 6 left images' in lines
     assert len(read_topic(out, '/disparity')) == 2  # closed properly: readable
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    assert signal.getsignal(signal.SIGINT) is before
 
 
 def test_cli_interrupt_exit_code_and_summary(tmp_path, capsys, monkeypatch):

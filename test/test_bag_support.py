@@ -6,11 +6,12 @@ Imported by the other test modules (pytest puts this folder on ``sys.path``); it
 from __future__ import annotations
 
 import sqlite3
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pytest
 from rosbags.typesys import Stores, get_typestore
 
 from acv_core.session import StereoResult
@@ -162,3 +163,13 @@ def humble_stereo_bag(path: Path, topics: TopicNames, frames: int, **kwargs: Any
         for side, t, msg, msgtype in rows
     ])
     return [msg for side, _t, msg, _type in rows if side == 'left']
+
+
+@pytest.fixture
+def keep_torch_threads() -> Iterator[None]:
+    """Restore PyTorch's process-wide thread count after a test that sets it (threads=1)."""
+    import torch
+
+    threads = torch.get_num_threads()
+    yield
+    torch.set_num_threads(threads)

@@ -7,6 +7,7 @@ import argparse
 import cv2
 import numpy as np
 import pytest
+from test_bag_support import keep_torch_threads  # noqa: F401
 from test_node_support import make_random_weights
 
 from acv_ros import demo
@@ -46,6 +47,7 @@ def test_without_shipped_weights_an_untrained_network_is_announced(tmp_path, mon
 @pytest.mark.ros
 @pytest.mark.slow
 @pytest.mark.timeout(600)
+@pytest.mark.usefixtures('keep_torch_threads')
 def test_small_demo_end_to_end(tmp_path, capsys):
     weights = make_random_weights(tmp_path / 'w.safetensors', max_disparity_px=16)
     out = tmp_path / 'demo'
