@@ -115,27 +115,27 @@ def check_output(out: StereoOutput, height: int, width: int, requested: int) -> 
     assert torch.equal(out.valid, out.disparity <= requested)
 
 
-@pytest.mark.parametrize('requested', [16, 100, 192, 256])
-def test_fast_runs_at_non_multiple_sizes(fast_model: StereoNetwork, requested: int) -> None:
-    left, right = images(75, 150)
-    with torch.inference_mode():
-        out = run_network(fast_model, left, right, max_disparity_px=requested)
-    check_output(out, 75, 150, requested)
+@pytest.fixture(scope='module')
+def models(fast_model: StereoNetwork, acvnet_model: StereoNetwork) -> dict[str, StereoNetwork]:
+    return {'acvnet_fast': fast_model, 'acvnet': acvnet_model}
 
 
+@pytest.mark.parametrize('variant', VARIANTS)
 @pytest.mark.parametrize('requested', [16, 100, 192, 256])
-def test_acvnet_runs_at_non_multiple_sizes(acvnet_model: StereoNetwork, requested: int) -> None:
+def test_runs_at_non_multiple_sizes(
+    models: dict[str, StereoNetwork], variant: str, requested: int
+) -> None:
     left, right = images(75, 150)
     with torch.inference_mode():
-        out = run_network(acvnet_model, left, right, max_disparity_px=requested)
+        out = run_network(models[variant], left, right, max_disparity_px=requested)
     check_output(out, 75, 150, requested)
 
 
 @pytest.mark.parametrize('variant', VARIANTS)
 def test_disparities_above_the_requested_maximum_are_invalid(
-    variant: str, fast_model: StereoNetwork, acvnet_model: StereoNetwork
+    models: dict[str, StereoNetwork], variant: str
 ) -> None:
-    model = fast_model if variant == 'acvnet_fast' else acvnet_model
+    model = models[variant]
     left, right = images(64, 96, seed=3)
     with torch.inference_mode():
         out = run_network(model, left, right, max_disparity_px=16)
@@ -212,9 +212,9 @@ def test_run_network_rejects_train_mode_and_foreign_modules() -> None:
 
 @pytest.mark.parametrize('variant', VARIANTS)
 def test_forward_rejects_unpadded_sizes_and_bad_disparities(
-    variant: str, fast_model: StereoNetwork, acvnet_model: StereoNetwork
+    models: dict[str, StereoNetwork], variant: str
 ) -> None:
-    model = fast_model if variant == 'acvnet_fast' else acvnet_model
+    model = models[variant]
     with pytest.raises(InputError, match=f'multiples of {model.stride}'):
         model(torch.zeros(1, 3, 40, 64), torch.zeros(1, 3, 40, 64))
     left = torch.zeros(1, 3, 64, 64)
