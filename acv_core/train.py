@@ -1,0 +1,979 @@
+"""``acv-stereo train``: train a network on synthetic stereo scenes, resumable exactly.
+
+The recipe follows the paper (Xu et al., CVPR 2022, "Implementation details"), scaled to
+the compute at hand:
+
+* Smooth-L1 losses over pixels with ``0 < gt < max_disparity``, weighted as in the paper
+  (ACVNet-Fast: 0.5 on d_att, 1.0 on d; :data:`acv_core.models.LOSS_WEIGHTS`).
+* Adam with betas (0.9, 0.999), no weight decay.
+* Three stages, as the official schedule: ``attention`` (only the attention branch, loss
+  1.0 on d_att), ``refine`` (trunk and attention branch frozen, the rest trains) and
+  ``joint`` (everything). Each stage has its own step budget, a fresh optimiser, a short
+  warm-up, and the paper's learning-rate halvings at epochs 20, 32, 40, 48 and 56 of 64,
+  applied as the same fractions of the stage.
+* Data: :func:`acv_core.synthetic.generate_pair` scenes, generated in DataLoader worker
+  processes, random crops, asymmetric colour augmentation, vertical flips of both views
+  and right-image occlusion patches. Sample ``k`` of a run depends only on ``(seed, k)``,
+  so the data position is one integer.
+* Gradient accumulation for a larger effective batch.
+* A checkpoint (``last.pt`` in the run directory) every few minutes, on stop signals and
+  at the end, holding model, optimiser, schedule position, data position and RNG states:
+  a resumed run continues exactly as if never stopped. Loaded with
+  ``torch.load(weights_only=True)``.
+* Periodic validation on the fixed held-out set (:func:`acv_core.synthetic.validation_set`)
+  that logs EPE/D1/bad-N of d and the EPE of d_att, so the refinement's contribution is
+  visible; the best model is written as ``best.safetensors`` with the recipe and the
+  validation figures in its metadata. A CSV log (``log.csv``) and a tqdm progress bar.
+* ``torchrun --nproc-per-node N -m acv_core.cli train ...`` runs the same command with
+  DistributedDataParallel (gloo on CPU, nccl on CUDA). CUDA uses bf16 autocast where
+  supported. On CPU, bf16 autocast is used only where it is fast (AMX / AVX512-BF16) and
+  safe: bf16 backward of large 3D convolutions crashes some CPU builds of PyTorch, so the
+  1/2-resolution volume must stay small and a subprocess probe must survive one backward
+  at the training shape (:func:`resolve_training_precision`); otherwise fp32.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import csv
+import dataclasses
+import json
+import math
+import os
+import random
+import shutil
+import signal
+import subprocess
+import sys
+import time
+import warnings
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from types import FrameType
+from typing import Any, NamedTuple, cast
+
+import cv2
+import numpy as np
+import torch
+import torch.distributed as dist
+import torch.nn.functional as F
+from numpy.typing import NDArray
+from torch import Tensor, nn
+
+from acv_core import __version__
+from acv_core.blocks import StereoNetwork
+from acv_core.errors import DeviceError, InputError
+from acv_core.metrics import disparity_metrics
+from acv_core.session import IMAGENET_MEAN, IMAGENET_STD, cpu_has_fast_bf16, resolve_device
+from acv_core.synthetic import (
+    VALIDATION_SEED_BASE,
+    SceneConfig,
+    generate_pair,
+    training_seed,
+    validation_set,
+)
+
+__all__ = [
+    'CHECKPOINT_NAME',
+    'STAGE_KINDS',
+    'Stage',
+    'SyntheticStereoDataset',
+    'TrainConfig',
+    'bf16_volume_is_safe',
+    'configure_parser',
+    'learning_rate',
+    'parse_stages',
+    'probe_bf16_backward',
+    'resolve_training_precision',
+    'run',
+    'stage_loss_weights',
+    'stereo_loss',
+    'train',
+]
+
+#: Training stages: (attention_only, freeze_attention) flags of the network.
+STAGE_FLAGS: Mapping[str, tuple[bool, bool]] = {
+    'attention': (True, False),
+    'refine': (False, True),
+    'joint': (False, False),
+}
+STAGE_KINDS: tuple[str, ...] = tuple(STAGE_FLAGS)
+#: The paper halves the learning rate after epochs 20, 32, 40, 48 and 56 of 64.
+LR_MILESTONES: tuple[float, ...] = (20 / 64, 32 / 64, 40 / 64, 48 / 64, 56 / 64)
+LR_DECAY = 0.5
+ADAM_BETAS = (0.9, 0.999)
+CHECKPOINT_NAME = 'last.pt'
+BEST_WEIGHTS_NAME = 'best.safetensors'
+LOG_NAME = 'log.csv'
+CHECKPOINT_FORMAT = 1
+#: Largest per-sample 1/2-resolution volume (hypotheses x H/2 x W/2) whose bf16 backward
+#: is known to survive on CPU (a 192x384 crop: 6 x 96 x 192); 6 x 128 x 256 crashes.
+CPU_BF16_MAX_VOXELS = 6 * 96 * 192
+NUM_HYPOTHESES = 6
+PROBE_TIMEOUT_S = 300.0
+#: Generated scenes are this much larger than the crop (random crop position).
+CROP_MARGIN = 0.25
+LOG_COLUMNS = (
+    'time', 'step', 'stage', 'lr', 'loss', 'loss_d_att', 'loss_d', 'train_epe_att',
+    'train_epe', 'sec_per_step', 'val_epe', 'val_d1', 'val_bad1', 'val_bad2', 'val_bad3',
+    'val_epe_att', 'val_d1_att',
+)
+#: Config fields that must match to resume a run.
+_IDENTITY_FIELDS = (
+    'variant', 'max_disparity_px', 'stages', 'batch_size', 'accumulate', 'crop', 'lr',
+    'warmup_steps', 'seed', 'scene_max_disparity_px',
+)
+
+_PROBE_CODE = """
+import sys, torch
+b, h, w = (int(v) for v in sys.argv[1:4])
+torch.manual_seed(0)
+x = torch.randn(b, 64, 6, h, w, requires_grad=True)
+conv = torch.nn.Conv3d(64, 32, 3, padding=1, bias=False)
+down = torch.nn.Conv3d(32, 64, 3, stride=(1, 2, 2), padding=1, bias=False)
+up = torch.nn.ConvTranspose3d(64, 32, 3, stride=(1, 2, 2), padding=1,
+                              output_padding=(0, 1, 1), bias=False)
+with torch.autocast('cpu', dtype=torch.bfloat16):
+    y = up(down(conv(x)))
+y.float().square().mean().backward()
+print('ok')
+"""
+
+
+class Stage(NamedTuple):
+    """One training stage: its kind (:data:`STAGE_KINDS`) and its optimizer steps."""
+
+    kind: str
+    steps: int
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything that defines a training run (stored in its checkpoints)."""
+
+    run_dir: str
+    variant: str = 'acvnet_fast'
+    max_disparity_px: int = 192
+    scene_max_disparity_px: float = 192.0
+    stages: tuple[Stage, ...] = (Stage('attention', 500), Stage('refine', 250),
+                                 Stage('joint', 30000))
+    batch_size: int = 4
+    accumulate: int = 2
+    crop: tuple[int, int] = (128, 256)
+    lr: float = 1e-3
+    warmup_steps: int = 50
+    seed: int = 0
+    workers: int = 1
+    device: str = 'auto'
+    precision: str = 'auto'
+    threads: int | None = None
+    checkpoint_minutes: float = 5.0
+    validate_every: int = 100
+    val_pairs: int = 16
+    val_size: tuple[int, int] = (256, 512)
+    log_every: int = 10
+    stop_at_step: int | None = None
+    time_limit_minutes: float | None = None
+    progress: bool = True
+
+    def total_steps(self) -> int:
+        return sum(stage.steps for stage in self.stages)
+
+    def identity(self) -> dict[str, Any]:
+        """The fields a resumed run must share, as plain JSON types."""
+        plain = json.loads(json.dumps(dataclasses.asdict(self)))
+        return {name: plain[name] for name in _IDENTITY_FIELDS}
+
+    def validate(self) -> None:
+        if not self.stages:
+            raise InputError('stages: at least one stage is needed')
+        for stage in self.stages:
+            if stage.kind not in STAGE_FLAGS:
+                raise InputError(f'unknown stage {stage.kind!r}; expected one of {STAGE_KINDS}')
+            if stage.steps < 1:
+                raise InputError(f'stage {stage.kind}: steps must be >= 1, got {stage.steps}')
+        if self.batch_size < 1 or self.accumulate < 1:
+            raise InputError('batch size and accumulation must be >= 1, got '
+                             f'{self.batch_size} and {self.accumulate}')
+        for name, (h, w) in (('crop', self.crop), ('val-size', self.val_size)):
+            if h < 32 or w < 32 or h % 32 or w % 32:
+                raise InputError(f'{name}: H and W must be multiples of 32 (>= 32), got {h}x{w}')
+        if not self.lr > 0:
+            raise InputError(f'lr must be > 0, got {self.lr}')
+        if self.workers < 0:
+            raise InputError(f'workers must be >= 0, got {self.workers}')
+        if self.val_pairs < 0 or self.validate_every < 1:
+            raise InputError('val-pairs must be >= 0 and validate-every >= 1')
+
+
+# --------------------------------------------------------------------------------------
+# Schedule and losses
+
+
+def parse_stages(text: str) -> tuple[Stage, ...]:
+    """``'attention=800,refine=400,joint=16000'`` -> stages."""
+    stages = []
+    for item in text.split(','):
+        kind, sep, steps = item.strip().partition('=')
+        if not sep or not steps.strip().isdigit():
+            raise InputError(f'stages: expected KIND=STEPS[,KIND=STEPS...], got {text!r}')
+        stages.append(Stage(kind.strip(), int(steps)))
+    return tuple(stages)
+
+
+def stage_at(stages: Sequence[Stage], step: int) -> tuple[int, int]:
+    """(stage index, step within the stage) of global optimizer step ``step``."""
+    start = 0
+    for index, stage in enumerate(stages):
+        if step < start + stage.steps:
+            return index, step - start
+        start += stage.steps
+    return len(stages) - 1, stages[-1].steps
+
+
+def learning_rate(stages: Sequence[Stage], step: int, base_lr: float, warmup_steps: int) -> float:
+    """Learning rate of global step ``step``: linear warm-up at each stage's start, then
+    halvings at :data:`LR_MILESTONES` fractions of the stage."""
+    index, local = stage_at(stages, step)
+    length = stages[index].steps
+    lr = base_lr * LR_DECAY ** sum(local >= round(m * length) for m in LR_MILESTONES)
+    warmup = min(warmup_steps, length // 4)
+    if local < warmup:
+        lr *= (local + 1) / (warmup + 1)
+    return lr
+
+
+def stage_loss_weights(variant: str, kind: str) -> dict[str, float]:
+    """Loss weight of each training output in a stage (paper and official schedule)."""
+    from acv_core.models import ATTENTION_ONLY_LOSS_WEIGHTS, LOSS_WEIGHTS
+
+    if kind not in STAGE_FLAGS:
+        raise InputError(f'unknown stage {kind!r}; expected one of {STAGE_KINDS}')
+    if kind == 'attention':
+        return dict(ATTENTION_ONLY_LOSS_WEIGHTS)
+    full = dict(LOSS_WEIGHTS[variant])
+    if kind == 'refine':
+        full.pop('d_att')
+    return full
+
+
+def stereo_loss(output: Any, gt: Tensor, weights: Mapping[str, float], max_disparity_px: float,
+                ) -> tuple[Tensor, dict[str, float]]:
+    """Weighted Smooth-L1 (beta 1, mean) over pixels with ``0 < gt < max_disparity_px``.
+
+    Returns the loss and, per output, its unweighted loss and EPE on those pixels.
+    """
+    mask = (gt > 0) & (gt < max_disparity_px)
+    total = gt.new_zeros(())
+    parts: dict[str, float] = {}
+    for name, weight in weights.items():
+        pred = getattr(output, name)
+        if pred is None:
+            raise InputError(f'the network gave no {name!r} in this stage')
+        pred = pred.float()
+        if not bool(mask.any()):
+            total = total + 0.0 * pred.sum()
+            continue
+        loss = F.smooth_l1_loss(pred[mask], gt[mask], reduction='mean', beta=1.0)
+        total = total + weight * loss
+        parts[f'loss_{name}'] = float(loss.detach())
+        parts[f'epe_{name}'] = float((pred.detach()[mask] - gt[mask]).abs().mean())
+    return total, parts
+
+
+# --------------------------------------------------------------------------------------
+# Precision guard
+
+
+def bf16_volume_is_safe(crop: tuple[int, int]) -> bool:
+    """Whether the per-sample 1/2-resolution volume is small enough for CPU bf16 backward."""
+    return NUM_HYPOTHESES * (crop[0] // 2) * (crop[1] // 2) <= CPU_BF16_MAX_VOXELS
+
+
+def probe_bf16_backward(batch: int, crop: tuple[int, int], *, code: str = _PROBE_CODE,
+                        timeout_s: float = PROBE_TIMEOUT_S) -> bool:
+    """Run one bf16 backward of 3D convolutions at the training shape in a subprocess.
+
+    A crash (e.g. a segmentation fault), an error or a timeout means bf16 is unsafe.
+    """
+    args = [sys.executable, '-c', code, str(batch), str(crop[0] // 2), str(crop[1] // 2)]
+    env = dict(os.environ, OMP_NUM_THREADS='1')
+    try:
+        done = subprocess.run(args, capture_output=True, timeout=timeout_s, env=env, check=False)
+    except (subprocess.TimeoutExpired, OSError):
+        return False
+    return done.returncode == 0
+
+
+def resolve_training_precision(precision: str, device: torch.device, *, batch: int,
+                               crop: tuple[int, int]) -> str:
+    """``'fp32'`` or ``'bf16'`` for training (see the module docstring for the rules)."""
+    name = precision.strip().lower()
+    if name not in ('auto', 'fp32', 'bf16'):
+        raise InputError(f"training precision must be 'auto', 'fp32' or 'bf16', got {precision!r}"
+                         ' (fp16 would need loss scaling)')
+    if name == 'fp32':
+        return 'fp32'
+    if device.type == 'cuda':
+        if torch.cuda.is_bf16_supported():
+            return 'bf16'
+        if name == 'bf16':
+            raise DeviceError(f'bf16 is not supported by {device}')
+        return 'fp32'
+    if name == 'auto' and not cpu_has_fast_bf16():
+        return 'fp32'
+    if name == 'bf16' and not cpu_has_fast_bf16():
+        warnings.warn('this CPU has no native bf16 (AMX / AVX512-BF16): bf16 training will be '
+                      'far slower than fp32', stacklevel=2)
+    if not bf16_volume_is_safe(crop):
+        warnings.warn(f'bf16 backward of the {crop[0]}x{crop[1]} crop volume is known to crash '
+                      'on CPU: training in fp32', stacklevel=2)
+        return 'fp32'
+    if not probe_bf16_backward(batch, crop):
+        warnings.warn('a bf16 backward probe at the training shape failed: training in fp32',
+                      stacklevel=2)
+        return 'fp32'
+    return 'bf16'
+
+
+# --------------------------------------------------------------------------------------
+# Data
+
+_MEAN = np.asarray(IMAGENET_MEAN, np.float32)
+_STD = np.asarray(IMAGENET_STD, np.float32)
+
+
+def normalise_image(image: NDArray[np.uint8]) -> Tensor:
+    """uint8 (H, W, 3) RGB -> normalised float32 (3, H, W), as the official code."""
+    x = (image.astype(np.float32) / 255.0 - _MEAN) / _STD
+    return torch.from_numpy(np.ascontiguousarray(x.transpose(2, 0, 1)))
+
+
+def _colour_jitter(rng: np.random.Generator, image: NDArray[np.float32],
+                   params: tuple[float, float, float, float]) -> NDArray[np.float32]:
+    brightness, contrast, saturation, gamma = params
+    grey = image.mean(axis=2, keepdims=True)
+    out = grey + saturation * (image - grey)
+    mean = float(out.mean())
+    out = mean + contrast * (out - mean)
+    out = np.clip(out * brightness, 0.0, 1.0)
+    return np.asarray(np.power(out, gamma), dtype=np.float32)
+
+
+def _jitter_params(rng: np.random.Generator) -> tuple[float, float, float, float]:
+    return (float(rng.uniform(0.7, 1.3)), float(rng.uniform(0.7, 1.3)),
+            float(rng.uniform(0.5, 1.5)), float(rng.uniform(0.8, 1.25)))
+
+
+def augment_pair(rng: np.random.Generator, left: NDArray[np.uint8], right: NDArray[np.uint8],
+                 disparity: NDArray[np.float32], crop: tuple[int, int],
+                 ) -> tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.float32]]:
+    """Random crop, colour jitter (asymmetric 20 % of the time), vertical flip of both views
+    and right-image occlusion patches. Images come back as float32 in [0, 1]."""
+    h, w = crop
+    y0 = int(rng.integers(0, left.shape[0] - h + 1))
+    x0 = int(rng.integers(0, left.shape[1] - w + 1))
+    lf = left[y0:y0 + h, x0:x0 + w].astype(np.float32) / 255.0
+    rf = right[y0:y0 + h, x0:x0 + w].astype(np.float32) / 255.0
+    gt = disparity[y0:y0 + h, x0:x0 + w]
+    if rng.random() < 0.8:
+        params = _jitter_params(rng)
+        lf = _colour_jitter(rng, lf, params)
+        rf = _colour_jitter(rng, rf, params)
+    else:
+        lf = _colour_jitter(rng, lf, _jitter_params(rng))
+        rf = _colour_jitter(rng, rf, _jitter_params(rng))
+    if rng.random() < 0.5:
+        lf, rf, gt = lf[::-1], rf[::-1], gt[::-1]
+    if rng.random() < 0.5:
+        fill = rf.reshape(-1, 3).mean(axis=0)
+        rf = rf.copy()
+        for _ in range(int(rng.integers(1, 3))):
+            ph = int(rng.integers(h // 10, h // 3 + 1))
+            pw = int(rng.integers(w // 10, w // 3 + 1))
+            py = int(rng.integers(0, h - ph + 1))
+            px = int(rng.integers(0, w - pw + 1))
+            rf[py:py + ph, px:px + pw] = fill
+    return (np.ascontiguousarray(lf), np.ascontiguousarray(rf),
+            np.ascontiguousarray(gt, dtype=np.float32))
+
+
+class SyntheticStereoDataset(torch.utils.data.Dataset[tuple[Tensor, Tensor, Tensor]]):
+    """Training sample ``k``: a scene of seed ``training_seed(seed, k)``, augmented with
+    the same seed; (left, right) normalised (3, H, W) and the disparity (H, W)."""
+
+    def __init__(self, *, seed: int, crop: tuple[int, int], max_disparity_px: float,
+                 config: SceneConfig | None = None) -> None:
+        self.seed = seed
+        self.crop = crop
+        self.max_disparity_px = max_disparity_px
+        self.config = SceneConfig.training() if config is None else config
+
+    def __len__(self) -> int:
+        return VALIDATION_SEED_BASE  # effectively endless; the sampler picks indices
+
+    def __getitem__(self, index: int) -> tuple[Tensor, Tensor, Tensor]:
+        seed = training_seed(self.seed, index)
+        h = self.crop[0] + round(self.crop[0] * CROP_MARGIN)
+        w = self.crop[1] + round(self.crop[1] * CROP_MARGIN)
+        pair = generate_pair(seed, height=h, width=w, max_disparity_px=self.max_disparity_px,
+                             config=self.config)
+        rng = np.random.default_rng([seed, 1])
+        lf, rf, gt = augment_pair(rng, pair.left, pair.right, pair.disparity, self.crop)
+        mean, std = _MEAN, _STD
+        left = torch.from_numpy(np.ascontiguousarray(((lf - mean) / std).transpose(2, 0, 1)))
+        right = torch.from_numpy(np.ascontiguousarray(((rf - mean) / std).transpose(2, 0, 1)))
+        return left, right, torch.from_numpy(gt)
+
+
+class _IndexStream(torch.utils.data.Sampler[int]):
+    """Endless sample indices of one process from a global position: micro-batch ``n`` of
+    rank ``r`` takes ``start + (n * world + r) * batch + j``, ``j < batch``."""
+
+    def __init__(self, *, start: int, rank: int, world: int, batch: int) -> None:
+        self.start, self.rank, self.world, self.batch = start, rank, world, batch
+
+    def __iter__(self) -> Iterator[int]:
+        n = 0
+        while True:
+            base = self.start + (n * self.world + self.rank) * self.batch
+            yield from range(base, base + self.batch)
+            n += 1
+
+    def __len__(self) -> int:
+        return VALIDATION_SEED_BASE
+
+
+def _worker_init(_worker_id: int) -> None:
+    cv2.setNumThreads(1)
+    torch.set_num_threads(1)
+
+
+def _loader(cfg: TrainConfig, *, start: int, rank: int, world: int,
+            pin: bool) -> Iterator[tuple[Tensor, Tensor, Tensor]]:
+    dataset = SyntheticStereoDataset(seed=cfg.seed, crop=cfg.crop,
+                                     max_disparity_px=cfg.scene_max_disparity_px)
+    sampler = _IndexStream(start=start, rank=rank, world=world, batch=cfg.batch_size)
+    loader = torch.utils.data.DataLoader(
+        dataset, batch_size=cfg.batch_size, sampler=sampler, num_workers=cfg.workers,
+        pin_memory=pin, worker_init_fn=_worker_init if cfg.workers else None,
+        prefetch_factor=2 if cfg.workers else None, persistent_workers=cfg.workers > 0,
+        # Forked workers can inherit OpenCV / OpenMP thread pools mid-use and hang.
+        multiprocessing_context='spawn' if cfg.workers else None,
+        generator=torch.Generator().manual_seed(cfg.seed))
+    return iter(loader)
+
+
+# --------------------------------------------------------------------------------------
+# Checkpoints
+
+
+def _rng_state() -> dict[str, Any]:
+    np_state = cast(tuple[Any, ...], np.random.get_state())
+    return {
+        'torch': torch.get_rng_state(),
+        'cuda': torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
+        'numpy': [np_state[0], torch.from_numpy(np.asarray(np_state[1], np.int64)),
+                  int(np_state[2]), int(np_state[3]), float(np_state[4])],
+        'python': random.getstate(),
+    }
+
+
+def _set_rng_state(state: Mapping[str, Any]) -> None:
+    torch.set_rng_state(state['torch'])
+    if state['cuda'] and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(list(state['cuda']))
+    kind, keys, pos, has_gauss, cached = state['numpy']
+    np.random.set_state((kind, keys.numpy().astype(np.uint32), pos, has_gauss, cached))
+    version, internal, gauss = state['python']
+    random.setstate((version, tuple(internal), gauss))
+
+
+def _atomic_save(obj: Any, path: Path) -> None:
+    tmp = path.with_name(path.name + '.tmp')
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path: Path) -> dict[str, Any]:
+    """A training checkpoint (plain types and tensors only: ``weights_only=True``)."""
+    try:
+        state: dict[str, Any] = torch.load(path, map_location='cpu', weights_only=True)
+    except Exception as exc:
+        raise InputError(f'{path}: not a readable training checkpoint ({exc})') from None
+    if state.get('format') != CHECKPOINT_FORMAT:
+        raise InputError(f'{path}: unknown checkpoint format {state.get("format")!r}')
+    return state
+
+
+# --------------------------------------------------------------------------------------
+# Validation
+
+
+def _unwrap(model: nn.Module) -> nn.Module:
+    inner = getattr(model, 'module', model)
+    assert isinstance(inner, nn.Module)
+    return inner
+
+
+def _stage_flags(net: nn.Module) -> tuple[bool, bool]:
+    stereo = cast(StereoNetwork, net)
+    return bool(stereo.attention_only), bool(stereo.freeze_attention)
+
+
+def _set_stage_flags(net: nn.Module, flags: tuple[bool, bool]) -> None:
+    """Set the network's ``attention_only`` / ``freeze_attention`` training-stage flags."""
+    stereo = cast(StereoNetwork, net)
+    stereo.attention_only, stereo.freeze_attention = flags
+
+
+@torch.no_grad()
+def validate(model: nn.Module, pairs: Sequence[Any], *, device: torch.device,
+             autocast: Callable[[], contextlib.AbstractContextManager[Any]], stage: str,
+             max_disparity_px: int) -> dict[str, float]:
+    """Metrics of d and d_att over the validation pairs, with running BN statistics.
+
+    The network is put in eval mode and only its own ``training`` flag is raised, so its
+    heads return every prediction while every BatchNorm uses its running statistics.
+    """
+    net = _unwrap(model)
+    was_training = net.training
+    flags = _stage_flags(net)
+    net.eval()
+    net.training = True
+    _set_stage_flags(net, (stage == 'attention', False))
+    preds: dict[str, list[NDArray[np.float32]]] = {'d': [], 'd_att': []}
+    gts: list[NDArray[np.float32]] = []
+    try:
+        for pair in pairs:
+            left = normalise_image(pair.left)[None].to(device)
+            right = normalise_image(pair.right)[None].to(device)
+            with autocast():
+                out = net(left, right, max_disparity_px=max_disparity_px)
+            for name, collected in preds.items():
+                value = getattr(out, name, None)
+                if value is not None:
+                    collected.append(value[0].float().cpu().numpy())
+            gts.append(pair.disparity)
+    finally:
+        net.train(was_training)
+        _set_stage_flags(net, flags)
+    gt = np.stack(gts)
+    figures: dict[str, float] = {}
+    if preds['d']:
+        for key, value in disparity_metrics(np.stack(preds['d']), gt).items():
+            figures[f'val_{key}'] = value
+    if preds['d_att']:
+        att = disparity_metrics(np.stack(preds['d_att']), gt)
+        figures['val_epe_att'] = att['epe']
+        figures['val_d1_att'] = att['d1']
+    return figures
+
+
+# --------------------------------------------------------------------------------------
+# The run
+
+
+class _Logger:
+    """The CSV log; on resume, rows after the checkpoint's step are dropped."""
+
+    def __init__(self, path: Path, *, resume_step: int | None) -> None:
+        self.path = path
+        rows: list[dict[str, str]] = []
+        if resume_step is not None and path.exists():
+            with path.open(newline='') as fh:
+                rows = [r for r in csv.DictReader(fh) if int(r['step']) <= resume_step]
+        with path.open('w', newline='') as fh:
+            writer = csv.DictWriter(fh, LOG_COLUMNS)
+            writer.writeheader()
+            writer.writerows(rows)
+
+    def write(self, row: Mapping[str, Any]) -> None:
+        with self.path.open('a', newline='') as fh:
+            out = {k: (f'{v:.6g}' if isinstance(v, float) else v) for k, v in row.items()}
+            csv.DictWriter(fh, LOG_COLUMNS).writerow(out)
+
+
+class _Stopper:
+    """Turns SIGINT / SIGTERM into a stop request at the next step boundary."""
+
+    def __init__(self) -> None:
+        self.requested = False
+        self._previous: dict[int, Any] = {}
+
+    def _handle(self, signum: int, _frame: FrameType | None) -> None:
+        self.requested = True
+
+    def __enter__(self) -> _Stopper:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            with contextlib.suppress(ValueError):  # not the main thread
+                self._previous[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+
+
+@dataclass
+class TrainResult:
+    """Where a call of :func:`train` ended."""
+
+    step: int
+    samples: int
+    finished: bool
+    best: dict[str, Any]
+    precision: str
+    last_validation: dict[str, float]
+
+
+def _metadata(cfg: TrainConfig, *, step: int, samples: int, stage: str,
+              figures: Mapping[str, float], precision: str) -> Any:
+    from acv_core.weights import WeightsMetadata
+
+    recipe = {
+        'stages': ','.join(f'{s.kind}={s.steps}' for s in cfg.stages),
+        'batch': f'{cfg.batch_size}x{cfg.accumulate} per process', 'crop': cfg.crop,
+        'lr': cfg.lr, 'warmup_steps': cfg.warmup_steps, 'optimizer': 'Adam(0.9, 0.999)',
+        'lr_halvings_at_stage_fraction': [round(m, 4) for m in LR_MILESTONES],
+        'loss': 'SmoothL1, weights ' + json.dumps(
+            {k: stage_loss_weights(cfg.variant, k) for k in STAGE_KINDS}),
+        'precision': precision, 'seed': cfg.seed,
+        'scene_max_disparity_px': cfg.scene_max_disparity_px,
+    }
+    extra = {
+        'recipe': json.dumps(recipe),
+        'iterations': str(step),
+        'samples': str(samples),
+        'stage': stage,
+        'validation_set': (f'acv_core.synthetic.validation_set({cfg.val_pairs}, '
+                           f'height={cfg.val_size[0]}, width={cfg.val_size[1]}, '
+                           f'max_disparity_px={cfg.max_disparity_px})'),
+        'acv_core_version': __version__,
+    }
+    extra.update({k: f'{v:.4f}' for k, v in figures.items()})
+    return WeightsMetadata(
+        variant=cfg.variant, max_disparity_px=cfg.max_disparity_px,
+        training_data='synthetic layered 2.5D scenes (acv_core.synthetic, SceneConfig.training)',
+        version=f'synthetic-step{step}', extra=extra)
+
+
+def _now() -> str:
+    return time.strftime('%Y-%m-%dT%H:%M:%S')
+
+
+def _distributed() -> tuple[int, int, int]:
+    world = int(os.environ.get('WORLD_SIZE', '1'))
+    rank = int(os.environ.get('RANK', '0'))
+    local = int(os.environ.get('LOCAL_RANK', '0'))
+    return rank, world, local
+
+
+def train(cfg: TrainConfig, *, model: nn.Module | None = None) -> TrainResult:
+    """Train (or resume) the run in ``cfg.run_dir``; see the module docstring."""
+    cfg.validate()
+    rank, world, local_rank = _distributed()
+    device = resolve_device(cfg.device)
+    if world > 1 and not dist.is_initialized():
+        if device.type == 'cuda':
+            device = torch.device('cuda', local_rank)
+            torch.cuda.set_device(device)
+        dist.init_process_group(backend='nccl' if device.type == 'cuda' else 'gloo')
+    if cfg.threads is not None:
+        torch.set_num_threads(cfg.threads)
+    if device.type == 'cuda':
+        torch.backends.cudnn.benchmark = True
+    precision = resolve_training_precision(cfg.precision, device, batch=cfg.batch_size,
+                                           crop=cfg.crop)
+    run_dir = Path(cfg.run_dir)
+    main = rank == 0
+    if main:
+        run_dir.mkdir(parents=True, exist_ok=True)
+
+    if model is None:
+        from acv_core.models import build_model
+
+        model = build_model(cfg.variant, max_disparity_px=cfg.max_disparity_px)
+    model.to(device)
+    ckpt_path = run_dir / CHECKPOINT_NAME
+    step = samples = 0
+    optimizer_stage = -1
+    optimizer_state: Any = None
+    best: dict[str, Any] = {'val_epe': math.inf, 'step': -1}
+    resumed = ckpt_path.exists()
+    if resumed:
+        state = load_checkpoint(ckpt_path)
+        if state['config'] != cfg.identity():
+            diff = [k for k in _IDENTITY_FIELDS if state['config'].get(k) != cfg.identity()[k]]
+            raise InputError(f'{ckpt_path}: the run there differs in {", ".join(diff)}; '
+                             'use another --run-dir or the same settings')
+        model.load_state_dict(state['model'])
+        step, samples = int(state['step']), int(state['samples'])
+        optimizer_stage, optimizer_state = int(state['optimizer_stage']), state['optimizer']
+        best = dict(state['best'])
+        _set_rng_state(state['rng'])
+    logger = _Logger(run_dir / LOG_NAME, resume_step=step if resumed else None) if main else None
+    def autocast() -> contextlib.AbstractContextManager[Any]:
+        if precision == 'bf16':
+            return torch.autocast(device_type=device.type, dtype=torch.bfloat16)
+        return contextlib.nullcontext()
+    val_pairs = (validation_set(cfg.val_pairs, height=cfg.val_size[0], width=cfg.val_size[1],
+                                max_disparity_px=float(cfg.max_disparity_px))
+                 if main and cfg.val_pairs else [])
+    total = cfg.total_steps()
+    data = _loader(cfg, start=samples, rank=rank, world=world, pin=device.type == 'cuda')
+    per_step = cfg.batch_size * cfg.accumulate * world
+
+    progress = None
+    if main and cfg.progress:
+        from tqdm import tqdm
+
+        progress = tqdm(total=total, initial=step, unit='step', dynamic_ncols=True,
+                        mininterval=1.0 if sys.stderr.isatty() else 60.0, file=sys.stderr)
+    net: nn.Module = model
+    optimizer: torch.optim.Optimizer | None = None
+    current_stage = -1
+    last_ckpt = time.monotonic()
+    started = time.monotonic()
+    window: list[dict[str, float]] = []
+    window_start = time.monotonic()
+    last_val: dict[str, float] = {}
+
+    def save() -> None:
+        if not main or optimizer is None:
+            return
+        _atomic_save({
+            'format': CHECKPOINT_FORMAT, 'config': cfg.identity(), 'step': step,
+            'samples': samples, 'optimizer_stage': current_stage,
+            'model': _unwrap(net).state_dict(), 'optimizer': optimizer.state_dict(),
+            'best': best, 'rng': _rng_state(),
+        }, ckpt_path)
+
+    def run_validation(kind: str) -> None:
+        nonlocal best, last_val
+        if not main or not val_pairs:
+            return
+        figures = validate(net, val_pairs, device=device, autocast=autocast, stage=kind,
+                           max_disparity_px=cfg.max_disparity_px)
+        last_val = figures
+        assert logger is not None
+        logger.write({'time': _now(), 'step': step, 'stage': kind, **figures})
+        epe = figures.get('val_epe')
+        if kind != 'attention' and epe is not None and epe < best['val_epe']:
+            best = {'val_epe': float(epe), 'step': step,
+                    **{k: float(v) for k, v in figures.items()}}
+            from acv_core.weights import save_weights
+
+            save_weights(run_dir / BEST_WEIGHTS_NAME, _unwrap(net),
+                         _metadata(cfg, step=step, samples=samples, stage=kind,
+                                   figures=figures, precision=precision))
+        if progress is not None:
+            progress.write(f'step {step} [{kind}] validation: ' + ', '.join(
+                f'{k}={v:.3f}' for k, v in figures.items()))
+
+    stopped = False
+    with _Stopper() as stopper:
+        while step < total:
+            stage_index, _ = stage_at(cfg.stages, step)
+            kind = cfg.stages[stage_index].kind
+            if stage_index != current_stage:
+                inner = _unwrap(net)
+                _set_stage_flags(inner, STAGE_FLAGS[kind])
+                inner.train()
+                net = inner
+                if world > 1:
+                    net = nn.parallel.DistributedDataParallel(
+                        inner, device_ids=[device.index] if device.type == 'cuda' else None,
+                        find_unused_parameters=True)
+                optimizer = torch.optim.Adam(inner.parameters(), lr=cfg.lr, betas=ADAM_BETAS)
+                if optimizer_stage == stage_index and optimizer_state is not None:
+                    optimizer.load_state_dict(optimizer_state)
+                optimizer_state = None
+                current_stage = stage_index
+                weights = stage_loss_weights(cfg.variant, kind)
+            assert optimizer is not None
+            lr = learning_rate(cfg.stages, step, cfg.lr, cfg.warmup_steps)
+            for group in optimizer.param_groups:
+                group['lr'] = lr
+            optimizer.zero_grad(set_to_none=True)
+            parts_sum: dict[str, float] = {}
+            loss_sum = 0.0
+            for micro in range(cfg.accumulate):
+                left, right, gt = (t.to(device, non_blocking=True) for t in next(data))
+                sync = (net.no_sync() if isinstance(net, nn.parallel.DistributedDataParallel)
+                        and micro < cfg.accumulate - 1 else contextlib.nullcontext())
+                with sync:
+                    with autocast():
+                        out = net(left, right)
+                    loss, parts = stereo_loss(out, gt, weights, cfg.max_disparity_px)
+                    loss.div(cfg.accumulate).backward()  # type: ignore[no-untyped-call]
+                loss_sum += float(loss.detach()) / cfg.accumulate
+                for key, value in parts.items():
+                    parts_sum[key] = parts_sum.get(key, 0.0) + value / cfg.accumulate
+            optimizer.step()
+            step += 1
+            samples += per_step
+            window.append({'loss': loss_sum, **parts_sum})
+            if progress is not None:
+                progress.update(1)
+                progress.set_postfix(stage=kind, loss=f'{loss_sum:.3f}', lr=f'{lr:.2g}',
+                                     refresh=False)
+            if main and (step % cfg.log_every == 0 or step == total):
+                assert logger is not None
+                now = time.monotonic()
+                mean = {k: sum(w.get(k, 0.0) for w in window) / len(window)
+                        for k in window[-1]}
+                logger.write({
+                    'time': _now(), 'step': step, 'stage': kind, 'lr': lr,
+                    'loss': mean['loss'], 'loss_d_att': mean.get('loss_d_att', ''),
+                    'loss_d': mean.get('loss_d', ''), 'train_epe_att': mean.get('epe_d_att', ''),
+                    'train_epe': mean.get('epe_d', ''),
+                    'sec_per_step': (now - window_start) / len(window),
+                })
+                window, window_start = [], now
+            if step % cfg.validate_every == 0 or step == total:
+                run_validation(kind)
+            stop = stopper.requested
+            if cfg.stop_at_step is not None and step >= cfg.stop_at_step:
+                stop = True
+            if cfg.time_limit_minutes is not None and (
+                    time.monotonic() - started) / 60.0 >= cfg.time_limit_minutes:
+                stop = True
+            if world > 1:
+                flag = torch.tensor([1.0 if stop else 0.0], device=device)
+                dist.all_reduce(flag)
+                stop = bool(flag.item() > 0)
+            stage_done = stage_at(cfg.stages, step)[0] != stage_index
+            if stop or stage_done or step == total or (
+                    time.monotonic() - last_ckpt) / 60.0 >= cfg.checkpoint_minutes:
+                save()
+                last_ckpt = time.monotonic()
+            if stop:
+                stopped = True
+                break
+    if progress is not None:
+        progress.close()
+    if world > 1:
+        dist.barrier()
+    del data
+    return TrainResult(step=step, samples=samples, finished=not stopped and step >= total,
+                       best=best, precision=precision, last_validation=last_val)
+
+
+# --------------------------------------------------------------------------------------
+# Command line
+
+
+def _size(text: str) -> tuple[int, int]:
+    h, sep, w = text.lower().partition('x')
+    if not sep or not h.isdigit() or not w.isdigit():
+        raise argparse.ArgumentTypeError(f'expected HxW, e.g. 128x256, got {text!r}')
+    return int(h), int(w)
+
+
+def configure_parser(parser: argparse.ArgumentParser) -> None:
+    d = TrainConfig(run_dir='')
+    parser.add_argument('--run-dir', type=Path, required=True,
+                        help='run directory: checkpoint (resumed if present), log, best weights')
+    parser.add_argument('--model', dest='variant', choices=('acvnet_fast', 'acvnet'),
+                        default=d.variant, help='network variant (default: %(default)s)')
+    parser.add_argument('--max-disparity', type=int, default=d.max_disparity_px, metavar='PX',
+                        help='network max disparity (default: %(default)s)')
+    parser.add_argument('--scene-max-disparity', type=float, default=None, metavar='PX',
+                        help='largest disparity of the training scenes (default: --max-disparity)')
+    parser.add_argument('--stages', type=parse_stages,
+                        default=','.join(f'{s.kind}={s.steps}' for s in d.stages),
+                        help='KIND=STEPS,... with KIND in attention, refine, joint '
+                             '(default: %(default)s)')
+    parser.add_argument('--batch-size', type=int, default=d.batch_size,
+                        help='samples per micro-batch and process (default: %(default)s)')
+    parser.add_argument('--accumulate', type=int, default=d.accumulate,
+                        help='micro-batches per optimizer step (default: %(default)s)')
+    parser.add_argument('--crop', type=_size, default='x'.join(map(str, d.crop)),
+                        help='training crop HxW, multiples of 32 (default: %(default)s)')
+    parser.add_argument('--lr', type=float, default=d.lr, help='peak learning rate')
+    parser.add_argument('--warmup-steps', type=int, default=d.warmup_steps,
+                        help='linear warm-up steps at the start of each stage')
+    parser.add_argument('--seed', type=int, default=d.seed, help='data and init seed')
+    parser.add_argument('--workers', type=int, default=d.workers,
+                        help='DataLoader worker processes generating scenes (default: 1)')
+    parser.add_argument('--device', default=d.device, help="'auto', 'cpu', 'cuda' or 'cuda:N'")
+    parser.add_argument('--precision', choices=('auto', 'fp32', 'bf16'), default=d.precision,
+                        help='autocast precision (auto: bf16 on CUDA and where safe on CPU)')
+    parser.add_argument('--threads', type=int, default=None, help='torch CPU threads')
+    parser.add_argument('--checkpoint-minutes', type=float, default=d.checkpoint_minutes,
+                        help='checkpoint interval (default: %(default)s)')
+    parser.add_argument('--validate-every', type=int, default=d.validate_every,
+                        help='steps between validations (default: %(default)s)')
+    parser.add_argument('--val-pairs', type=int, default=d.val_pairs,
+                        help='held-out synthetic validation pairs (default: %(default)s)')
+    parser.add_argument('--val-size', type=_size, default='x'.join(map(str, d.val_size)),
+                        help='validation image size HxW (default: %(default)s)')
+    parser.add_argument('--log-every', type=int, default=d.log_every,
+                        help='steps per CSV log row (default: %(default)s)')
+    parser.add_argument('--stop-at-step', type=int, default=None,
+                        help='checkpoint and stop once this global step is reached')
+    parser.add_argument('--time-limit', type=float, default=None, metavar='MINUTES',
+                        help='checkpoint and stop after this many minutes')
+    parser.add_argument('--no-progress', action='store_true', help='no progress bar')
+    parser.add_argument('--export-best', type=Path, default=None, metavar='PATH',
+                        help="do not train: copy the run's best weights (with metadata) to PATH")
+
+
+def config_from_args(args: argparse.Namespace) -> TrainConfig:
+    crop = args.crop if isinstance(args.crop, tuple) else _size(args.crop)
+    val_size = args.val_size if isinstance(args.val_size, tuple) else _size(args.val_size)
+    stages = args.stages if isinstance(args.stages, tuple) else parse_stages(args.stages)
+    scene_max = (float(args.max_disparity) if args.scene_max_disparity is None
+                 else float(args.scene_max_disparity))
+    return TrainConfig(
+        run_dir=str(args.run_dir), variant=args.variant, max_disparity_px=args.max_disparity,
+        scene_max_disparity_px=scene_max, stages=stages, batch_size=args.batch_size,
+        accumulate=args.accumulate, crop=crop, lr=args.lr, warmup_steps=args.warmup_steps,
+        seed=args.seed, workers=args.workers, device=args.device, precision=args.precision,
+        threads=args.threads, checkpoint_minutes=args.checkpoint_minutes,
+        validate_every=args.validate_every, val_pairs=args.val_pairs, val_size=val_size,
+        log_every=args.log_every, stop_at_step=args.stop_at_step,
+        time_limit_minutes=args.time_limit, progress=not args.no_progress)
+
+
+def export_best(run_dir: Path, target: Path) -> dict[str, str]:
+    """Copy the run's ``best.safetensors`` to ``target``; returns its metadata extras."""
+    from acv_core.weights import load_weights
+
+    source = run_dir / BEST_WEIGHTS_NAME
+    if not source.is_file():
+        raise InputError(f'{source}: no best weights yet (they appear after the first '
+                         'validation of a refine or joint stage)')
+    _state, metadata = load_weights(source, variant=_read_variant(source))
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = target.with_name(target.name + '.tmp')
+    shutil.copyfile(source, tmp)
+    os.replace(tmp, target)
+    return {} if metadata is None else dict(metadata.extra)
+
+
+def _read_variant(path: Path) -> str:
+    from safetensors import safe_open
+
+    with safe_open(str(path), framework='pt') as fh:
+        meta = fh.metadata() or {}
+    return str(meta.get('acv.variant', 'acvnet_fast'))
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.export_best is not None:
+        extra = export_best(Path(args.run_dir), Path(args.export_best))
+        print(f'wrote {args.export_best} (step {extra.get("iterations", "?")}, val EPE '
+              f'{extra.get("val_epe", "?")}, val EPE d_att {extra.get("val_epe_att", "?")})')
+        return 0
+    cfg = config_from_args(args)
+    result = train(cfg)
+    if _distributed()[0] == 0:
+        state = 'finished' if result.finished else 'stopped (resume with the same command)'
+        print(f'{state} at step {result.step}/{cfg.total_steps()} ({result.samples} samples, '
+              f'{result.precision}); best val EPE {result.best.get("val_epe")} at step '
+              f'{result.best.get("step")}; run dir {cfg.run_dir}')
+    return 0

@@ -1,0 +1,311 @@
+"""Training: schedule, losses, staging, the bf16 guard, exact resume, export and the CLI."""
+
+from __future__ import annotations
+
+import dataclasses
+import signal
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from torch import Tensor, nn
+
+from acv_core import train as train_mod
+from acv_core.acvnet_fast import FastTrainOutput
+from acv_core.blocks import DisparityPrediction, StereoNetwork
+from acv_core.cli import main as cli_main
+from acv_core.errors import InputError
+from acv_core.models import build_model
+from acv_core.train import (
+    Stage,
+    SyntheticStereoDataset,
+    TrainConfig,
+    bf16_volume_is_safe,
+    learning_rate,
+    load_checkpoint,
+    parse_stages,
+    probe_bf16_backward,
+    resolve_training_precision,
+    stage_loss_weights,
+    stereo_loss,
+    train,
+)
+from acv_core.weights import load_weights
+
+CPU = torch.device('cpu')
+
+
+class ToyStereo(StereoNetwork):
+    """A few-parameter stand-in with the ACVNet-Fast interface (stages, outputs, BN)."""
+
+    variant = 'acvnet_fast'
+    stride = 32
+    disparity_step = 64
+
+    def __init__(self) -> None:
+        super().__init__(max_disparity_px=64, attention_only=False, freeze_attention=False)
+        self.feature_extraction = nn.Sequential(nn.Conv2d(3, 4, 3, padding=1), nn.BatchNorm2d(4))
+        self.classif_att = nn.Conv2d(8, 1, 1)
+        self.concatconv = nn.Conv2d(8, 1, 1)
+
+    def forward(self, left: Tensor, right: Tensor, *, max_disparity_px: int | None = None,
+                ) -> FastTrainOutput | DisparityPrediction:
+        self.check_inputs(left, right, max_disparity_px)
+        frozen = torch.no_grad() if self.freeze_attention else torch.enable_grad()
+        with frozen:
+            feats = torch.cat([self.feature_extraction(left), self.feature_extraction(right)], 1)
+            d_att = 8.0 * nn.functional.softplus(self.classif_att(feats)).squeeze(1)
+        if self.attention_only:
+            if self.training:
+                return FastTrainOutput(d_att=d_att, d=None)
+            return DisparityPrediction(d_att, torch.ones_like(d_att))
+        d = d_att.detach() + self.concatconv(feats).squeeze(1)
+        if self.training:
+            return FastTrainOutput(d_att=None if self.freeze_attention else d_att, d=d)
+        return DisparityPrediction(d, torch.ones_like(d))
+
+
+def _cfg(run_dir: Path, **kw: object) -> TrainConfig:
+    base = TrainConfig(
+        run_dir=str(run_dir), max_disparity_px=64, scene_max_disparity_px=40.0,
+        stages=(Stage('attention', 2), Stage('refine', 1), Stage('joint', 3)), batch_size=1,
+        accumulate=2, crop=(32, 64), warmup_steps=1, workers=0, device='cpu',
+        precision='fp32', threads=1, val_pairs=1, val_size=(32, 64), validate_every=2,
+        log_every=1, progress=False)
+    return dataclasses.replace(base, **kw)
+
+
+def _state(model: nn.Module) -> dict[str, Tensor]:
+    return {k: v.detach().clone() for k, v in model.state_dict().items()}
+
+
+def _changed(before: dict[str, Tensor], after: dict[str, Tensor], prefix: str) -> bool:
+    keys = [k for k in before if k.startswith(prefix) and before[k].is_floating_point()
+            and 'running' not in k]
+    assert keys, prefix
+    return any(not torch.equal(before[k], after[k]) for k in keys)
+
+
+# -- schedule and losses ---------------------------------------------------------------
+
+def test_loss_weights_follow_the_paper_per_stage() -> None:
+    assert stage_loss_weights('acvnet_fast', 'attention') == {'d_att': 1.0}
+    assert stage_loss_weights('acvnet_fast', 'refine') == {'d': 1.0}
+    assert stage_loss_weights('acvnet_fast', 'joint') == {'d_att': 0.5, 'd': 1.0}
+    assert stage_loss_weights('acvnet', 'refine') == {'d0': 0.5, 'd1': 0.7, 'd2': 1.0}
+    assert stage_loss_weights('acvnet', 'joint') == {'d_att': 0.5, 'd0': 0.5, 'd1': 0.7,
+                                                     'd2': 1.0}
+    with pytest.raises(InputError, match='unknown stage'):
+        stage_loss_weights('acvnet_fast', 'warmup')
+
+
+def test_stereo_loss_golden_values_and_mask() -> None:
+    gt = torch.tensor([[[10.0, 20.0, 0.0, 70.0]]])  # 0: no ground truth; 70 >= max 64
+    out = FastTrainOutput(d_att=gt + 0.5, d=gt + 2.0)
+    loss, parts = stereo_loss(out, gt, {'d_att': 0.5, 'd': 1.0}, 64)
+    # Smooth-L1 (beta 1): 0.5 * 0.5**2 = 0.125 below 1 px, |e| - 0.5 = 1.5 above.
+    assert parts['loss_d_att'] == pytest.approx(0.125)
+    assert parts['loss_d'] == pytest.approx(1.5)
+    assert float(loss) == pytest.approx(0.5 * 0.125 + 1.0 * 1.5)
+    assert parts['epe_d'] == pytest.approx(2.0)
+    with pytest.raises(InputError, match="no 'd'"):
+        stereo_loss(FastTrainOutput(d_att=gt, d=None), gt, {'d': 1.0}, 64)
+
+
+def test_learning_rate_warmup_and_paper_halvings_per_stage() -> None:
+    stages = (Stage('attention', 64), Stage('joint', 640))
+    assert learning_rate(stages, 0, 1e-3, 4) == pytest.approx(1e-3 / 5)
+    assert learning_rate(stages, 4, 1e-3, 4) == pytest.approx(1e-3)
+    assert learning_rate(stages, 19, 1e-3, 4) == pytest.approx(1e-3)
+    assert learning_rate(stages, 20, 1e-3, 4) == pytest.approx(5e-4)  # epoch 20 of 64
+    assert learning_rate(stages, 63, 1e-3, 4) == pytest.approx(1e-3 / 32)
+    assert learning_rate(stages, 64, 1e-3, 4) == pytest.approx(1e-3 / 5)  # new stage
+    assert learning_rate(stages, 64 + 320, 1e-3, 4) == pytest.approx(2.5e-4)  # epoch 32
+
+
+def test_parse_stages_and_config_validation(tmp_path: Path) -> None:
+    assert parse_stages('attention=5, joint=7') == (Stage('attention', 5), Stage('joint', 7))
+    with pytest.raises(InputError, match='KIND=STEPS'):
+        parse_stages('attention')
+    with pytest.raises(InputError, match='unknown stage'):
+        _cfg(tmp_path, stages=(Stage('bogus', 1),)).validate()
+    with pytest.raises(InputError, match='multiples of 32'):
+        _cfg(tmp_path, crop=(48, 64)).validate()
+    with pytest.raises(InputError, match='steps must be'):
+        _cfg(tmp_path, stages=(Stage('joint', 0),)).validate()
+
+
+# -- bf16 guard --------------------------------------------------------------------------
+
+def test_bf16_volume_threshold() -> None:
+    assert bf16_volume_is_safe((128, 256))
+    assert bf16_volume_is_safe((192, 384))
+    assert not bf16_volume_is_safe((256, 512))
+
+
+def test_bf16_probe_reports_a_crashing_child() -> None:
+    crash = 'import os, signal\nos.kill(os.getpid(), signal.SIGSEGV)\n'
+    assert not probe_bf16_backward(1, (64, 64), code=crash)
+    assert not probe_bf16_backward(1, (64, 64), code='raise SystemExit(3)')
+    assert probe_bf16_backward(1, (64, 64), code='pass')
+
+
+def test_training_precision_guard(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(train_mod, 'cpu_has_fast_bf16', lambda: True)
+    monkeypatch.setattr(train_mod, 'probe_bf16_backward', lambda *a, **k: True)
+    assert resolve_training_precision('auto', CPU, batch=4, crop=(128, 256)) == 'bf16'
+    with pytest.warns(UserWarning, match='known to crash'):
+        assert resolve_training_precision('bf16', CPU, batch=4, crop=(256, 512)) == 'fp32'
+    monkeypatch.setattr(train_mod, 'probe_bf16_backward', lambda *a, **k: False)
+    with pytest.warns(UserWarning, match='probe'):
+        assert resolve_training_precision('auto', CPU, batch=4, crop=(128, 256)) == 'fp32'
+    monkeypatch.setattr(train_mod, 'cpu_has_fast_bf16', lambda: False)
+    assert resolve_training_precision('auto', CPU, batch=4, crop=(128, 256)) == 'fp32'
+    assert resolve_training_precision('fp32', CPU, batch=4, crop=(128, 256)) == 'fp32'
+    with pytest.raises(InputError, match='fp16'):
+        resolve_training_precision('fp16', CPU, batch=4, crop=(128, 256))
+
+
+# -- data --------------------------------------------------------------------------------
+
+def test_dataset_samples_are_deterministic_normalised_crops() -> None:
+    data = SyntheticStereoDataset(seed=3, crop=(32, 64), max_disparity_px=20.0)
+    a, b = data[5], data[5]
+    for x, y in zip(a, b, strict=True):
+        torch.testing.assert_close(x, y, rtol=0, atol=0)
+    left, right, gt = a
+    assert left.shape == right.shape == (3, 32, 64) and gt.shape == (32, 64)
+    assert -3.0 < float(left.min()) and float(left.max()) < 3.0  # ImageNet-normalised
+    assert float(gt.min()) > 0 and float(gt.max()) < 20.0
+    assert not torch.equal(data[6][0], left)
+
+
+# -- the run -------------------------------------------------------------------------------
+
+def test_staging_freezes_what_it_should(tmp_path: Path) -> None:
+    torch.manual_seed(0)
+    model = build_model('acvnet_fast', max_disparity_px=64)
+    cfg = _cfg(tmp_path / 'a', stages=(Stage('attention', 1), Stage('refine', 1)),
+               crop=(64, 64), accumulate=1, val_pairs=0, warmup_steps=0)
+    before = _state(model)
+    train(dataclasses.replace(cfg, stop_at_step=1), model=model)
+    after_attention = _state(model)
+    assert _changed(before, after_attention, 'feature_extraction.')
+    assert _changed(before, after_attention, 'dres1_att.')
+    assert not _changed(before, after_attention, 'concatconv.')
+    assert not _changed(before, after_attention, 'dres0.')
+    train(cfg, model=model)  # resumes at the refine stage
+    after_refine = _state(model)
+    assert not _changed(after_attention, after_refine, 'feature_extraction.')
+    assert not _changed(after_attention, after_refine, 'dres1_att.')
+    assert not _changed(after_attention, after_refine, 'classif_att.')
+    assert _changed(after_attention, after_refine, 'concatconv.')
+    assert _changed(after_attention, after_refine, 'dres0.')
+
+
+def test_exact_resume_gives_identical_parameters(tmp_path: Path) -> None:
+    torch.manual_seed(1)
+    straight = ToyStereo()
+    torch.manual_seed(1)
+    resumed = ToyStereo()
+    result = train(_cfg(tmp_path / 'straight'), model=straight)
+    assert result.finished and result.step == 6 and result.samples == 12
+    first = train(_cfg(tmp_path / 'resumed', stop_at_step=3), model=resumed)
+    assert not first.finished and first.step == 3
+    torch.manual_seed(123)  # a resumed process starts with other RNG states
+    fresh = ToyStereo()  # and from other initial weights
+    second = train(_cfg(tmp_path / 'resumed'), model=fresh)
+    assert second.finished and second.step == 6
+    for key, value in straight.state_dict().items():
+        torch.testing.assert_close(fresh.state_dict()[key], value, rtol=0, atol=0, msg=key)
+    ckpt = load_checkpoint(tmp_path / 'resumed' / 'last.pt')
+    assert ckpt['step'] == 6 and ckpt['samples'] == 12
+    # The log lost nothing and repeated nothing across the stop.
+    log = (tmp_path / 'resumed' / 'log.csv').read_text().splitlines()
+    steps = [line.split(',')[1] for line in log[1:] if line.split(',')[3]]
+    assert steps == ['1', '2', '3', '4', '5', '6']
+
+
+@pytest.mark.slow
+def test_exact_resume_of_the_real_network(tmp_path: Path) -> None:
+    cfg = _cfg(tmp_path / 'x', stages=(Stage('attention', 1), Stage('refine', 1),
+                                       Stage('joint', 2)), crop=(64, 64), val_pairs=0)
+    torch.manual_seed(0)
+    straight = build_model('acvnet_fast', max_disparity_px=64)
+    torch.manual_seed(0)
+    resumed = build_model('acvnet_fast', max_disparity_px=64)
+    train(cfg, model=straight)
+    cfg_b = dataclasses.replace(cfg, run_dir=str(tmp_path / 'y'))
+    train(dataclasses.replace(cfg_b, stop_at_step=3), model=resumed)
+    fresh = build_model('acvnet_fast', max_disparity_px=64)
+    train(cfg_b, model=fresh)
+    for key, value in straight.state_dict().items():
+        torch.testing.assert_close(fresh.state_dict()[key], value, rtol=0, atol=0, msg=key)
+
+
+def test_resume_refuses_other_settings(tmp_path: Path) -> None:
+    train(_cfg(tmp_path, stop_at_step=1, val_pairs=0), model=ToyStereo())
+    with pytest.raises(InputError, match='differs in batch_size'):
+        train(_cfg(tmp_path, batch_size=2, val_pairs=0), model=ToyStereo())
+
+
+def test_validation_uses_running_statistics_and_exports_best(tmp_path: Path) -> None:
+    model = ToyStereo()
+    result = train(_cfg(tmp_path), model=model)
+    assert {'val_epe', 'val_d1', 'val_bad1', 'val_bad2', 'val_bad3',
+            'val_epe_att'} <= set(result.last_validation)
+    assert result.best['step'] in (4, 6)
+    state, metadata = load_weights(tmp_path / 'best.safetensors', variant='acvnet_fast')
+    assert metadata is not None
+    assert metadata.extra['iterations'] == str(result.best['step'])
+    assert 'attention=2,refine=1,joint=3' in metadata.extra['recipe']
+    assert float(metadata.extra['val_epe']) == pytest.approx(result.best['val_epe'], abs=1e-3)
+    # Validation must not move BatchNorm statistics: rerun it and compare.
+    before = _state(model)
+    pairs = train_mod.validation_set(1, height=32, width=64, max_disparity_px=64.0)
+    train_mod.validate(model, pairs, device=CPU, autocast=train_mod.contextlib.nullcontext,
+                       stage='joint', max_disparity_px=64)
+    for key, value in before.items():
+        torch.testing.assert_close(model.state_dict()[key], value, rtol=0, atol=0)
+    assert model.training and not model.attention_only and not model.freeze_attention
+    target = tmp_path / 'shipped' / 'acvnet_fast.safetensors'
+    assert cli_main(['train', '--run-dir', str(tmp_path), '--export-best', str(target)]) == 0
+    assert target.read_bytes() == (tmp_path / 'best.safetensors').read_bytes()
+
+
+def test_stop_signal_checkpoints_at_a_step_boundary(tmp_path: Path) -> None:
+    model = ToyStereo()
+    calls = {'n': 0}
+    forward = model.forward
+
+    def forward_then_signal(*args: object, **kwargs: object) -> object:
+        calls['n'] += 1
+        if calls['n'] == 3:  # inside step 2
+            signal.raise_signal(signal.SIGTERM)
+        return forward(*args, **kwargs)  # type: ignore[arg-type]
+
+    model.forward = forward_then_signal  # type: ignore[method-assign]
+    result = train(_cfg(tmp_path, val_pairs=0), model=model)
+    assert not result.finished and result.step == 2
+    assert load_checkpoint(tmp_path / 'last.pt')['step'] == 2
+
+
+def test_cli_errors_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert cli_main(['train', '--run-dir', str(tmp_path), '--export-best',
+                     str(tmp_path / 'w.safetensors')]) == 2
+    assert 'no best weights yet' in capsys.readouterr().err
+    assert cli_main(['train', '--run-dir', str(tmp_path), '--crop', '48x64']) == 2
+    assert 'multiples of 32' in capsys.readouterr().err
+    (tmp_path / 'last.pt').write_bytes(b'not a checkpoint')
+    assert cli_main(['train', '--run-dir', str(tmp_path)]) == 2
+    assert 'not a readable training checkpoint' in capsys.readouterr().err
+
+
+def test_checkpoint_rng_states_round_trip() -> None:
+    state = train_mod._rng_state()
+    a = (torch.rand(3), np.random.rand(3))
+    train_mod._set_rng_state(state)
+    b = (torch.rand(3), np.random.rand(3))
+    torch.testing.assert_close(a[0], b[0], rtol=0, atol=0)
+    np.testing.assert_array_equal(a[1], b[1])
