@@ -157,10 +157,10 @@ class TrainConfig:
     variant: str = 'acvnet_fast'
     max_disparity_px: int = 192
     scene_max_disparity_px: float = 192.0
-    stages: tuple[Stage, ...] = (Stage('attention', 500), Stage('refine', 250),
-                                 Stage('joint', 30000))
+    stages: tuple[Stage, ...] = (Stage('attention', 400), Stage('refine', 200),
+                                 Stage('joint', 40000))
     batch_size: int = 4
-    accumulate: int = 2
+    accumulate: int = 1
     crop: tuple[int, int] = (128, 256)
     lr: float = 1e-3
     warmup_steps: int = 50

@@ -176,7 +176,7 @@ def test_dataset_samples_are_deterministic_normalised_crops() -> None:
         torch.testing.assert_close(x, y, rtol=0, atol=0)
     left, right, gt = a
     assert left.shape == right.shape == (3, 32, 64) and gt.shape == (32, 64)
-    assert -3.0 < float(left.min()) and float(left.max()) < 3.0  # ImageNet-normalised
+    assert float(left.min()) > -3.0 and float(left.max()) < 3.0  # ImageNet-normalised
     assert float(gt.min()) > 0 and float(gt.max()) < 20.0
     assert not torch.equal(data[6][0], left)
 
@@ -256,7 +256,7 @@ def test_validation_uses_running_statistics_and_exports_best(tmp_path: Path) -> 
     assert {'val_epe', 'val_d1', 'val_bad1', 'val_bad2', 'val_bad3',
             'val_epe_att'} <= set(result.last_validation)
     assert result.best['step'] in (4, 6)
-    state, metadata = load_weights(tmp_path / 'best.safetensors', variant='acvnet_fast')
+    _state, metadata = load_weights(tmp_path / 'best.safetensors', variant='acvnet_fast')
     assert metadata is not None
     assert metadata.extra['iterations'] == str(result.best['step'])
     assert 'attention=2,refine=1,joint=3' in metadata.extra['recipe']

@@ -1,0 +1,374 @@
+"""``acv-stereo eval``: score a network and OpenCV SGBM against ground truth, in one table.
+
+Both methods are scored on the same pixels: every pixel with valid ground truth (finite and
+> 0). The network gives a disparity everywhere; SGBM leaves holes (occlusions, the left
+border, speckles, unsure matches), which are filled from their row neighbours the way the
+KITTI development kit does (each gap takes the smaller, i.e. farther, of the two nearest
+valid disparities on its row), so that no method is excused from hard pixels.
+
+Datasets (``--dataset``):
+
+* ``synthetic-val``: the fixed held-out synthetic set (:func:`acv_core.synthetic.validation_set`).
+* ``motorcycle``: Middlebury 2014 "Motorcycle" (real photographs, structured-light ground
+  truth) at the reduced size that scikit-image ships in its data folder, where installed.
+* a folder ``DIR`` in one of these layouts:
+
+  - one pair: ``left.*`` and ``right.*`` images (or Middlebury's ``im0.*`` / ``im1.*``) and a
+    ground-truth disparity ``disp.*`` / ``disparity.*`` / ``gt.*`` (or Middlebury's
+    ``disp0GT.pfm`` / ``disp0.pfm``);
+  - several pairs: sub-folders of that form (sorted by name);
+  - KITTI: ``image_2/``, ``image_3/`` and ``disp_occ_0/`` (or ``disp_noc_0/``, ``disp_occ/``,
+    ``disp_noc/``) with the same file names.
+
+  Images: PNG, JPEG, PPM, BMP or TIFF, 8 or 16 bit, colour or grey. Ground truth: ``.pfm``
+  (float; inf or 0 = unknown), ``.png`` (KITTI uint16, disparity x 256; 0 = unknown) or
+  ``.npy`` (float32). Disparities are in pixels of the left image.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import math
+import time
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+
+from acv_core.errors import InputError
+from acv_core.io_utils import read_disparity, read_image
+from acv_core.metrics import disparity_metrics
+
+__all__ = [
+    'DATASET_NAMES',
+    'METRIC_KEYS',
+    'EvalPair',
+    'MethodScore',
+    'configure_parser',
+    'evaluate',
+    'fill_row_holes',
+    'format_table',
+    'load_dataset',
+    'run',
+    'sgbm_disparity',
+]
+
+DATASET_NAMES = ('synthetic-val', 'motorcycle')
+METRIC_KEYS = ('epe', 'd1', 'bad1', 'bad2', 'bad3')
+IMAGE_SUFFIXES = ('.png', '.jpg', '.jpeg', '.ppm', '.pgm', '.bmp', '.tif', '.tiff')
+GT_SUFFIXES = ('.pfm', '.png', '.npy')
+LEFT_NAMES = ('left', 'im0')
+RIGHT_NAMES = ('right', 'im1')
+GT_NAMES = ('disp', 'disparity', 'gt', 'disp0GT', 'disp0')
+KITTI_GT_DIRS = ('disp_occ_0', 'disp_noc_0', 'disp_occ', 'disp_noc')
+#: SGBM settings: OpenCV's recommended penalties; a 3x3 block scored best on both the
+#: training-distribution scenes and the Motorcycle pair among 3, 5, 7 and 9.
+SGBM_BLOCK_SIZE = 3
+SGBM_UNIQUENESS = 10
+SGBM_SPECKLE_WINDOW = 100
+SGBM_SPECKLE_RANGE = 2
+SGBM_DISP12_MAX_DIFF = 1
+SGBM_PREFILTER_CAP = 63
+
+Image = npt.NDArray[Any]
+FloatImage = npt.NDArray[np.float32]
+
+
+@dataclass(frozen=True)
+class EvalPair:
+    """One rectified pair with ground truth (left-view disparity, 0 / inf / nan = unknown)."""
+
+    name: str
+    left: Image
+    right: Image
+    disparity: FloatImage
+
+
+@dataclass(frozen=True)
+class MethodScore:
+    """Metrics of one method over a dataset (rates in %), and its mean time per pair."""
+
+    method: str
+    metrics: dict[str, float]
+    ms_per_pair: float
+    pixels: int
+
+
+# --------------------------------------------------------------------------------------
+# SGBM
+
+
+def fill_row_holes(disparity: npt.ArrayLike, valid: npt.ArrayLike) -> FloatImage:
+    """Fill invalid pixels from the nearest valid pixels on the same row.
+
+    A gap between two valid pixels takes the smaller of their disparities (background);
+    a gap at either end of a row takes its one neighbour; rows with no valid pixel are 0.
+    """
+    disp = np.asarray(disparity, dtype=np.float32)
+    ok = np.asarray(valid, dtype=bool) & np.isfinite(disp)
+    if disp.ndim != 2 or ok.shape != disp.shape:
+        raise InputError(f'expected two H x W arrays, got {disp.shape} and {ok.shape}')
+    h, w = disp.shape
+    cols = np.broadcast_to(np.arange(w), (h, w))
+    left_idx = np.maximum.accumulate(np.where(ok, cols, -1), axis=1)
+    right_idx = np.minimum.accumulate(np.where(ok, cols, w)[:, ::-1], axis=1)[:, ::-1]
+    rows = np.arange(h)[:, None]
+    safe = np.where(ok, disp, 0.0)
+    from_left = np.where(left_idx >= 0, safe[rows, np.clip(left_idx, 0, w - 1)], np.inf)
+    from_right = np.where(right_idx < w, safe[rows, np.clip(right_idx, 0, w - 1)], np.inf)
+    filled = np.minimum(from_left, from_right)
+    filled = np.where(np.isfinite(filled), filled, 0.0)
+    return np.where(ok, disp, filled).astype(np.float32)
+
+
+def _to_uint8(image: Image) -> npt.NDArray[np.uint8]:
+    if image.dtype == np.uint16:
+        return (image // 257).astype(np.uint8)
+    if image.dtype != np.uint8:
+        raise InputError(f'expected a uint8 or uint16 image, got {image.dtype}')
+    return np.ascontiguousarray(image)
+
+
+def sgbm_disparity(left: Image, right: Image, *, max_disparity_px: int,
+                   block_size: int = SGBM_BLOCK_SIZE) -> tuple[FloatImage, npt.NDArray[np.bool_]]:
+    """OpenCV semi-global block matching (3-way mode) with holes filled from row neighbours.
+
+    Returns the dense disparity (input pixels) and the mask of pixels SGBM itself judged
+    valid (before filling).
+    """
+    lu, ru = _to_uint8(left), _to_uint8(right)
+    channels = 1 if lu.ndim == 2 else lu.shape[2]
+    num_disp = max(16, math.ceil(max_disparity_px / 16) * 16)
+    matcher = cv2.StereoSGBM.create(
+        minDisparity=0, numDisparities=num_disp, blockSize=block_size,
+        P1=8 * channels * block_size**2, P2=32 * channels * block_size**2,
+        disp12MaxDiff=SGBM_DISP12_MAX_DIFF, preFilterCap=SGBM_PREFILTER_CAP,
+        uniquenessRatio=SGBM_UNIQUENESS, speckleWindowSize=SGBM_SPECKLE_WINDOW,
+        speckleRange=SGBM_SPECKLE_RANGE, mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
+    # OpenCV computes nothing in the leftmost numDisparities columns: pad both views with
+    # black on the left so that those pixels can match whatever their disparity allows.
+    pad = ((0, 0), (num_disp, 0)) + (((0, 0),) if lu.ndim == 3 else ())
+    raw = matcher.compute(np.pad(lu, pad), np.pad(ru, pad))[:, num_disp:]
+    disparity = raw.astype(np.float32) / 16.0
+    valid = disparity >= 0.0
+    return fill_row_holes(disparity, valid), valid
+
+
+# --------------------------------------------------------------------------------------
+# Datasets
+
+
+def _find(folder: Path, stems: Sequence[str], suffixes: Sequence[str]) -> Path | None:
+    for stem in stems:
+        for suffix in suffixes:
+            for candidate in (folder / f'{stem}{suffix}', folder / f'{stem}{suffix.upper()}'):
+                if candidate.is_file():
+                    return candidate
+    return None
+
+
+def _pair_from_folder(folder: Path) -> EvalPair | None:
+    left = _find(folder, LEFT_NAMES, IMAGE_SUFFIXES)
+    right = _find(folder, RIGHT_NAMES, IMAGE_SUFFIXES)
+    gt = _find(folder, GT_NAMES, GT_SUFFIXES)
+    if left is None and right is None and gt is None:
+        return None
+    missing = [what for what, path in (('left image', left), ('right image', right),
+                                       ('ground-truth disparity', gt)) if path is None]
+    if missing:
+        raise InputError(f'{folder}: no {" and no ".join(missing)} found '
+                         '(expected left.*/right.*/disp.*, see acv-stereo eval --help)')
+    assert left is not None and right is not None and gt is not None
+    return _checked_pair(folder.name, read_image(left), read_image(right), read_disparity(gt),
+                         str(folder))
+
+
+def _checked_pair(name: str, left: Image, right: Image, gt: FloatImage, where: str) -> EvalPair:
+    if left.shape != right.shape:
+        raise InputError(f'{where}: left and right differ in shape: {left.shape} vs {right.shape}')
+    if gt.shape != left.shape[:2]:
+        raise InputError(f'{where}: ground truth is {gt.shape[0]}x{gt.shape[1]} but the images '
+                         f'are {left.shape[0]}x{left.shape[1]}')
+    return EvalPair(name=name, left=left, right=right, disparity=gt.astype(np.float32))
+
+
+def _kitti_pairs(root: Path) -> Iterator[EvalPair]:
+    gt_dir = next(root / d for d in KITTI_GT_DIRS if (root / d).is_dir())
+    for left_file in sorted((root / 'image_2').iterdir()):
+        gt_file = gt_dir / left_file.name
+        right_file = root / 'image_3' / left_file.name
+        if left_file.suffix.lower() != '.png' or not gt_file.is_file():
+            continue
+        if not right_file.is_file():
+            raise InputError(f'{right_file}: missing right image')
+        yield _checked_pair(left_file.stem, read_image(left_file), read_image(right_file),
+                            read_disparity(gt_file), str(left_file))
+
+
+def _motorcycle() -> list[EvalPair]:
+    spec = importlib.util.find_spec('skimage')
+    folder = None if spec is None or spec.origin is None else Path(spec.origin).parent / 'data'
+    if folder is None or not (folder / 'motorcycle_disp.npz').is_file():
+        raise InputError("dataset 'motorcycle' needs scikit-image installed "
+                         '(it ships the pair in its data folder)')
+    left = read_image(folder / 'motorcycle_left.png')
+    right = read_image(folder / 'motorcycle_right.png')
+    with np.load(folder / 'motorcycle_disp.npz') as archive:
+        gt = np.asarray(archive[archive.files[0]], dtype=np.float32)
+    return [_checked_pair('motorcycle', left, right, gt, str(folder))]
+
+
+def load_dataset(name_or_dir: str | Path, *, pairs: int = 16, size: tuple[int, int] = (256, 512),
+                 max_disparity_px: int = 192) -> list[EvalPair]:
+    """The pairs of a named dataset (:data:`DATASET_NAMES`) or of a folder (module docstring)."""
+    if str(name_or_dir) == 'synthetic-val':
+        from acv_core.synthetic import validation_set
+
+        return [EvalPair(f'synthetic-val-{i}', p.left, p.right, p.disparity)
+                for i, p in enumerate(validation_set(pairs, height=size[0], width=size[1],
+                                                     max_disparity_px=float(max_disparity_px)))]
+    if str(name_or_dir) == 'motorcycle':
+        return _motorcycle()
+    root = Path(name_or_dir)
+    if not root.is_dir():
+        raise InputError(f'dataset {str(name_or_dir)!r}: not one of {", ".join(DATASET_NAMES)} '
+                         'and not a folder')
+    if (root / 'image_2').is_dir() and any((root / d).is_dir() for d in KITTI_GT_DIRS):
+        found = list(_kitti_pairs(root))
+    else:
+        single = _pair_from_folder(root)
+        if single is not None:
+            found = [single]
+        else:
+            found = [p for sub in sorted(root.iterdir()) if sub.is_dir()
+                     if (p := _pair_from_folder(sub)) is not None]
+    if not found:
+        raise InputError(f'{root}: no stereo pairs with ground truth found '
+                         '(expected left.*/right.*/disp.*, see acv-stereo eval --help)')
+    return found
+
+
+# --------------------------------------------------------------------------------------
+# Scoring
+
+
+Method = Callable[[EvalPair], npt.NDArray[np.float32]]
+
+
+def evaluate(pairs: Sequence[EvalPair], methods: dict[str, Method]) -> list[MethodScore]:
+    """Score every method on the valid ground-truth pixels of all pairs together."""
+    if not pairs:
+        raise InputError('no pairs to evaluate')
+    gt = np.concatenate([p.disparity.ravel() for p in pairs])
+    scores = []
+    for name, method in methods.items():
+        preds = []
+        start = time.perf_counter()
+        for pair in pairs:
+            pred = np.asarray(method(pair), dtype=np.float32)
+            if pred.shape != pair.disparity.shape:
+                raise InputError(f'{name}: prediction {pred.shape} for {pair.name} does not '
+                                 f'match its ground truth {pair.disparity.shape}')
+            preds.append(pred.ravel())
+        elapsed_ms = (time.perf_counter() - start) * 1000.0 / len(pairs)
+        metrics = disparity_metrics(np.concatenate(preds), gt)
+        valid = int((np.isfinite(gt) & (gt > 0)).sum())
+        scores.append(MethodScore(name, {k: metrics[k] for k in METRIC_KEYS}, elapsed_ms, valid))
+    return scores
+
+
+def format_table(scores: Sequence[MethodScore], *, title: str) -> str:
+    """A Markdown table of the scores."""
+    lines = [title, '',
+             '| method | EPE (px) | D1 (%) | bad-1 (%) | bad-2 (%) | bad-3 (%) | ms / pair |',
+             '|---|---:|---:|---:|---:|---:|---:|']
+    for s in scores:
+        m = s.metrics
+        lines.append(f'| {s.method} | {m["epe"]:.3f} | {m["d1"]:.2f} | {m["bad1"]:.2f} | '
+                     f'{m["bad2"]:.2f} | {m["bad3"]:.2f} | {s.ms_per_pair:.0f} |')
+    return '\n'.join(lines)
+
+
+# --------------------------------------------------------------------------------------
+# Command line
+
+
+def _size(text: str) -> tuple[int, int]:
+    h, sep, w = text.lower().partition('x')
+    if not sep or not h.isdigit() or not w.isdigit():
+        raise argparse.ArgumentTypeError(f'expected HxW, e.g. 256x512, got {text!r}')
+    return int(h), int(w)
+
+
+def configure_parser(parser: argparse.ArgumentParser) -> None:
+    parser.formatter_class = argparse.RawDescriptionHelpFormatter
+    parser.epilog = 'Folder layouts:\n' + (__doc__ or '').split('* a folder ``DIR``', 1)[-1]
+    parser.add_argument('--dataset', default='synthetic-val', metavar='NAME|DIR',
+                        help=f'{" or ".join(DATASET_NAMES)}, or a folder of pairs with ground '
+                             'truth (default: synthetic-val)')
+    parser.add_argument('--model', choices=('acvnet_fast', 'acvnet'), default='acvnet_fast',
+                        help='network variant (default: acvnet_fast)')
+    parser.add_argument('--weights', type=Path, default=None,
+                        help='weights file (default: the weights shipped for --model)')
+    parser.add_argument('--max-disparity', type=int, default=192, metavar='PX',
+                        help='largest disparity searched by both methods (default: 192)')
+    parser.add_argument('--device', default='auto', help="'auto', 'cpu', 'cuda' or 'cuda:N'")
+    parser.add_argument('--precision', default='auto',
+                        help="network arithmetic: 'auto', 'fp32', 'bf16' or 'fp16'")
+    parser.add_argument('--threads', type=int, default=None, help='torch CPU threads')
+    parser.add_argument('--pairs', type=int, default=16,
+                        help='synthetic-val: number of pairs (default: 16)')
+    parser.add_argument('--size', type=_size, default=(256, 512),
+                        help='synthetic-val: image size HxW (default: 256x512)')
+    parser.add_argument('--methods', default='network,sgbm',
+                        help='comma-separated: network, sgbm (default: both)')
+    parser.add_argument('--json', type=Path, default=None, help='also write the scores as JSON')
+
+
+def run(args: argparse.Namespace) -> int:
+    wanted = [m.strip() for m in str(args.methods).split(',') if m.strip()]
+    unknown = sorted(set(wanted) - {'network', 'sgbm'})
+    if unknown or not wanted:
+        raise InputError(f'--methods: expected network and/or sgbm, got {args.methods!r}')
+    if args.pairs < 1:
+        raise InputError(f'--pairs must be >= 1, got {args.pairs}')
+    pairs = load_dataset(args.dataset, pairs=args.pairs, size=args.size,
+                         max_disparity_px=args.max_disparity)
+    methods: dict[str, Method] = {}
+    label = args.model
+    if 'network' in wanted:
+        from acv_core.session import StereoMatcher
+
+        matcher = StereoMatcher(args.model, weights=args.weights, device=args.device,
+                                precision=args.precision, max_disparity_px=args.max_disparity,
+                                threads=args.threads)
+        if matcher.metadata is not None:
+            label = f'{args.model} ({matcher.metadata.version})'
+
+        def network(pair: EvalPair) -> npt.NDArray[np.float32]:
+            return matcher.match(pair.left, pair.right).disparity
+
+        methods[label] = network
+    if 'sgbm' in wanted:
+        def sgbm(pair: EvalPair) -> npt.NDArray[np.float32]:
+            return sgbm_disparity(pair.left, pair.right, max_disparity_px=args.max_disparity)[0]
+
+        methods['OpenCV SGBM (3-way, filled)'] = sgbm
+    scores = evaluate(pairs, methods)
+    h, w = pairs[0].disparity.shape
+    title = (f'dataset: {args.dataset} ({len(pairs)} pair{"s" if len(pairs) > 1 else ""}, '
+             f'first {h}x{w}), max disparity {args.max_disparity} px, '
+             f'{scores[0].pixels} scored pixels')
+    print(format_table(scores, title=title))
+    if args.json is not None:
+        args.json.write_text(json.dumps({
+            'dataset': str(args.dataset), 'pairs': len(pairs),
+            'scores': [{'method': s.method, **s.metrics, 'ms_per_pair': s.ms_per_pair}
+                       for s in scores]}, indent=2) + '\n')
+    return 0

@@ -1,0 +1,147 @@
+"""Evaluation: row-neighbour hole filling, SGBM, dataset layouts and the eval table."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from acv_core.cli import main as cli_main
+from acv_core.errors import InputError
+from acv_core.evaluate import (
+    EvalPair,
+    evaluate,
+    fill_row_holes,
+    format_table,
+    load_dataset,
+    sgbm_disparity,
+)
+from acv_core.io_utils import write_disparity, write_pfm
+from acv_core.metrics import disparity_metrics
+from acv_core.models import build_model
+from acv_core.synthetic import SceneConfig, generate_pair
+from acv_core.weights import WeightsMetadata, save_weights
+
+#: Richly textured scenes with small disparities, which SGBM should handle well.
+TEXTURED = replace(SceneConfig.training(), texture_weights=(0.0, 1.0, 0.0, 0.0, 0.0),
+                   noise_std=(0.0, 0.0), blur_sigma_px=(0.0, 0.0), highlight_probability=0.0)
+
+
+def test_fill_row_holes_takes_the_farther_neighbour() -> None:
+    disp = np.array([[5.0, 0.0, 0.0, 3.0, 0.0],
+                     [0.0, 0.0, 7.0, 0.0, 9.0],
+                     [0.0, 0.0, 0.0, 0.0, 0.0]], np.float32)
+    valid = disp > 0
+    filled = fill_row_holes(disp, valid)
+    np.testing.assert_array_equal(filled, [[5, 3, 3, 3, 3], [7, 7, 7, 7, 9], [0, 0, 0, 0, 0]])
+    nan_row = np.array([[1.0, np.nan, 2.0]], np.float32)
+    np.testing.assert_array_equal(fill_row_holes(nan_row, np.ones((1, 3), bool)), [[1, 1, 2]])
+    with pytest.raises(InputError, match='H x W'):
+        fill_row_holes(np.zeros(4), np.ones(4, bool))
+
+
+def test_sgbm_is_accurate_on_textured_synthetic_scenes() -> None:
+    for seed in (2, 3):
+        pair = generate_pair(seed, height=96, width=160, max_disparity_px=24, config=TEXTURED)
+        disp, valid = sgbm_disparity(pair.left, pair.right, max_disparity_px=32)
+        assert disp.shape == pair.disparity.shape and disp.dtype == np.float32
+        assert np.isfinite(disp).all() and 0.5 < valid.mean() < 1.0
+        m = disparity_metrics(disp, pair.disparity)
+        assert m['epe'] < 1.5 and m['bad3'] < 8.0
+    grey = cv2.cvtColor(pair.left, cv2.COLOR_RGB2GRAY)
+    grey_right = cv2.cvtColor(pair.right, cv2.COLOR_RGB2GRAY)
+    disp16, _ = sgbm_disparity(grey.astype(np.uint16) * 257, grey_right.astype(np.uint16) * 257,
+                               max_disparity_px=32)
+    assert disparity_metrics(disp16, pair.disparity)['epe'] < 2.0
+
+
+def _write_pair(folder: Path, pair: object, *, names: tuple[str, str, str] = (
+        'left.png', 'right.png', 'disp.pfm')) -> None:
+    folder.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(folder / names[0]), pair.left[..., ::-1])  # type: ignore[attr-defined]
+    cv2.imwrite(str(folder / names[1]), pair.right[..., ::-1])  # type: ignore[attr-defined]
+    gt = pair.disparity  # type: ignore[attr-defined]
+    if names[2].endswith('.pfm'):
+        write_pfm(folder / names[2], gt)
+    else:
+        write_disparity(folder / names[2], gt)
+
+
+def test_folder_layouts(tmp_path: Path) -> None:
+    pairs = [generate_pair(s, height=32, width=48, max_disparity_px=8) for s in range(2)]
+    _write_pair(tmp_path / 'single', pairs[0])
+    (one,) = load_dataset(tmp_path / 'single')
+    np.testing.assert_array_equal(one.left, pairs[0].left)
+    np.testing.assert_array_equal(one.disparity, pairs[0].disparity)
+    _write_pair(tmp_path / 'many' / 'b', pairs[1], names=('im0.png', 'im1.png', 'disp0GT.pfm'))
+    _write_pair(tmp_path / 'many' / 'a', pairs[0], names=('left.png', 'right.png', 'disp.png'))
+    many = load_dataset(tmp_path / 'many')
+    assert [p.name for p in many] == ['a', 'b']
+    np.testing.assert_allclose(many[0].disparity, pairs[0].disparity, atol=1 / 512)
+    kitti = tmp_path / 'kitti'
+    for sub in ('image_2', 'image_3', 'disp_occ_0'):
+        (kitti / sub).mkdir(parents=True)
+    cv2.imwrite(str(kitti / 'image_2' / '000000_10.png'), pairs[1].left)
+    cv2.imwrite(str(kitti / 'image_3' / '000000_10.png'), pairs[1].right)
+    write_disparity(kitti / 'disp_occ_0' / '000000_10.png', pairs[1].disparity)
+    (k,) = load_dataset(kitti)
+    assert k.name == '000000_10' and k.left.shape == (32, 48, 3)
+
+
+def test_folder_errors(tmp_path: Path) -> None:
+    with pytest.raises(InputError, match='not one of'):
+        load_dataset(tmp_path / 'absent')
+    with pytest.raises(InputError, match='no stereo pairs'):
+        load_dataset(tmp_path)
+    pair = generate_pair(0, height=32, width=48, max_disparity_px=8)
+    _write_pair(tmp_path / 'p', pair)
+    (tmp_path / 'p' / 'disp.pfm').unlink()
+    with pytest.raises(InputError, match='no ground-truth disparity'):
+        load_dataset(tmp_path / 'p')
+    write_pfm(tmp_path / 'p' / 'disp.pfm', np.ones((8, 8), np.float32))
+    with pytest.raises(InputError, match='ground truth is 8x8'):
+        load_dataset(tmp_path / 'p')
+
+
+def test_evaluate_scores_both_methods_on_the_same_pixels() -> None:
+    gt = np.array([[10.0, 20.0, 0.0, np.inf]], np.float32)
+    pair = EvalPair('x', np.zeros((1, 4, 3), np.uint8), np.zeros((1, 4, 3), np.uint8), gt)
+    scores = evaluate([pair], {'exact': lambda p: p.disparity.copy(),
+                               'off': lambda p: p.disparity + 4.0})
+    assert scores[0].metrics['epe'] == 0.0 and scores[0].pixels == 2
+    assert scores[1].metrics['epe'] == pytest.approx(4.0) and scores[1].metrics['bad3'] == 100.0
+    table = format_table(scores, title='t')
+    assert '| exact | 0.000 |' in table and '| off | 4.000 |' in table
+
+
+def test_eval_cli_prints_network_and_sgbm_rows(tmp_path: Path,
+                                               capsys: pytest.CaptureFixture[str]) -> None:
+    weights = tmp_path / 'w.safetensors'
+    save_weights(weights, build_model('acvnet_fast', max_disparity_px=64),
+                 WeightsMetadata('acvnet_fast', 64, 'none', 'test-random'))
+    out_json = tmp_path / 'scores.json'
+    code = cli_main(['eval', '--dataset', 'synthetic-val', '--pairs', '2', '--size', '64x128',
+                     '--max-disparity', '64', '--weights', str(weights), '--device', 'cpu',
+                     '--precision', 'fp32', '--threads', '1', '--json', str(out_json)])
+    assert code == 0
+    text = capsys.readouterr().out
+    assert '| acvnet_fast (test-random) |' in text
+    assert '| OpenCV SGBM (3-way, filled) |' in text
+    scores = json.loads(out_json.read_text())['scores']
+    assert [s['method'] for s in scores] == ['acvnet_fast (test-random)',
+                                             'OpenCV SGBM (3-way, filled)']
+    sgbm = scores[1]
+    # Plausible figures: far better than chance on these scenes, not perfect.
+    assert 0.3 < sgbm['epe'] < 15.0 and 1.0 < sgbm['bad3'] < 80.0
+    assert sgbm['bad1'] >= sgbm['bad2'] >= sgbm['bad3']
+
+
+def test_eval_cli_errors(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert cli_main(['eval', '--methods', 'sgbm,magic']) == 2
+    assert 'expected network and/or sgbm' in capsys.readouterr().err
+    assert cli_main(['eval', '--dataset', str(tmp_path / 'nowhere'), '--methods', 'sgbm']) == 2
+    assert 'not one of' in capsys.readouterr().err
