@@ -55,6 +55,7 @@ __all__ = [
     'fill_row_holes',
     'format_table',
     'load_dataset',
+    'parse_size',
     'run',
     'sgbm_disparity',
 ]
@@ -299,7 +300,8 @@ def format_table(scores: Sequence[MethodScore], *, title: str) -> str:
 # Command line
 
 
-def _size(text: str) -> tuple[int, int]:
+def parse_size(text: str) -> tuple[int, int]:
+    """``'HxW'`` -> (H, W), for command-line options."""
     h, sep, w = text.lower().partition('x')
     if not sep or not h.isdigit() or not w.isdigit():
         raise argparse.ArgumentTypeError(f'expected HxW, e.g. 256x512, got {text!r}')
@@ -324,7 +326,7 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--threads', type=int, default=None, help='torch CPU threads')
     parser.add_argument('--pairs', type=int, default=16,
                         help='synthetic-val: number of pairs (default: 16)')
-    parser.add_argument('--size', type=_size, default=(256, 512),
+    parser.add_argument('--size', type=parse_size, default=(256, 512),
                         help='synthetic-val: image size HxW (default: 256x512)')
     parser.add_argument('--methods', default='network,sgbm',
                         help='comma-separated: network, sgbm (default: both)')

@@ -65,6 +65,7 @@ from torch import Tensor, nn
 from acv_core import __version__
 from acv_core.blocks import StereoNetwork
 from acv_core.errors import DeviceError, InputError
+from acv_core.evaluate import parse_size
 from acv_core.metrics import disparity_metrics
 from acv_core.session import IMAGENET_MEAN, IMAGENET_STD, cpu_has_fast_bf16, resolve_device
 from acv_core.synthetic import (
@@ -866,13 +867,6 @@ def train(cfg: TrainConfig, *, model: nn.Module | None = None) -> TrainResult:
 # Command line
 
 
-def _size(text: str) -> tuple[int, int]:
-    h, sep, w = text.lower().partition('x')
-    if not sep or not h.isdigit() or not w.isdigit():
-        raise argparse.ArgumentTypeError(f'expected HxW, e.g. 128x256, got {text!r}')
-    return int(h), int(w)
-
-
 def configure_parser(parser: argparse.ArgumentParser) -> None:
     d = TrainConfig(run_dir='')
     parser.add_argument('--run-dir', type=Path, required=True,
@@ -891,7 +885,7 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
                         help='samples per micro-batch and process (default: %(default)s)')
     parser.add_argument('--accumulate', type=int, default=d.accumulate,
                         help='micro-batches per optimizer step (default: %(default)s)')
-    parser.add_argument('--crop', type=_size, default='x'.join(map(str, d.crop)),
+    parser.add_argument('--crop', type=parse_size, default='x'.join(map(str, d.crop)),
                         help='training crop HxW, multiples of 32 (default: %(default)s)')
     parser.add_argument('--lr', type=float, default=d.lr, help='peak learning rate')
     parser.add_argument('--warmup-steps', type=int, default=d.warmup_steps,
@@ -909,7 +903,7 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
                         help='steps between validations (default: %(default)s)')
     parser.add_argument('--val-pairs', type=int, default=d.val_pairs,
                         help='held-out synthetic validation pairs (default: %(default)s)')
-    parser.add_argument('--val-size', type=_size, default='x'.join(map(str, d.val_size)),
+    parser.add_argument('--val-size', type=parse_size, default='x'.join(map(str, d.val_size)),
                         help='validation image size HxW (default: %(default)s)')
     parser.add_argument('--log-every', type=int, default=d.log_every,
                         help='steps per CSV log row (default: %(default)s)')
@@ -923,8 +917,8 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
 
 
 def config_from_args(args: argparse.Namespace) -> TrainConfig:
-    crop = args.crop if isinstance(args.crop, tuple) else _size(args.crop)
-    val_size = args.val_size if isinstance(args.val_size, tuple) else _size(args.val_size)
+    crop = args.crop if isinstance(args.crop, tuple) else parse_size(args.crop)
+    val_size = args.val_size if isinstance(args.val_size, tuple) else parse_size(args.val_size)
     stages = args.stages if isinstance(args.stages, tuple) else parse_stages(args.stages)
     scene_max = (float(args.max_disparity) if args.scene_max_disparity is None
                  else float(args.scene_max_disparity))
