@@ -309,3 +309,23 @@ def test_checkpoint_rng_states_round_trip() -> None:
     b = (torch.rand(3), np.random.rand(3))
     torch.testing.assert_close(a[0], b[0], rtol=0, atol=0)
     np.testing.assert_array_equal(a[1], b[1])
+
+
+@pytest.mark.slow
+def test_torchrun_runs_the_same_command_with_two_processes(tmp_path: Path) -> None:
+    import os
+    import subprocess
+    import sys
+
+    run_dir = tmp_path / 'ddp'
+    cmd = [sys.executable, '-m', 'torch.distributed.run', '--nproc-per-node', '2',
+           '--standalone', '-m', 'acv_core.cli', 'train', '--run-dir', str(run_dir),
+           '--max-disparity', '64', '--stages', 'attention=1,joint=1', '--batch-size', '1',
+           '--crop', '64x64', '--val-pairs', '0', '--threads', '1', '--workers', '0',
+           '--no-progress', '--device', 'cpu']
+    env = dict(os.environ, OMP_NUM_THREADS='1')
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env,
+                          check=False)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert 'finished at step 2/2 (4 samples' in done.stdout
+    assert load_checkpoint(run_dir / 'last.pt')['samples'] == 4
