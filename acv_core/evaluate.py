@@ -77,6 +77,17 @@ SGBM_SPECKLE_RANGE = 2
 SGBM_DISP12_MAX_DIFF = 1
 SGBM_PREFILTER_CAP = 63
 
+#: ``--help`` text for DIR datasets.
+FOLDER_LAYOUTS = """DIR layouts:
+  one pair:     left.* + right.* (or im0.* + im1.*) + disp.* / disparity.* / gt.*
+                (or disp0GT.pfm / disp0.pfm)
+  many pairs:   sub-folders of that form, sorted by name
+  KITTI:        image_2/, image_3/ and disp_occ_0/ (or disp_noc_0/, disp_occ/, disp_noc/)
+                with the same file names
+images: PNG, JPEG, PPM, BMP or TIFF, 8 or 16 bit, colour or grey
+ground truth (left-view disparity in px): .pfm (float, inf or 0 = unknown),
+  .png (KITTI uint16, disparity x 256, 0 = unknown) or .npy (float32)"""
+
 Image = npt.NDArray[Any]
 FloatImage = npt.NDArray[np.float32]
 
@@ -310,7 +321,7 @@ def parse_size(text: str) -> tuple[int, int]:
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.formatter_class = argparse.RawDescriptionHelpFormatter
-    parser.epilog = 'Folder layouts:\n' + (__doc__ or '').split('* a folder ``DIR``', 1)[-1]
+    parser.epilog = FOLDER_LAYOUTS
     parser.add_argument('--dataset', default='synthetic-val', metavar='NAME|DIR',
                         help=f'{" or ".join(DATASET_NAMES)}, or a folder of pairs with ground '
                              'truth (default: synthetic-val)')
