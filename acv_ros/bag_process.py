@@ -27,7 +27,6 @@ from pathlib import Path
 from types import FrameType
 from typing import Any
 
-from acv_core.errors import InputError
 from acv_ros import params as node_params
 from acv_ros.bag_io import (
     STORAGES,
@@ -307,8 +306,7 @@ class _Processor:
             self.summary.skipped[exc.reason] += 1
             self.summary.examples.setdefault(exc.reason, str(exc))
             return
-        except (InputError, RuntimeError) as exc:
-            # What the node counts as 'inference_error' (e.g. an image below 32 x 32 px).
+        except Exception as exc:  # the node's worker counts any failure the same way
             self.summary.skipped['inference_error'] += 1
             self.summary.examples.setdefault('inference_error', f'{type(exc).__name__}: {exc}')
             return

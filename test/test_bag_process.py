@@ -20,6 +20,7 @@ from test_bag_support import (
 )
 from test_node_support import make_random_weights
 
+from acv_core.errors import InputError
 from acv_ros import bag_process
 from acv_ros.bag_cli import main
 from acv_ros.bag_eval import disparity_to_array, float_image_to_array
@@ -407,3 +408,28 @@ def test_camera_info_arriving_late_and_a_zero_baseline(tmp_path):
     outputs = read_topic(tmp_path / 'out', '/disparity')
     assert [stamp_ns(m) for _t, m, _r in outputs] == [100 * NS + 2 * NS, 100 * NS + 5 * NS // 2]
     assert all(m.t == 0.0 for _t, m, _r in outputs)
+
+
+class _Refusing(FakeMatcher):
+    """Refuses small images like the session does, and fails on one frame like a device."""
+
+    def match(self, left, right, **kwargs):
+        if left.shape[1] < 48:
+            raise InputError(f'left image: expected at least 48 pixels wide, got {left.shape}')
+        if len(self.calls) == 1:
+            self.calls.append((left.shape, 'failed'))
+            raise RuntimeError('device lost')
+        return super().match(left, right, **kwargs)
+
+
+def test_matcher_refusals_and_failures_are_counted_like_the_node(tmp_path):
+    ts = get_typestore(Stores.ROS2_KILTED)
+    small = stereo_messages(ts, 2, size=(40, 40))
+    large = stereo_messages(ts, 3, size=SIZE, start_ns=200 * NS)
+    source = _write_rows(tmp_path / 'mixed', small + large)
+    pipeline = StereoPipeline(_Refusing(), config=PipelineConfig())
+    summary = process_bag(source, tmp_path / 'out', pipeline=pipeline)
+    assert summary.processed == 2
+    assert dict(summary.skipped) == {'bad_input': 2, 'inference_error': 1}
+    assert 'device lost' in summary.examples['inference_error']
+    assert summary.accounted == summary.pairs_found == 5
