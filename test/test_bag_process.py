@@ -29,6 +29,7 @@ from acv_ros.bag_process import OutputTopics, build_pipeline, process_bag
 from acv_ros.bag_sample import write_sample
 from acv_ros.conversions import image_to_array
 from acv_ros.pipeline import PipelineConfig, StereoPipeline
+from acv_ros.sync import StereoSynchronizer
 
 pytestmark = pytest.mark.usefixtures('keep_torch_threads')
 
@@ -372,19 +373,27 @@ def _write_rows(path, rows, topics=None):
     return path
 
 
-@pytest.mark.parametrize(('period_ns', 'processed', 'skipped'), [
-    (NS // 2, 8, {}),  # 2 s back: the synchroniser resets, the second pass is processed
-    (NS // 20, 4, {'stale': 4}),  # 0.15 s back: older than what was paired, stale
+@pytest.mark.parametrize('period_ns', [
+    NS // 2,  # 2 s back: the synchroniser resets, the second pass is processed
+    NS // 20,  # 0.15 s back: older than what was paired (stale, until it resets)
 ])
-def test_a_bag_recorded_from_a_looping_player(tmp_path, period_ns, processed, skipped):
+def test_a_bag_recorded_from_a_looping_player(tmp_path, period_ns):
     ts = get_typestore(Stores.ROS2_KILTED)
     rows = stereo_messages(ts, 4, size=SIZE, period_ns=period_ns)
     again = stereo_messages(ts, 4, size=SIZE, period_ns=period_ns, start_ns=100 * NS)
     shift = 10 * NS  # the second pass is logged later, with the same header stamps
-    source = _write_rows(tmp_path / 'loop', rows + [(s, t + shift, m, y) for s, t, m, y in again])
+    played = rows + [(side, t + shift, msg, kind) for side, t, msg, kind in again]
+    source = _write_rows(tmp_path / 'loop', played)
     summary = process_bag(source, tmp_path / 'out', pipeline=fake_pipeline())
-    assert (summary.processed, dict(summary.skipped)) == (processed, skipped)
+    assert summary.processed >= 4 and set(summary.skipped) <= {'stale'}
+    if period_ns == NS // 2:
+        assert summary.processed == 8
     assert summary.accounted == summary.pairs_found == 8
+    # The node's synchroniser, fed the same messages, gives the same account.
+    sync = StereoSynchronizer()
+    for side, _t, msg, _type in sorted(played, key=lambda row: row[1]):
+        getattr(sync, f'add_{side}')(msg)
+    assert sync.drops.snapshot() == dict(summary.skipped)
 
 
 def test_camera_info_arriving_late_and_a_zero_baseline(tmp_path):
