@@ -20,7 +20,7 @@ import signal
 import sys
 import time
 from collections import Counter
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -40,8 +40,8 @@ from acv_ros.bag_io import (
 )
 from acv_ros.conversions import FrameError
 from acv_ros.pipeline import (
-    PipelineConfig,
     StereoPipeline,
+    build_pipeline,
     confidence_message,
     depth_message,
     disparity_message,
@@ -173,30 +173,6 @@ def _stop_on_signals(stop: _StopRequest) -> Iterator[None]:
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
-
-
-def build_pipeline(values: dict[str, Any], *, matcher: Any = None,
-                   on_warning: Callable[[str, str], None] | None = None) -> StereoPipeline:
-    """The node's pipeline for a set of ``stereo_node`` parameter values."""
-    if matcher is None:
-        from acv_core.session import StereoMatcher
-
-        matcher = StereoMatcher(
-            values['model'],
-            weights=values['weights'] or None,
-            device=values['device'],
-            precision=values['precision'],
-            max_disparity_px=values['max_disparity'],
-            input_scale=values['input_scale'],
-            threads=values['threads'] or None,
-        )
-    config = PipelineConfig(
-        max_disparity_px=values['max_disparity'],
-        min_disparity=values['min_disparity'],
-        input_scale=values['input_scale'],
-        confidence_threshold=values['confidence_threshold'],
-    )
-    return StereoPipeline(matcher, config=config, on_warning=on_warning)
 
 
 def _check_types(bag: BagReader, topics: TopicNames) -> None:
