@@ -5,7 +5,10 @@
 attaches the newest camera_info of each side. Every left image that does not become a
 :class:`StereoFrame` is counted in a :class:`DropCounter` under its reason; right images
 that find no partner are counted separately. A stamp that jumps back by more than
-``reset_threshold_s`` (a bag played on loop, a restarted player) resets the queues.
+``reset_threshold_s`` (a bag played on loop, a restarted player) resets the queues, and so
+does a run of ``stale_reset_frames`` images in a row on one side that are all older than
+what that side last paired (a loop or restart shorter than ``reset_threshold_s``, which
+would otherwise be refused as stale for ever).
 
 :class:`LatestPairWorker` runs the slow work on its own thread: the producer only stores the
 newest item, an item still waiting when a newer one arrives is dropped as ``'superseded'``,
@@ -97,6 +100,7 @@ class _Side:
     newest_ns: int | None = None
     last_paired_ns: int | None = None
     info: Any = None
+    older_run: int = 0
 
 
 class StereoSynchronizer:
@@ -104,6 +108,8 @@ class StereoSynchronizer:
 
     ``tolerance_s`` only applies with ``approximate=True``; 0 there means "the closest
     queued partner, however far". ``queue_size`` images wait per side for a partner.
+    ``stale_reset_frames`` images in a row older than the last pair of their side mean the
+    stream started again: the synchroniser resets and pairs from there.
     """
 
     def __init__(
@@ -115,6 +121,7 @@ class StereoSynchronizer:
         drops: DropCounter | None = None,
         right_drops: DropCounter | None = None,
         reset_threshold_s: float = 1.0,
+        stale_reset_frames: int = 5,
         clock: Callable[[], int] = time.monotonic_ns,
         on_problem: Callable[[str, str], None] | None = None,
     ) -> None:
@@ -122,12 +129,15 @@ class StereoSynchronizer:
             raise ValueError(f'queue_size must be at least 1, got {queue_size}')
         if tolerance_s < 0.0:
             raise ValueError(f'tolerance_s must be >= 0, got {tolerance_s}')
+        if stale_reset_frames < 1:
+            raise ValueError(f'stale_reset_frames must be at least 1, got {stale_reset_frames}')
         self.approximate = approximate
         self.tolerance_ns = round(tolerance_s * _NS_PER_S)
         self.queue_size = queue_size
         self.drops = drops if drops is not None else DropCounter()
         self.right_drops = right_drops if right_drops is not None else DropCounter()
         self.reset_threshold_ns = round(reset_threshold_s * _NS_PER_S)
+        self.stale_reset_frames = stale_reset_frames
         self.resets = 0
         self._clock = clock
         self._on_problem = on_problem
@@ -163,6 +173,7 @@ class StereoSynchronizer:
             side.queue.clear()
             side.newest_ns = None
             side.last_paired_ns = None
+            side.older_run = 0
         self.resets += 1
 
     def _drop(self, is_left: bool, reason: str, count: int = 1) -> None:
@@ -177,6 +188,12 @@ class StereoSynchronizer:
         own, other = (self._left, self._right) if is_left else (self._right, self._left)
         if own.newest_ns is not None and stamp < own.newest_ns - self.reset_threshold_ns:
             self.reset()
+        if own.last_paired_ns is not None and stamp < own.last_paired_ns:
+            own.older_run += 1
+            if own.older_run >= self.stale_reset_frames:
+                self.reset()  # the stream started again, less than reset_threshold_s back
+        elif own.last_paired_ns is not None and stamp > own.last_paired_ns:
+            own.older_run = 0
         if own.last_paired_ns is not None and stamp <= own.last_paired_ns:
             self._drop(is_left, 'stale')
             return None
