@@ -265,8 +265,13 @@ class StereoNode(Node):
             return
         if suppressed:
             message += f' ({suppressed} more since the last report)'
+        # rclpy fixes the severity of each call site on first use and raises ValueError if
+        # it changes, so each severity has a call of its own.
         logger = self.get_logger()
-        (logger.error if level == 'error' else logger.warning)(message)
+        if level == 'error':
+            logger.error(message)
+        else:
+            logger.warning(message)
 
     def _log_frame_problem(self, reason: str, message: str) -> None:
         level = 'error' if reason in _INPUT_ERRORS else 'warning'
