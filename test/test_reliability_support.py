@@ -1,0 +1,521 @@
+"""Message specs, an in-process node harness, planted pickles and socket listings for the
+reliability tests.
+
+Imported by the test_reliability_* modules (pytest puts this folder on ``sys.path``); it
+holds no tests. Run as a script it is the 30 Hz publisher of the load test (see
+:func:`publisher_main`), a process of its own so that it can load the shared-memory DDS
+profile without changing the test process.
+"""
+
+from __future__ import annotations
+
+import argparse
+import array
+import json
+import math
+import os
+import pickle
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+# Run as a script, the folder of the other test helpers is not on the path yet.
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from test_node_support import (
+    BASELINE_M,
+    CX_LEFT,
+    CX_RIGHT,
+    FX,
+    DdsPeer,
+    projection,
+)
+
+NS = 1_000_000_000
+
+
+# --- neutral message specs: one description, built as rclpy or rosbags messages ----------
+
+
+@dataclass(frozen=True)
+class ImageSpec:
+    """The fields of a ``sensor_msgs/Image``, whatever they say (valid or not)."""
+
+    encoding: str
+    height: int
+    width: int
+    step: int
+    data: bytes
+    is_bigendian: int = 0
+    frame_id: str = 'cam_left_optical'
+
+    @classmethod
+    def of(cls, pixels: np.ndarray, encoding: str, **changes: Any) -> ImageSpec:
+        """The consistent message for ``pixels`` (rows packed), then ``changes`` applied."""
+        raw = np.ascontiguousarray(pixels)
+        height, width = raw.shape[:2]
+        fields: dict[str, Any] = {
+            'encoding': encoding, 'height': height, 'width': width, 'step': raw.strides[0],
+            'data': raw.tobytes(),
+        }
+        fields.update(changes)
+        return cls(**fields)
+
+
+@dataclass(frozen=True)
+class InfoSpec:
+    """The fields of a ``sensor_msgs/CameraInfo`` that the pipeline reads."""
+
+    width: int
+    height: int
+    p: tuple[float, ...]
+    frame_id: str = 'cam_left_optical'
+
+
+def good_infos(width: int, height: int, *, baseline_m: float = BASELINE_M,
+               fx: float = FX) -> tuple[InfoSpec, InfoSpec]:
+    """The realistic calibration of the node tests (different cx, Tx != 0)."""
+    return (
+        InfoSpec(width, height, tuple(projection(CX_LEFT, 0.0, fx=fx)), 'cam_left_optical'),
+        InfoSpec(width, height, tuple(projection(CX_RIGHT, -fx * baseline_m, fx=fx)),
+                 'cam_right_optical'),
+    )
+
+
+def rclpy_image(spec: ImageSpec, stamp_ns: int) -> Any:
+    from sensor_msgs.msg import Image
+
+    msg = Image()
+    msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(int(stamp_ns), NS)
+    msg.header.frame_id = spec.frame_id
+    msg.height, msg.width, msg.step = spec.height, spec.width, spec.step
+    msg.encoding = spec.encoding
+    msg.is_bigendian = spec.is_bigendian
+    buffer = array.array('B')
+    buffer.frombytes(spec.data)
+    msg.data = buffer
+    return msg
+
+
+def rclpy_info(spec: InfoSpec, stamp_ns: int) -> Any:
+    from sensor_msgs.msg import CameraInfo
+
+    msg = CameraInfo()
+    msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(int(stamp_ns), NS)
+    msg.header.frame_id = spec.frame_id
+    msg.width, msg.height = spec.width, spec.height
+    msg.p = [float(v) for v in spec.p]
+    return msg
+
+
+def _rosbags_header(ts: Any, stamp_ns: int, frame_id: str) -> Any:
+    sec, nanosec = divmod(int(stamp_ns), NS)
+    return ts.types['std_msgs/msg/Header'](
+        stamp=ts.types['builtin_interfaces/msg/Time'](sec=sec, nanosec=nanosec),
+        frame_id=frame_id,
+    )
+
+
+def rosbags_image(ts: Any, spec: ImageSpec, stamp_ns: int) -> Any:
+    return ts.types['sensor_msgs/msg/Image'](
+        header=_rosbags_header(ts, stamp_ns, spec.frame_id), height=spec.height,
+        width=spec.width, encoding=spec.encoding, is_bigendian=spec.is_bigendian,
+        step=spec.step, data=np.frombuffer(spec.data, dtype=np.uint8).copy(),
+    )
+
+
+def rosbags_info(ts: Any, spec: InfoSpec, stamp_ns: int) -> Any:
+    roi = ts.types['sensor_msgs/msg/RegionOfInterest'](
+        x_offset=0, y_offset=0, height=0, width=0, do_rectify=False)
+    p = np.array(spec.p, dtype=np.float64)
+    return ts.types['sensor_msgs/msg/CameraInfo'](
+        header=_rosbags_header(ts, stamp_ns, spec.frame_id), height=spec.height,
+        width=spec.width, distortion_model='plumb_bob', d=np.zeros(5),
+        k=np.array([p[0], 0.0, p[2], 0.0, p[5], p[6], 0.0, 0.0, 1.0]),
+        r=np.eye(3).reshape(-1), p=p, binning_x=0, binning_y=0, roi=roi,
+    )
+
+
+@dataclass(frozen=True)
+class FrameSpec:
+    """One stereo frame: camera_info published first (if any), then the images present.
+
+    ``expect`` is ``'output'`` or the reason its left image is dropped under.
+    """
+
+    name: str
+    stamp_ns: int
+    left: ImageSpec | None
+    right: ImageSpec | None
+    infos: tuple[InfoSpec, InfoSpec] | None = None
+    expect: str = 'output'
+    right_stamp_ns: int | None = None
+
+
+def write_frames_bag(path: Path, frames: list[FrameSpec], *, storage: str = 'mcap') -> None:
+    """The frames as a bag on the default topics, log times in list order."""
+    from acv_ros.bag_io import BagWriter, TopicNames
+
+    topics = TopicNames()
+    with BagWriter(path, storage=storage) as writer:
+        ts = writer.typestore
+        for topic in (topics.left_info, topics.right_info):
+            writer.add_topic(topic, 'sensor_msgs/msg/CameraInfo')
+        for topic in (topics.left, topics.right):
+            writer.add_topic(topic, 'sensor_msgs/msg/Image')
+        log_ns = 1_000 * NS
+        for frame in frames:
+            log_ns += NS // 10
+            if frame.infos is not None:
+                writer.write(topics.left_info, log_ns + 1,
+                             rosbags_info(ts, frame.infos[0], frame.stamp_ns))
+                writer.write(topics.right_info, log_ns + 2,
+                             rosbags_info(ts, frame.infos[1], frame.stamp_ns))
+            right_stamp = frame.stamp_ns if frame.right_stamp_ns is None else frame.right_stamp_ns
+            if frame.left is not None:
+                writer.write(topics.left, log_ns + 3,
+                             rosbags_image(ts, frame.left, frame.stamp_ns))
+            if frame.right is not None:
+                writer.write(topics.right, log_ns + 4,
+                             rosbags_image(ts, frame.right, right_stamp))
+
+
+# --- an in-process StereoNode with its DDS peer -------------------------------------------
+
+
+class NodeHarness(DdsPeer):
+    """A StereoNode (own namespace, injected matcher) spun with its peer in this process."""
+
+    def __init__(self, context: Any, name: str, matcher: Any, **params: Any) -> None:
+        from rclpy.parameter import Parameter
+
+        from acv_ros.node import StereoNode
+
+        self.matcher = matcher
+        self.stereo = StereoNode(
+            name, matcher=matcher, context=context, namespace=f'/{name}_ns',
+            parameter_overrides=[Parameter(k, value=v) for k, v in params.items()],
+        )
+        super().__init__(context, f'/{name}_ns', name, extra_nodes=(self.stereo,))
+        self.lefts_sent = 0
+        self.rights_sent = 0
+        assert self.wait(self.connected, 30.0), 'the node and its peer did not meet'
+
+    def summary(self) -> Any:
+        return self.stereo.stats.summary(in_progress=self.stereo.in_flight)
+
+    def accounted(self) -> bool:
+        """Every left image sent has arrived and is published, dropped or waiting."""
+        s = self.summary()
+        queued = self.stereo._sync.queued
+        return (
+            s.left_images == self.lefts_sent
+            and s.right_images == self.rights_sent
+            and s.in_progress == 0
+            and s.left_images == s.published + s.dropped + queued
+        )
+
+    def _infos_in_place(self, infos: tuple[InfoSpec, InfoSpec]) -> bool:
+        sync = self.stereo._sync
+        have = (sync._left.info, sync._right.info)
+        return all(
+            msg is not None and msg.width == spec.width
+            and np.array_equal(np.asarray(msg.p), np.asarray(spec.p), equal_nan=True)
+            for msg, spec in zip(have, infos, strict=True)
+        )
+
+    def send(self, frame: FrameSpec, *, timeout_s: float = 20.0) -> None:
+        """Publish one frame and wait until the node has accounted for it."""
+        if frame.infos is not None:
+            self.pubs['left/camera_info'].publish(rclpy_info(frame.infos[0], frame.stamp_ns))
+            self.pubs['right/camera_info'].publish(rclpy_info(frame.infos[1], frame.stamp_ns))
+            assert self.wait(lambda: self._infos_in_place(frame.infos), timeout_s), frame.name
+        right_stamp = frame.stamp_ns if frame.right_stamp_ns is None else frame.right_stamp_ns
+        if frame.left is not None:
+            self.lefts_sent += 1
+            self.pubs['left/image_rect'].publish(rclpy_image(frame.left, frame.stamp_ns))
+        if frame.right is not None:
+            self.rights_sent += 1
+            self.pubs['right/image_rect'].publish(rclpy_image(frame.right, right_stamp))
+        assert self.wait(self.accounted, timeout_s), (frame.name, self.summary())
+
+    def close(self) -> None:
+        super().close()
+        assert self.stereo.stop(5)
+        self.stereo.destroy_node()
+
+
+def make_context(domain_id: int) -> Any:
+    import rclpy
+
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, domain_id=domain_id)
+    return ctx
+
+
+
+# --- planted pickles ----------------------------------------------------------------------
+
+
+class FileMarkerPayload:
+    """Pickles as a call that creates ``marker``: what a planted checkpoint would run."""
+
+    def __init__(self, marker: Path) -> None:
+        self.marker = str(marker)
+
+    def __reduce__(self) -> tuple[Any, tuple[str]]:
+        return (exec, (f'open({self.marker!r}, "w").close()',))
+
+
+def plant_pickle(path: Path, marker: Path, *, kind: str = 'torch') -> Path:
+    """A weights file whose unpickling (without weights_only) creates ``marker``.
+
+    ``kind``: ``'torch'`` (torch.save zip, a state dict with one poisoned entry) or
+    ``'pickle'`` (a bare pickle, as the legacy ``.tar``/``.pth`` format).
+    """
+    payload = {'model': {'feature.weight': FileMarkerPayload(marker)}}
+    if kind == 'torch':
+        import torch
+
+        torch.save(payload, path)
+    else:
+        path.write_bytes(pickle.dumps(payload, protocol=2))
+    return path
+
+
+# --- sockets of a process -----------------------------------------------------------------
+
+
+@dataclass
+class SocketEntry:
+    """One socket a process holds: its protocol table, local and remote address, state."""
+
+    table: str
+    local: str
+    remote: str
+    state: str
+
+
+_TCP_STATES = {'01': 'ESTABLISHED', '02': 'SYN_SENT', '03': 'SYN_RECV', '0A': 'LISTEN',
+               '06': 'TIME_WAIT', '08': 'CLOSE_WAIT'}
+
+
+def _address(text: str, v6: bool) -> str:
+    host, port = text.split(':')
+    raw = bytes.fromhex(host)
+    if v6:
+        words = [raw[i:i + 4][::-1] for i in range(0, 16, 4)]
+        import ipaddress
+
+        ip = str(ipaddress.IPv6Address(b''.join(words)))
+    else:
+        ip = '.'.join(str(b) for b in raw[::-1])
+    return f'{ip}:{int(port, 16)}'
+
+
+@dataclass
+class ProcessSockets:
+    inet: list[SocketEntry] = field(default_factory=list)
+    other: dict[str, int] = field(default_factory=dict)
+    unknown: int = 0
+
+
+def process_sockets(pid: int) -> ProcessSockets:
+    """The sockets ``pid`` holds, classified through /proc (no ``ss`` or ``lsof`` needed)."""
+    inodes: set[str] = set()
+    for fd in Path(f'/proc/{pid}/fd').iterdir():
+        try:
+            target = os.readlink(fd)
+        except OSError:
+            continue
+        if target.startswith('socket:['):
+            inodes.add(target[8:-1])
+    result = ProcessSockets()
+    found: set[str] = set()
+    for table in ('tcp', 'tcp6', 'udp', 'udp6', 'raw', 'raw6'):
+        try:
+            lines = Path(f'/proc/{pid}/net/{table}').read_text().splitlines()[1:]
+        except OSError:
+            continue
+        for line in lines:
+            cols = line.split()
+            if len(cols) > 9 and cols[9] in inodes:
+                found.add(cols[9])
+                v6 = table.endswith('6')
+                state = _TCP_STATES.get(cols[3], cols[3]) if table.startswith('tcp') else ''
+                result.inet.append(SocketEntry(table, _address(cols[1], v6),
+                                               _address(cols[2], v6), state))
+    for table, column in (('unix', 6), ('netlink', 9), ('packet', 8)):
+        try:
+            lines = Path(f'/proc/{pid}/net/{table}').read_text().splitlines()[1:]
+        except OSError:
+            continue
+        hits = {cols[column] for cols in (line.split() for line in lines)
+                if len(cols) > column and cols[column] in inodes}
+        if hits:
+            result.other[table] = len(hits)
+            found |= hits
+    result.unknown = len(inodes - found)
+    return result
+
+
+def is_loopback(address: str) -> bool:
+    host = address.rsplit(':', 1)[0]
+    return host.startswith('127.') or host in ('::1', '::ffff:127.0.0.1')
+
+
+def is_unspecified(address: str) -> bool:
+    host = address.rsplit(':', 1)[0]
+    return host in ('0.0.0.0', '::')
+
+
+def rss_kb(pid: int) -> int:
+    """VmRSS of ``pid`` in kB."""
+    for line in Path(f'/proc/{pid}/status').read_text().splitlines():
+        if line.startswith('VmRSS:'):
+            return int(line.split()[1])
+    raise AssertionError(f'no VmRSS for {pid}')
+
+
+# --- the load-test publisher (its own process) --------------------------------------------
+
+
+def textured_kitti_pair(height: int, width: int, shift_px: int = 8) -> tuple[np.ndarray, ...]:
+    rng = np.random.default_rng(7)
+    wide = rng.integers(0, 256, size=(height, width + shift_px, 3), dtype=np.uint8)
+    return np.ascontiguousarray(wide[:, shift_px:]), np.ascontiguousarray(wide[:, :width])
+
+
+def publisher_main(argv: list[str] | None = None) -> int:
+    """Publish stereo pairs at ``--rate`` for ``--duration`` s after a warm-up, record the
+    node's outputs and diagnostics, and write them to ``--out`` as JSON.
+
+    Stamps are wall-clock publish times, so the age of each disparity is its arrival time
+    minus its stamp (both on this machine's clock). Warm-up: pairs at 2 Hz until the first
+    disparity arrives. At the end it waits for the node to finish and report.
+    """
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.qos import qos_profile_sensor_data
+    from sensor_msgs.msg import CameraInfo, Image
+    from stereo_msgs.msg import DisparityImage
+
+    parser = argparse.ArgumentParser()
+    parser.add_argument('--namespace', required=True)
+    parser.add_argument('--width', type=int, default=1242)
+    parser.add_argument('--height', type=int, default=375)
+    parser.add_argument('--rate', type=float, default=30.0)
+    parser.add_argument('--duration', type=float, default=60.0)
+    parser.add_argument('--warmup-timeout', type=float, default=120.0)
+    parser.add_argument('--out', type=Path, required=True)
+    args = parser.parse_args(argv)
+
+    rclpy.init()
+    node = rclpy.create_node('load_publisher')
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    ns = args.namespace
+    pubs = {
+        name: node.create_publisher(kind, f'{ns}/{name}', qos_profile_sensor_data)
+        for name, kind in (('left/image_rect', Image), ('right/image_rect', Image),
+                           ('left/camera_info', CameraInfo), ('right/camera_info', CameraInfo))
+    }
+    outputs: list[tuple[float, int]] = []
+    statuses: list[dict[str, str]] = []
+    status_name = f'{ns}/stereo_node: stereo matching'
+
+    def on_disparity(msg: Any) -> None:
+        stamp = msg.header.stamp.sec * NS + msg.header.stamp.nanosec
+        outputs.append((time.time(), stamp))
+
+    def on_diagnostics(msg: Any) -> None:
+        for status in msg.status:
+            if status.name == status_name:
+                statuses.append({kv.key: kv.value for kv in status.values})
+
+    node.create_subscription(DisparityImage, f'{ns}/disparity', on_disparity, 10)
+    node.create_subscription(DiagnosticArray, '/diagnostics', on_diagnostics, 10)
+
+    left, right = textured_kitti_pair(args.height, args.width)
+    left_spec, right_spec = ImageSpec.of(left, 'bgr8'), ImageSpec.of(right, 'bgr8')
+    left_msg, right_msg = rclpy_image(left_spec, 0), rclpy_image(right_spec, 0)
+    right_msg.header.frame_id = 'cam_right_optical'
+    infos = [rclpy_info(spec, 0) for spec in good_infos(args.width, args.height)]
+
+    def spin_for(seconds: float) -> None:
+        end = time.monotonic() + seconds
+        while True:
+            remaining = end - time.monotonic()
+            if remaining <= 0:
+                return
+            executor.spin_once(timeout_sec=min(remaining, 0.005))
+
+    def publish(stamp_ns: int) -> None:
+        sec, nanosec = divmod(stamp_ns, NS)
+        for msg in (*infos, left_msg, right_msg):
+            msg.header.stamp.sec, msg.header.stamp.nanosec = sec, nanosec
+        pubs['left/camera_info'].publish(infos[0])
+        pubs['right/camera_info'].publish(infos[1])
+        pubs['left/image_rect'].publish(left_msg)
+        pubs['right/image_rect'].publish(right_msg)
+
+    report: dict[str, Any] = {}
+    try:
+        deadline = time.monotonic() + args.warmup_timeout
+        while not all(p.get_subscription_count() > 0 for p in pubs.values()):
+            assert time.monotonic() < deadline, 'the node never subscribed'
+            spin_for(0.1)
+        warm_sent = 0
+        while not outputs:
+            assert time.monotonic() < deadline, 'no disparity during warm-up'
+            publish(time.time_ns())
+            warm_sent += 1
+            spin_for(0.5)
+        spin_for(1.0)
+        report['warmup_pairs'] = warm_sent
+        report['warmup_outputs'] = len(outputs)
+        print('load: warm', flush=True)
+        sent: list[int] = []
+        start = time.monotonic()
+        period = 1.0 / args.rate
+        while time.monotonic() - start < args.duration:
+            sent.append(time.time_ns())
+            publish(sent[-1])
+            spin_for(max(0.0, start + len(sent) * period - time.monotonic()))
+        report['sent'] = len(sent)
+        report['first_sent_ns'] = sent[0]
+        report['publish_s'] = time.monotonic() - start
+        print('load: sent', flush=True)
+        # Let the frame in progress finish and two more reports come in.
+        deadline = time.monotonic() + 60.0
+        while time.monotonic() < deadline:
+            spin_for(0.2)
+            if statuses and statuses[-1]['in_progress'] == '0' and int(
+                    statuses[-1]['left_images']) >= warm_sent + len(sent) // 2:
+                break
+        settled = len(statuses)
+        while len(statuses) < settled + 2 and time.monotonic() < deadline + 10:
+            spin_for(0.2)
+        report['outputs'] = outputs
+        report['final_status'] = statuses[-1] if statuses else None
+        report['statuses'] = len(statuses)
+    finally:
+        args.out.write_text(json.dumps(report))
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+def finite(value: str) -> float:
+    number = float(value)
+    assert math.isfinite(number), value
+    return number
+
+
+if __name__ == '__main__':
+    sys.exit(publisher_main())
