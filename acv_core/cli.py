@@ -3,7 +3,8 @@
 Each sub-command module exposes ``configure_parser(parser)`` and ``run(args) -> int``.
 Modules are imported only when their command runs, so ``acv-stereo --help`` stays fast.
 Every :class:`~acv_core.errors.AcvError` (and a missing or unreadable file) becomes one
-line on stderr and exit code 2; no traceback reaches the user.
+line on stderr and exit code 2; no traceback reaches the user. :func:`dispatch` is the
+same machinery for any such command (``acv-bag`` uses it too).
 """
 
 from __future__ import annotations
@@ -11,12 +12,12 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 from acv_core import __version__
 from acv_core.errors import AcvError
 
-__all__ = ['main']
+__all__ = ['COMMANDS', 'EXIT_INTERRUPTED', 'EXIT_USAGE_OR_INPUT', 'dispatch', 'main']
 
 #: Sub-command name -> (module, one-line help).
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -28,39 +29,49 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 EXIT_USAGE_OR_INPUT = 2
+EXIT_INTERRUPTED = 130
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog='acv-stereo', description='ACVNet-Fast / ACVNet stereo matching.'
-    )
+def _top_parser(
+    prog: str, description: str, commands: Mapping[str, tuple[str, str]]
+) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog=prog, description=description)
     parser.add_argument('--version', action='version', version=f'%(prog)s {__version__}')
     subparsers = parser.add_subparsers(dest='command', metavar='COMMAND', required=True)
-    for name, (_module, help_text) in COMMANDS.items():
+    for name, (_module, help_text) in commands.items():
         subparsers.add_parser(name, help=help_text, description=help_text)
     return parser
 
 
-def main(argv: Sequence[str] | None = None) -> int:
+def dispatch(
+    prog: str,
+    description: str,
+    commands: Mapping[str, tuple[str, str]],
+    argv: Sequence[str] | None = None,
+) -> int:
+    """Run the sub-command named by ``argv[0]``; return the process exit code."""
     args_list = list(sys.argv[1:] if argv is None else argv)
-    parser = build_parser()
-    # Parse the command name first, then let its module add its own arguments.
-    if not args_list or args_list[0] not in COMMANDS:
-        parser.parse_args(args_list)  # prints usage or help and exits
+    if not args_list or args_list[0] not in commands:
+        _top_parser(prog, description, commands).parse_args(args_list)  # usage, help, exit
         return EXIT_USAGE_OR_INPUT
     name = args_list[0]
-    module = importlib.import_module(COMMANDS[name][0])
-    sub = argparse.ArgumentParser(prog=f'acv-stereo {name}', description=COMMANDS[name][1])
+    module_name, help_text = commands[name]
+    module = importlib.import_module(module_name)
+    sub = argparse.ArgumentParser(prog=f'{prog} {name}', description=help_text)
     module.configure_parser(sub)
     args = sub.parse_args(args_list[1:])
     try:
         return int(module.run(args))
     except (AcvError, OSError) as exc:
-        print(f'acv-stereo {name}: error: {exc}', file=sys.stderr)
+        print(f'{prog} {name}: error: {exc}', file=sys.stderr)
         return EXIT_USAGE_OR_INPUT
     except KeyboardInterrupt:
-        print(f'acv-stereo {name}: interrupted', file=sys.stderr)
-        return 130
+        print(f'{prog} {name}: interrupted', file=sys.stderr)
+        return EXIT_INTERRUPTED
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return dispatch('acv-stereo', 'ACVNet-Fast / ACVNet stereo matching.', COMMANDS, argv)
 
 
 if __name__ == '__main__':

@@ -27,6 +27,7 @@ from pathlib import Path
 from types import FrameType
 from typing import Any
 
+from acv_core.cli import EXIT_INTERRUPTED
 from acv_ros import params as node_params
 from acv_ros.bag_io import (
     STORAGES,
@@ -62,7 +63,6 @@ INFO_TYPE = 'sensor_msgs/msg/CameraInfo'
 DISPARITY_TYPE = 'stereo_msgs/msg/DisparityImage'
 #: The QoS recorded for the outputs: the node's publishers (reliable, keep last 1).
 OUTPUT_QOS = qos_profile(reliable=True, depth=1)
-EXIT_INTERRUPTED = 130
 
 
 @dataclass(frozen=True)
