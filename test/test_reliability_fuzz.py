@@ -1,0 +1,231 @@
+"""Fuzz with a fixed seed: thousands of random valid and invalid Image and CameraInfo messages.
+
+test_sync_fuzz.py drives the conversion, synchroniser and pipeline functions directly. Here
+the same kind of stream goes through the two programs users run: the live node (over DDS,
+in this process) and ``acv-bag process`` (through a bag, with corrupt CDR records mixed in).
+In both no exception escapes, every left image is accounted for (inputs = outputs + drops
+by reason), and for the same stream both count exactly the same drops by reason.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections import Counter
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from test_bag_support import fake_pipeline, keep_torch_threads, read_topic  # noqa: F401
+from test_node_support import RampMatcher, random_domain_id
+from test_reliability_support import (
+    NS,
+    FrameSpec,
+    ImageSpec,
+    InfoSpec,
+    NodeHarness,
+    good_infos,
+    make_context,
+    write_frames_bag,
+)
+
+from acv_ros.bag_io import BagWriter, TopicNames
+from acv_ros.bag_process import process_bag
+from acv_ros.conversions import SUPPORTED_ENCODINGS
+
+rclpy = pytest.importorskip('rclpy')
+
+FRAMES = 1200
+SEED = 20240607
+BOGUS_ENCODINGS = ('yuv422', '32FC1', '16UC1', '64FC1', 'bayer_rggb8', '', 'MONO8', 'rgb16')
+BYTES_PER_PIXEL = {'mono8': 1, '8UC1': 1, 'mono16': 2, 'rgb8': 3, 'bgr8': 3, '8UC3': 3,
+                   'rgba8': 4, 'bgra8': 4, 'yuv422': 2, '32FC1': 4, '16UC1': 2, '64FC1': 8,
+                   'rgb16': 6}
+
+
+def random_image(rng: np.random.Generator, layout: tuple[str, int, int]) -> ImageSpec:
+    """Mostly the frame's layout, valid; otherwise any of the ways a message can be wrong."""
+    encoding, height, width = layout
+    if rng.random() < 0.15:
+        encoding = str(rng.choice(BOGUS_ENCODINGS if rng.random() < 0.4 else SUPPORTED_ENCODINGS))
+    if rng.random() < 0.08:
+        height, width = int(rng.choice([0, 1, 8, 9])), int(rng.choice([0, 3, 12, 13]))
+    bpp = BYTES_PER_PIXEL.get(encoding, 1)
+    step = width * bpp
+    if rng.random() < 0.06:
+        step = max(0, step + int(rng.choice([-1, 1, 3, -step])))
+    size = step * height
+    if rng.random() < 0.06:
+        size = max(0, size + int(rng.choice([-1, -size, 7])))
+    if encoding in ('32FC1', '64FC1') and rng.random() < 0.5:
+        values = rng.choice([np.nan, np.inf, -np.inf, 0.5], size=max(size // 4, 0))
+        data = values.astype(np.float32).tobytes()[:size]
+    else:
+        data = rng.integers(0, 256, size=size, dtype=np.uint8).tobytes()
+    return ImageSpec(encoding, height, width, step, data, int(rng.integers(0, 2)))
+
+
+def random_infos(rng: np.random.Generator) -> tuple[InfoSpec, InfoSpec]:
+    width, height = int(rng.choice([12, 12, 13, 0])), int(rng.choice([8, 8, 0]))
+    fx = float(rng.choice([100.0, 100.0, 0.0, -5.0, math.nan, math.inf]))
+    baseline = float(rng.choice([0.54, 0.54, 0.0, -0.2, math.nan]))
+    left, right = good_infos(width, height, fx=fx, baseline_m=baseline)
+    if rng.random() < 0.2:
+        cx = float(rng.uniform(-50, 50))
+        right = InfoSpec(right.width, right.height, (right.p[0], 0.0, cx, *right.p[3:]),
+                         right.frame_id)
+    return left, right
+
+
+def random_frames(seed: int = SEED, count: int = FRAMES) -> list[FrameSpec]:
+    rng = np.random.default_rng(seed)
+    frames: list[FrameSpec] = []
+    stamp = 50 * NS
+    for index in range(count):
+        stamp += int(rng.integers(-2, 40)) * 1_000_000
+        jump = rng.random()
+        if jump < 0.01:
+            stamp -= 5 * NS  # a bag on loop
+        elif jump < 0.02:
+            stamp -= NS // 3  # a short loop, or out of order
+        stamp = max(stamp, NS)
+        # No camera_info for the first frames, then now and then a random one.
+        infos = random_infos(rng) if index == 20 or (
+            index > 20 and rng.random() < 0.08) else None
+        layout = (str(rng.choice(SUPPORTED_ENCODINGS)), 8, 12)
+        left = random_image(rng, layout) if rng.random() < 0.93 else None
+        right = random_image(rng, layout) if rng.random() < 0.93 else None
+        offset = int(rng.choice([0] * 12 + [1_000_000, -3_000_000]))
+        frames.append(FrameSpec(f'frame {index}', stamp, left, right, infos,
+                                right_stamp_ns=stamp + offset if offset else None))
+    return frames
+
+
+def _exercised(drops: dict[str, int]) -> None:
+    """The generator reached the paths it is meant to."""
+    for reason in ('no_partner', 'bad_encoding', 'bad_step', 'short_data', 'empty_image',
+                   'no_camera_info', 'size_mismatch', 'encoding_mismatch', 'stale'):
+        assert drops.get(reason, 0) > 0, (reason, drops)
+
+
+# --- the offline processor -----------------------------------------------------------------
+
+
+def _with_corrupt_records(source: Path, frames: list[FrameSpec], seed: int) -> Counter[str]:
+    """The frames plus garbage CDR records on every input topic; returns what was planted."""
+    rng = np.random.default_rng(seed)
+    topics = TopicNames()
+    planted: Counter[str] = Counter()
+    with BagWriter(source) as writer:
+        ts = writer.typestore
+        from test_reliability_support import rosbags_image, rosbags_info
+
+        for topic in (topics.left_info, topics.right_info):
+            writer.add_topic(topic, 'sensor_msgs/msg/CameraInfo')
+        for topic in (topics.left, topics.right):
+            writer.add_topic(topic, 'sensor_msgs/msg/Image')
+        log_ns = 1_000 * NS
+        for frame in frames:
+            log_ns += NS // 10
+            if frame.infos is not None:
+                writer.write(topics.left_info, log_ns + 1,
+                             rosbags_info(ts, frame.infos[0], frame.stamp_ns))
+                writer.write(topics.right_info, log_ns + 2,
+                             rosbags_info(ts, frame.infos[1], frame.stamp_ns))
+            right_stamp = frame.stamp_ns if frame.right_stamp_ns is None else frame.right_stamp_ns
+            for side, spec, stamp, topic in (('left', frame.left, frame.stamp_ns, topics.left),
+                                             ('right', frame.right, right_stamp, topics.right)):
+                if spec is None:
+                    continue
+                raw = bytes(writer.serialize(rosbags_image(ts, spec, stamp),
+                                             'sensor_msgs/msg/Image'))
+                if rng.random() < 0.03:
+                    cut = int(rng.integers(0, len(raw)))
+                    raw = raw[:cut] if rng.random() < 0.5 else raw[:4] + rng.bytes(cut)
+                    planted[side] += 1
+                writer.write_raw(topic, log_ns + (3 if side == 'left' else 4), raw)
+            if rng.random() < 0.02:
+                writer.write_raw(topics.left_info, log_ns + 5, rng.bytes(int(rng.integers(0, 90))))
+                planted['info'] += 1
+    return planted
+
+
+@pytest.mark.usefixtures('keep_torch_threads')
+@pytest.mark.timeout(300)
+def test_offline_processor_fuzz_with_corrupt_records(tmp_path: Path) -> None:
+    frames = random_frames(SEED + 1, 3000)
+    source = tmp_path / 'fuzz'
+    planted = _with_corrupt_records(source, frames, SEED + 2)
+    assert planted['left'] > 10 and planted['info'] > 5, planted
+    out = tmp_path / 'out'
+    summary = process_bag(source, out, pipeline=fake_pipeline())
+    lefts = sum(f.left is not None for f in frames)
+    rights = sum(f.right is not None for f in frames)
+    assert summary.pairs_found == summary.left_images == lefts
+    assert summary.right_images == rights
+    assert summary.accounted == summary.pairs_found
+    assert all(v > 0 for v in summary.right_unpaired.values()), summary.right_unpaired
+    # Some garbage still decodes (as a wrong image); every undecodable one is counted.
+    assert 0 < summary.skipped['undecodable'] <= planted['left']
+    _exercised(summary.skipped)
+    assert summary.processed > 200
+    assert len(read_topic(out, '/disparity')) == summary.processed
+
+
+# --- the live node, and the same stream offline --------------------------------------------
+
+
+_COUNTER = iter(range(1000))
+
+
+@pytest.fixture(scope='module')
+def context() -> Iterator[Any]:
+    ctx = make_context(random_domain_id())
+    yield ctx
+    rclpy.try_shutdown(context=ctx)
+
+
+@pytest.fixture
+def harness(context: Any) -> Iterator[NodeHarness]:
+    name = f'reliability_fuzz_{os.getpid()}_{next(_COUNTER)}'
+    made = NodeHarness(context, name, RampMatcher(), queue_size=3)
+    yield made
+    made.close()
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+@pytest.mark.usefixtures('keep_torch_threads')
+@pytest.mark.timeout(600)
+def test_node_fuzz_counts_exactly_what_the_offline_processor_counts(
+    harness: NodeHarness, tmp_path: Path
+) -> None:
+    frames = random_frames()
+    for frame in frames:
+        harness.send(frame)
+    summary = harness.summary()
+    queued = harness.stereo._sync.queued
+    lefts = sum(f.left is not None for f in frames)
+    assert summary.left_images == lefts
+    assert summary.left_images == summary.published + summary.dropped + queued
+    _exercised(summary.drops)
+    assert summary.published > 200
+
+    # Still healthy: a good pair after the storm comes out.
+    last = max(f.stamp_ns for f in frames) + 10 * NS
+    good = ImageSpec.of(np.full((8, 12, 3), 9, np.uint8), 'bgr8')
+    harness.send(FrameSpec('after the fuzz', last, good, good, good_infos(12, 8)))
+    assert harness.summary().published == summary.published + 1
+
+    # The same stream through a bag and acv-bag process: the same counts, reason by reason
+    # (what the node still holds at the end, the processor counts as no_partner).
+    source = tmp_path / 'same_stream'
+    write_frames_bag(source, frames)
+    offline = process_bag(source, tmp_path / 'out', pipeline=fake_pipeline(),
+                          queue_size=3)
+    expected = Counter(summary.drops)
+    expected['no_partner'] += queued
+    assert dict(offline.skipped) == dict(expected)
+    assert offline.processed == summary.published
