@@ -17,7 +17,7 @@ import os
 import pickle
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -290,14 +290,14 @@ def plant_pickle(path: Path, marker: Path, *, kind: str = 'torch') -> Path:
 # --- sockets of a process -----------------------------------------------------------------
 
 
-@dataclass
+@dataclass(frozen=True)
 class SocketEntry:
-    """One socket a process holds: its protocol table, local and remote address, state."""
+    """One socket a process holds: its protocol, and where bound, its addresses and state."""
 
-    table: str
-    local: str
-    remote: str
-    state: str
+    protocol: str
+    local: str = ''
+    remote: str = ''
+    state: str = ''
 
 
 _TCP_STATES = {'01': 'ESTABLISHED', '02': 'SYN_SENT', '03': 'SYN_RECV', '0A': 'LISTEN',
@@ -305,62 +305,50 @@ _TCP_STATES = {'01': 'ESTABLISHED', '02': 'SYN_SENT', '03': 'SYN_RECV', '0A': 'L
 
 
 def _address(text: str, v6: bool) -> str:
+    import ipaddress
+
     host, port = text.split(':')
     raw = bytes.fromhex(host)
-    if v6:
-        words = [raw[i:i + 4][::-1] for i in range(0, 16, 4)]
-        import ipaddress
-
-        ip = str(ipaddress.IPv6Address(b''.join(words)))
+    if v6:  # four little-endian 32-bit words
+        ip = str(ipaddress.IPv6Address(b''.join(raw[i:i + 4][::-1] for i in range(0, 16, 4))))
     else:
-        ip = '.'.join(str(b) for b in raw[::-1])
+        ip = str(ipaddress.IPv4Address(raw[::-1]))
     return f'{ip}:{int(port, 16)}'
 
 
-@dataclass
-class ProcessSockets:
-    inet: list[SocketEntry] = field(default_factory=list)
-    other: dict[str, int] = field(default_factory=dict)
-    unknown: int = 0
+def process_sockets(pid: int) -> list[SocketEntry]:
+    """The sockets ``pid`` holds, read from /proc (no ``ss`` or ``lsof`` needed).
 
-
-def process_sockets(pid: int) -> ProcessSockets:
-    """The sockets ``pid`` holds, classified through /proc (no ``ss`` or ``lsof`` needed)."""
-    inodes: set[str] = set()
+    The protocol comes from each descriptor's ``system.sockprotoname`` attribute (so sockets
+    not bound yet count too); addresses from the /proc/<pid>/net tables.
+    """
+    protocols: dict[str, str] = {}
     for fd in Path(f'/proc/{pid}/fd').iterdir():
         try:
             target = os.readlink(fd)
         except OSError:
             continue
-        if target.startswith('socket:['):
-            inodes.add(target[8:-1])
-    result = ProcessSockets()
-    found: set[str] = set()
-    for table in ('tcp', 'tcp6', 'udp', 'udp6', 'raw', 'raw6'):
+        if not target.startswith('socket:['):
+            continue
+        try:
+            name = os.getxattr(fd, 'system.sockprotoname').rstrip(b'\0').decode()
+        except OSError:
+            name = 'unknown'
+        protocols[target[8:-1]] = name
+    addresses: dict[str, tuple[str, str, str]] = {}
+    for table in ('tcp', 'tcp6', 'udp', 'udp6'):
         try:
             lines = Path(f'/proc/{pid}/net/{table}').read_text().splitlines()[1:]
         except OSError:
             continue
         for line in lines:
             cols = line.split()
-            if len(cols) > 9 and cols[9] in inodes:
-                found.add(cols[9])
+            if len(cols) > 9 and cols[9] in protocols:
                 v6 = table.endswith('6')
                 state = _TCP_STATES.get(cols[3], cols[3]) if table.startswith('tcp') else ''
-                result.inet.append(SocketEntry(table, _address(cols[1], v6),
-                                               _address(cols[2], v6), state))
-    for table, column in (('unix', 6), ('netlink', 9), ('packet', 8)):
-        try:
-            lines = Path(f'/proc/{pid}/net/{table}').read_text().splitlines()[1:]
-        except OSError:
-            continue
-        hits = {cols[column] for cols in (line.split() for line in lines)
-                if len(cols) > column and cols[column] in inodes}
-        if hits:
-            result.other[table] = len(hits)
-            found |= hits
-    result.unknown = len(inodes - found)
-    return result
+                addresses[cols[9]] = (_address(cols[1], v6), _address(cols[2], v6), state)
+    return [SocketEntry(name, *addresses.get(inode, ('', '', '')))
+            for inode, name in sorted(protocols.items())]
 
 
 def is_loopback(address: str) -> bool:
