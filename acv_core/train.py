@@ -8,9 +8,10 @@ the compute at hand:
 * Adam with betas (0.9, 0.999), no weight decay.
 * Three stages, as the official schedule: ``attention`` (only the attention branch, loss
   1.0 on d_att), ``refine`` (trunk and attention branch frozen, the rest trains) and
-  ``joint`` (everything). Each stage has its own step budget, a fresh optimiser, a short
-  warm-up, and the paper's learning-rate halvings at epochs 20, 32, 40, 48 and 56 of 64,
-  applied as the same fractions of the stage.
+  ``joint`` (everything). Each stage has its own step budget, a fresh optimiser and a short
+  warm-up. The paper's learning-rate halvings at epochs 20, 32, 40, 48 and 56 of 64 apply
+  as the same fractions of a stage, by default only in the (long) joint stage: the first
+  two stages are short here, and halving within a few hundred steps stalls them.
 * Data: :func:`acv_core.synthetic.generate_pair` scenes, generated in DataLoader worker
   processes, random crops, asymmetric colour augmentation, vertical flips of both views
   and right-image occlusion patches. Sample ``k`` of a run depends only on ``(seed, k)``,
@@ -124,7 +125,7 @@ LOG_COLUMNS = (
 #: Config fields that must match to resume a run.
 _IDENTITY_FIELDS = (
     'variant', 'max_disparity_px', 'stages', 'batch_size', 'accumulate', 'crop', 'lr',
-    'warmup_steps', 'seed', 'scene_max_disparity_px',
+    'warmup_steps', 'decay_stages', 'seed', 'scene_max_disparity_px',
 )
 
 _PROBE_CODE = """
@@ -165,6 +166,7 @@ class TrainConfig:
     crop: tuple[int, int] = (128, 256)
     lr: float = 1e-3
     warmup_steps: int = 50
+    decay_stages: tuple[str, ...] = ('joint',)
     seed: int = 0
     workers: int = 1
     device: str = 'auto'
@@ -205,6 +207,9 @@ class TrainConfig:
             raise InputError(f'lr must be > 0, got {self.lr}')
         if self.workers < 0:
             raise InputError(f'workers must be >= 0, got {self.workers}')
+        unknown = sorted(set(self.decay_stages) - set(STAGE_KINDS))
+        if unknown:
+            raise InputError(f'decay stages: unknown kind(s) {unknown}; expected {STAGE_KINDS}')
         if self.val_pairs < 0 or self.validate_every < 1:
             raise InputError('val-pairs must be >= 0 and validate-every >= 1')
 
@@ -234,12 +239,16 @@ def stage_at(stages: Sequence[Stage], step: int) -> tuple[int, int]:
     return len(stages) - 1, stages[-1].steps
 
 
-def learning_rate(stages: Sequence[Stage], step: int, base_lr: float, warmup_steps: int) -> float:
-    """Learning rate of global step ``step``: linear warm-up at each stage's start, then
-    halvings at :data:`LR_MILESTONES` fractions of the stage."""
+def learning_rate(stages: Sequence[Stage], step: int, base_lr: float, warmup_steps: int,
+                  decay_stages: Sequence[str] = STAGE_KINDS) -> float:
+    """Learning rate of global step ``step``: linear warm-up at each stage's start, then,
+    in stages of a kind in ``decay_stages``, halvings at :data:`LR_MILESTONES` fractions of
+    the stage."""
     index, local = stage_at(stages, step)
     length = stages[index].steps
-    lr = base_lr * LR_DECAY ** sum(local >= round(m * length) for m in LR_MILESTONES)
+    lr = base_lr
+    if stages[index].kind in decay_stages:
+        lr *= LR_DECAY ** sum(local >= round(m * length) for m in LR_MILESTONES)
     warmup = min(warmup_steps, length // 4)
     if local < warmup:
         lr *= (local + 1) / (warmup + 1)
@@ -638,6 +647,7 @@ def _metadata(cfg: TrainConfig, *, step: int, samples: int, stage: str,
         'stages': ','.join(f'{s.kind}={s.steps}' for s in cfg.stages),
         'batch': f'{cfg.batch_size}x{cfg.accumulate} per process', 'crop': cfg.crop,
         'lr': cfg.lr, 'warmup_steps': cfg.warmup_steps, 'optimizer': 'Adam(0.9, 0.999)',
+        'lr_decay_stages': list(cfg.decay_stages),
         'lr_halvings_at_stage_fraction': [round(m, 4) for m in LR_MILESTONES],
         'loss': 'SmoothL1, weights ' + json.dumps(
             {k: stage_loss_weights(cfg.variant, k) for k in STAGE_KINDS}),
@@ -795,7 +805,7 @@ def train(cfg: TrainConfig, *, model: nn.Module | None = None) -> TrainResult:
                 current_stage = stage_index
                 weights = stage_loss_weights(cfg.variant, kind)
             assert optimizer is not None
-            lr = learning_rate(cfg.stages, step, cfg.lr, cfg.warmup_steps)
+            lr = learning_rate(cfg.stages, step, cfg.lr, cfg.warmup_steps, cfg.decay_stages)
             for group in optimizer.param_groups:
                 group['lr'] = lr
             optimizer.zero_grad(set_to_none=True)
@@ -890,6 +900,9 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--lr', type=float, default=d.lr, help='peak learning rate')
     parser.add_argument('--warmup-steps', type=int, default=d.warmup_steps,
                         help='linear warm-up steps at the start of each stage')
+    parser.add_argument('--decay-stages', default=','.join(d.decay_stages),
+                        help="stage kinds that get the paper's learning-rate halvings; short "
+                             'stages keep a constant rate (default: %(default)s)')
     parser.add_argument('--seed', type=int, default=d.seed, help='data and init seed')
     parser.add_argument('--workers', type=int, default=d.workers,
                         help='DataLoader worker processes generating scenes (default: 1)')
@@ -926,6 +939,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         run_dir=str(args.run_dir), variant=args.variant, max_disparity_px=args.max_disparity,
         scene_max_disparity_px=scene_max, stages=stages, batch_size=args.batch_size,
         accumulate=args.accumulate, crop=crop, lr=args.lr, warmup_steps=args.warmup_steps,
+        decay_stages=tuple(k.strip() for k in str(args.decay_stages).split(',') if k.strip()),
         seed=args.seed, workers=args.workers, device=args.device, precision=args.precision,
         threads=args.threads, checkpoint_minutes=args.checkpoint_minutes,
         validate_every=args.validate_every, val_pairs=args.val_pairs, val_size=val_size,

@@ -122,6 +122,9 @@ def test_learning_rate_warmup_and_paper_halvings_per_stage() -> None:
     assert learning_rate(stages, 63, 1e-3, 4) == pytest.approx(1e-3 / 32)
     assert learning_rate(stages, 64, 1e-3, 4) == pytest.approx(1e-3 / 5)  # new stage
     assert learning_rate(stages, 64 + 320, 1e-3, 4) == pytest.approx(2.5e-4)  # epoch 32
+    # Stages not listed for decay keep the peak rate after their warm-up.
+    assert learning_rate(stages, 63, 1e-3, 4, ('joint',)) == pytest.approx(1e-3)
+    assert learning_rate(stages, 64 + 320, 1e-3, 4, ('joint',)) == pytest.approx(2.5e-4)
 
 
 def test_parse_stages_and_config_validation(tmp_path: Path) -> None:
@@ -134,6 +137,8 @@ def test_parse_stages_and_config_validation(tmp_path: Path) -> None:
         _cfg(tmp_path, crop=(48, 64)).validate()
     with pytest.raises(InputError, match='steps must be'):
         _cfg(tmp_path, stages=(Stage('joint', 0),)).validate()
+    with pytest.raises(InputError, match='decay stages'):
+        _cfg(tmp_path, decay_stages=('final',)).validate()
 
 
 # -- bf16 guard --------------------------------------------------------------------------
@@ -256,7 +261,7 @@ def test_validation_uses_running_statistics_and_exports_best(tmp_path: Path) -> 
     assert {'val_epe', 'val_d1', 'val_bad1', 'val_bad2', 'val_bad3',
             'val_epe_att'} <= set(result.last_validation)
     assert result.best['step'] in (4, 6)
-    _state, metadata = load_weights(tmp_path / 'best.safetensors', variant='acvnet_fast')
+    _weights, metadata = load_weights(tmp_path / 'best.safetensors', variant='acvnet_fast')
     assert metadata is not None
     assert metadata.extra['iterations'] == str(result.best['step'])
     assert 'attention=2,refine=1,joint=3' in metadata.extra['recipe']
