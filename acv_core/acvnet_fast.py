@@ -79,8 +79,9 @@ Further details:
 * Attention padding: the windowed attention masks padded tokens whenever H or W of the
   bottleneck is padded (the 1/8 branch pads e.g. 12x39 to 12x40 for 384x1248); the
   official one-sided-padding quirk is an ACVNet compatibility matter only.
-* Left and right images go through separate trunk / concatconv calls, as in ACVNet, so
-  train-mode batch statistics are per image.
+* Left and right images go through separate trunk / concatconv calls in training, as in
+  ACVNet, so batch statistics are per image; in eval mode they run as one batch (same
+  result, faster).
 * Confidence: at half resolution, ``sum_k p_k * max(0, 1 - |d_k - d| / 1.5)`` over the final
   6-hypothesis distribution (1.5 half-res px = 3 input px, the KITTI error threshold),
   bilinearly upsampled. It is 1 when the mass sits on the estimate and small for flat or
@@ -157,6 +158,7 @@ class ACVNetFast(StereoNetwork):
     variant = 'acvnet_fast'
     stride = 32
     disparity_step = 64
+    batch_sides_in_eval = True
 
     def __init__(
         self,
@@ -231,8 +233,9 @@ class ACVNetFast(StereoNetwork):
             return DisparityPrediction(d_att, upsample_map(confidence, (height, width)))
 
         with record_function('features'):
-            concat_left = self.concatconv(features_left.half)
-            concat_right = self.concatconv(features_right.half)
+            concat_left, concat_right = self.both_sides(
+                self.concatconv, features_left.half, features_right.half
+            )
         with record_function('cost_volumes'):
             hypotheses = uniform_hypotheses(
                 d_att_half, self.num_hypotheses, self.hypothesis_spacing, half_bins - 1

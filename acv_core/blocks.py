@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import torch
 import torch.nn.functional as F
@@ -46,6 +46,7 @@ __all__ = [
     'hypothesis_confidence',
     'init_weights',
     'patch_conv',
+    'planar_depthwise_conv',
     'regress_disparity',
     'sample_along_disparity',
     'sparse_concat_volume',
@@ -497,8 +498,33 @@ def patch_conv(channels: int, dilation: int) -> nn.Conv3d:
     )
 
 
+def planar_depthwise_conv(conv: nn.Conv3d, volume: Tensor) -> Tensor:
+    """Apply a depthwise (1, k, k) Conv3d as one depthwise Conv2d over C*D planes.
+
+    Same result as ``conv(volume)`` (the kernel has depth 1, so each disparity plane is
+    filtered on its own), but it reaches PyTorch's fast 2D depthwise kernels instead of the
+    reference 3D path that grouped and dilated Conv3d takes on CPU.
+    """
+    batch, channels, depth, height, width = volume.shape
+    if conv.groups != channels or conv.kernel_size[0] != 1 or conv.stride != (1, 1, 1):
+        raise InputError('planar_depthwise_conv needs a depthwise (1, k, k) stride-1 Conv3d')
+    weight = conv.weight[:, :, 0].repeat_interleave(depth, dim=0)  # (C*D, 1, k, k)
+    bias = None if conv.bias is None else conv.bias.repeat_interleave(depth)
+    padding = (int(conv.padding[1]), int(conv.padding[2]))
+    planes = F.conv2d(
+        volume.reshape(batch, channels * depth, height, width),
+        weight,
+        bias,
+        stride=1,
+        padding=padding,
+        dilation=conv.dilation[1:],
+        groups=channels * depth,
+    )
+    return planes.view(batch, channels, depth, height, width)
+
+
 def adaptive_patch_matching(
-    volume: Tensor, patch: nn.Module, levels: Sequence[nn.Conv3d]
+    volume: Tensor, patch: nn.Conv3d, levels: Sequence[nn.Conv3d]
 ) -> Tensor:
     """Multi-level adaptive patch matching (MAPM) of a group-wise correlation volume.
 
@@ -507,12 +533,12 @@ def adaptive_patch_matching(
     layer4 groups), each block goes through its dilated depthwise conv, and the results are
     concatenated again. Shape is kept: (B, G, D, H, W).
     """
-    volume = patch(volume)
+    volume = planar_depthwise_conv(patch, volume)
     parts = []
     start = 0
     for level in levels:
         stop = start + level.in_channels
-        parts.append(level(volume[:, start:stop]))
+        parts.append(planar_depthwise_conv(level, volume[:, start:stop]))
         start = stop
     if start != volume.shape[1]:
         raise InputError(f'MAPM levels cover {start} of {volume.shape[1]} groups')
@@ -694,6 +720,7 @@ class StereoNetwork(nn.Module):
     variant: str = ''
     stride: int = 1
     disparity_step: int = 64
+    batch_sides_in_eval: bool = False
     feature_extraction: FeatureTrunk
     patch: nn.Conv3d
     patch_l1: nn.Conv3d
@@ -739,6 +766,19 @@ class StereoNetwork(nn.Module):
             return self.max_disparity_px
         return self.check_max_disparity(max_disparity_px)
 
+    def both_sides(self, module: nn.Module, left: Tensor, right: Tensor) -> tuple[Any, Any]:
+        """``(module(left), module(right))``; one batched call in eval mode if allowed.
+
+        ``module`` returns a tensor or a NamedTuple of tensors (split along the batch).
+        """
+        if self.training or not self.batch_sides_in_eval:
+            return module(left), module(right)
+        both = module(torch.cat((left, right), dim=0))
+        batch = left.shape[0]
+        if isinstance(both, Tensor):
+            return both[:batch], both[batch:]
+        return type(both)(*(t[:batch] for t in both)), type(both)(*(t[batch:] for t in both))
+
     def add_patch_matching(self) -> None:
         """Register the MAPM convs ``patch``, ``patch_l1``, ``patch_l2``, ``patch_l3``."""
         self.patch = patch_conv(NUM_GROUPS, 1)
@@ -749,14 +789,17 @@ class StereoNetwork(nn.Module):
     def match_features(
         self, left: Tensor, right: Tensor, num_disparities: int
     ) -> tuple[TrunkFeatures, TrunkFeatures, Tensor]:
-        """Trunk on each image (two calls), group-wise correlation and MAPM.
+        """Trunk on each image, group-wise correlation and MAPM.
+
+        The trunk runs once per image, so that train-mode batch statistics are per image;
+        with ``batch_sides_in_eval`` an eval-mode network runs both images as one batch
+        (the same result, with better use of the convolution kernels).
 
         Returns:
             the left and right trunk features and the MAPM volume (B, 40, D, H/s, W/s).
         """
         with record_function('features'):
-            features_left = self.feature_extraction(left)
-            features_right = self.feature_extraction(right)
+            features_left, features_right = self.both_sides(self.feature_extraction, left, right)
         with record_function('cost_volumes'):
             correlation = groupwise_correlation_volume(
                 features_left.correlation, features_right.correlation, num_disparities, NUM_GROUPS

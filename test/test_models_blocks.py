@@ -16,6 +16,7 @@ from acv_core.blocks import (
     groupwise_correlation_volume,
     hypothesis_confidence,
     patch_conv,
+    planar_depthwise_conv,
     regress_disparity,
     sample_along_disparity,
     sparse_concat_volume,
@@ -92,6 +93,15 @@ def test_patch_matching_applies_the_full_patch_conv_first_then_the_levels() -> N
     assert levels[1].dilation == (2, 2, 2) and levels[1].padding == (0, 2, 2)
     with pytest.raises(InputError, match='groups'):
         adaptive_patch_matching(torch.randn(1, 5, 2, 6, 7), patch_conv(5, 1), levels)
+
+
+@pytest.mark.parametrize('dilation', [1, 2, 3])
+def test_planar_depthwise_conv_equals_the_conv3d(dilation: int) -> None:
+    conv = patch_conv(4, dilation)
+    volume = torch.randn(2, 4, 3, 9, 11)
+    torch.testing.assert_close(planar_depthwise_conv(conv, volume), conv(volume))
+    with pytest.raises(InputError, match='depthwise'):
+        planar_depthwise_conv(torch.nn.Conv3d(4, 4, 3), volume)
 
 
 def test_attention_masks_only_when_both_sides_are_padded_in_official_mode() -> None:

@@ -120,6 +120,19 @@ def test_eval_output_and_range() -> None:
     assert out.confidence.min() >= 0 and out.confidence.max() <= 1
 
 
+def test_eval_batches_both_images_with_the_same_result() -> None:
+    model = acvnet_fast(max_disparity_px=64).eval()
+    left, right = small_pair(5)
+    with torch.inference_mode():
+        batched = model(left, right)
+        model.batch_sides_in_eval = False
+        separate = model(left, right)
+    assert isinstance(batched, DisparityPrediction) and isinstance(separate, DisparityPrediction)
+    # Equal up to float rounding (the convolution kernels may differ with the batch size).
+    torch.testing.assert_close(batched.disparity, separate.disparity, atol=0.05, rtol=0)
+    torch.testing.assert_close(batched.confidence, separate.confidence, atol=0.01, rtol=0)
+
+
 def test_constructor_rejects_bad_max_disparity() -> None:
     with pytest.raises(InputError, match='multiple of 64'):
         ACVNetFast(max_disparity_px=96)
