@@ -17,6 +17,7 @@ hypothesis) axis.
 from __future__ import annotations
 
 import math
+import operator
 from collections.abc import Sequence
 from typing import Any, NamedTuple
 
@@ -45,6 +46,7 @@ __all__ = [
     'groupwise_correlation_volume',
     'hypothesis_confidence',
     'init_weights',
+    'integer_disparity',
     'patch_conv',
     'planar_depthwise_conv',
     'regress_disparity',
@@ -704,6 +706,16 @@ def upsample_map(values: Tensor, size: tuple[int, int]) -> Tensor:
 # Common network interface
 
 
+def integer_disparity(max_disparity_px: object) -> int:
+    """A maximum disparity as a Python int (NumPy integers too); bools and floats refused."""
+    if isinstance(max_disparity_px, bool):
+        raise InputError(f'max_disparity_px: expected an int, got {max_disparity_px!r}')
+    try:
+        return operator.index(max_disparity_px)  # type: ignore[arg-type]
+    except TypeError:
+        raise InputError(f'max_disparity_px: expected an int, got {max_disparity_px!r}') from None
+
+
 class StereoNetwork(nn.Module):
     """Base class of the assembled networks: shared attributes and input checks.
 
@@ -737,8 +749,7 @@ class StereoNetwork(nn.Module):
 
     def check_max_disparity(self, max_disparity_px: int) -> int:
         step = self.disparity_step
-        if isinstance(max_disparity_px, bool) or not isinstance(max_disparity_px, int):
-            raise InputError(f'max_disparity_px: expected an int, got {max_disparity_px!r}')
+        max_disparity_px = integer_disparity(max_disparity_px)
         if max_disparity_px < step or max_disparity_px % step:
             raise InputError(
                 f'{self.variant}: max_disparity_px must be a positive multiple of {step}, got '

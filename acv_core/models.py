@@ -24,7 +24,7 @@ from torch import Tensor, nn
 
 from acv_core import acvnet as _acvnet
 from acv_core import acvnet_fast as _acvnet_fast
-from acv_core.blocks import DisparityPrediction, StereoNetwork
+from acv_core.blocks import DisparityPrediction, StereoNetwork, integer_disparity
 from acv_core.errors import InputError
 
 __all__ = [
@@ -87,8 +87,7 @@ def round_max_disparity(variant: str, max_disparity_px: int) -> int:
         InputError: unknown variant, or a maximum disparity that is not a positive int.
     """
     step = _DISPARITY_STEP[_check_variant(variant)]
-    if isinstance(max_disparity_px, bool) or not isinstance(max_disparity_px, int):
-        raise InputError(f'max_disparity_px: expected an int, got {max_disparity_px!r}')
+    max_disparity_px = integer_disparity(max_disparity_px)
     if max_disparity_px < 1:
         raise InputError(f'max_disparity_px: expected a positive number, got {max_disparity_px}')
     return max(step, math.ceil(max_disparity_px / step) * step)

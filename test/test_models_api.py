@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 
@@ -95,6 +96,10 @@ def test_round_max_disparity(variant: str, requested: int, expected: int) -> Non
 def test_round_max_disparity_rejects_bad_values(bad: object) -> None:
     with pytest.raises(InputError, match='max_disparity_px'):
         round_max_disparity('acvnet_fast', bad)  # type: ignore[arg-type]
+
+
+def test_round_max_disparity_accepts_numpy_integers() -> None:
+    assert round_max_disparity('acvnet', np.int64(100)) == 128
 
 
 def test_round_max_disparity_rejects_unknown_variants() -> None:
