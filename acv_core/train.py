@@ -706,6 +706,7 @@ def train(cfg: TrainConfig, *, model: nn.Module | None = None) -> TrainResult:
     if model is None:
         from acv_core.models import build_model
 
+        torch.manual_seed(cfg.seed)  # the same initial weights for the same seed
         model = build_model(cfg.variant, max_disparity_px=cfg.max_disparity_px)
     model.to(device)
     ckpt_path = run_dir / CHECKPOINT_NAME
