@@ -34,9 +34,10 @@ from test_reliability_support import (
     NS,
     FrameSpec,
     ImageSpec,
-    NodeHarness,
     good_infos,
+    harness_factory,
     make_context,
+    rclpy_context,
 )
 
 from acv_ros.bag_io import BagReader, TopicNames
@@ -150,46 +151,40 @@ def test_player_killed_and_restarted_while_the_node_keeps_going(
 # --- camera_info seconds after the images, in the live node ---------------------------------
 
 
-_COUNTER = iter(range(1000))
-
-
 @pytest.fixture(scope='module')
 def context() -> Iterator[Any]:
-    ctx = make_context(random_domain_id())
-    yield ctx
-    rclpy.try_shutdown(context=ctx)
+    yield from rclpy_context()
+
+
+@pytest.fixture
+def make_harness(context: Any) -> Iterator[Any]:
+    yield from harness_factory(context)
 
 
 @pytest.mark.ros
 @pytest.mark.timeout(120)
-def test_node_camera_info_seconds_after_the_images(context: Any) -> None:
-    from test_node_support import RampMatcher
-
-    name = f'reliability_faults_{os.getpid()}_{next(_COUNTER)}'
-    harness = NodeHarness(context, name, RampMatcher())
-    try:
-        height, width = 24, 40
-        pixels = np.random.default_rng(0).integers(0, 256, (height, width, 3), np.uint8)
-        image = ImageSpec.of(pixels, 'bgr8')
-        started = time.monotonic()
-        stamp = 100 * NS
-        waiting = 0
-        while time.monotonic() - started < 3.0:  # 3 s of images, no camera_info yet
-            stamp += NS // 10
-            harness.send(FrameSpec('no info yet', stamp, image, image))
-            waiting += 1
-            time.sleep(0.1)
-        assert harness.summary().drops == {'no_camera_info': waiting}
-        assert harness.count('disparity') == 0
-        infos = good_infos(width, height)
-        for _ in range(5):
-            stamp += NS // 10
-            harness.send(FrameSpec('with info', stamp, image, image, infos))
-        summary = harness.summary()
-        assert summary.published == 5 and summary.drops == {'no_camera_info': waiting}
-        assert harness.wait(lambda: harness.count('disparity') == 5, 10.0)
-    finally:
-        harness.close()
+def test_node_camera_info_seconds_after_the_images(make_harness: Any) -> None:
+    harness = make_harness()
+    height, width = 24, 40
+    pixels = np.random.default_rng(0).integers(0, 256, (height, width, 3), np.uint8)
+    image = ImageSpec.of(pixels, 'bgr8')
+    started = time.monotonic()
+    stamp = 100 * NS
+    waiting = 0
+    while time.monotonic() - started < 3.0:  # 3 s of images, no camera_info yet
+        stamp += NS // 10
+        harness.send(FrameSpec('no info yet', stamp, image, image))
+        waiting += 1
+        time.sleep(0.1)
+    assert harness.summary().drops == {'no_camera_info': waiting}
+    assert harness.count('disparity') == 0
+    infos = good_infos(width, height)
+    for _ in range(5):
+        stamp += NS // 10
+        harness.send(FrameSpec('with info', stamp, image, image, infos))
+    summary = harness.summary()
+    assert summary.published == 5 and summary.drops == {'no_camera_info': waiting}
+    assert harness.wait(lambda: harness.count('disparity') == 5, 10.0)
 
 
 # --- acv-bag process interrupted from outside, mid-inference ------------------------------

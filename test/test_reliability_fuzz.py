@@ -10,7 +10,6 @@ by reason), and for the same stream both count exactly the same drops by reason.
 from __future__ import annotations
 
 import math
-import os
 from collections import Counter
 from collections.abc import Iterator
 from pathlib import Path
@@ -19,7 +18,6 @@ from typing import Any
 import numpy as np
 import pytest
 from test_bag_support import fake_pipeline, keep_torch_threads, read_topic  # noqa: F401
-from test_node_support import RampMatcher, random_domain_id
 from test_reliability_support import (
     NS,
     FrameSpec,
@@ -27,11 +25,12 @@ from test_reliability_support import (
     InfoSpec,
     NodeHarness,
     good_infos,
-    make_context,
+    harness_factory,
+    rclpy_context,
     write_frames_bag,
 )
 
-from acv_ros.bag_io import BagWriter, TopicNames
+from acv_ros.bag_io import TopicNames
 from acv_ros.bag_process import process_bag
 from acv_ros.conversions import SUPPORTED_ENCODINGS
 
@@ -116,39 +115,21 @@ def _exercised(drops: dict[str, int]) -> None:
 def _with_corrupt_records(source: Path, frames: list[FrameSpec], seed: int) -> Counter[str]:
     """The frames plus garbage CDR records on every input topic; returns what was planted."""
     rng = np.random.default_rng(seed)
-    topics = TopicNames()
     planted: Counter[str] = Counter()
-    with BagWriter(source) as writer:
-        ts = writer.typestore
-        from test_reliability_support import rosbags_image, rosbags_info
 
-        for topic in (topics.left_info, topics.right_info):
-            writer.add_topic(topic, 'sensor_msgs/msg/CameraInfo')
-        for topic in (topics.left, topics.right):
-            writer.add_topic(topic, 'sensor_msgs/msg/Image')
-        log_ns = 1_000 * NS
-        for frame in frames:
-            log_ns += NS // 10
-            if frame.infos is not None:
-                writer.write(topics.left_info, log_ns + 1,
-                             rosbags_info(ts, frame.infos[0], frame.stamp_ns))
-                writer.write(topics.right_info, log_ns + 2,
-                             rosbags_info(ts, frame.infos[1], frame.stamp_ns))
-            right_stamp = frame.stamp_ns if frame.right_stamp_ns is None else frame.right_stamp_ns
-            for side, spec, stamp, topic in (('left', frame.left, frame.stamp_ns, topics.left),
-                                             ('right', frame.right, right_stamp, topics.right)):
-                if spec is None:
-                    continue
-                raw = bytes(writer.serialize(rosbags_image(ts, spec, stamp),
-                                             'sensor_msgs/msg/Image'))
-                if rng.random() < 0.03:
-                    cut = int(rng.integers(0, len(raw)))
-                    raw = raw[:cut] if rng.random() < 0.5 else raw[:4] + rng.bytes(cut)
-                    planted[side] += 1
-                writer.write_raw(topic, log_ns + (3 if side == 'left' else 4), raw)
-            if rng.random() < 0.02:
-                writer.write_raw(topics.left_info, log_ns + 5, rng.bytes(int(rng.integers(0, 90))))
-                planted['info'] += 1
+    def damage(side: str, raw: bytes) -> bytes:
+        if rng.random() >= 0.03:
+            return raw
+        planted[side] += 1
+        cut = int(rng.integers(0, len(raw)))
+        return raw[:cut] if rng.random() < 0.5 else raw[:4] + rng.bytes(cut)
+
+    def extra(writer: Any, log_ns: int) -> None:
+        if rng.random() < 0.02:
+            writer.write_raw(TopicNames().left_info, log_ns, rng.bytes(int(rng.integers(0, 90))))
+            planted['info'] += 1
+
+    write_frames_bag(source, frames, damage=damage, extra=extra)
     return planted
 
 
@@ -177,22 +158,16 @@ def test_offline_processor_fuzz_with_corrupt_records(tmp_path: Path) -> None:
 # --- the live node, and the same stream offline --------------------------------------------
 
 
-_COUNTER = iter(range(1000))
-
-
 @pytest.fixture(scope='module')
 def context() -> Iterator[Any]:
-    ctx = make_context(random_domain_id())
-    yield ctx
-    rclpy.try_shutdown(context=ctx)
+    yield from rclpy_context()
 
 
 @pytest.fixture
 def harness(context: Any) -> Iterator[NodeHarness]:
-    name = f'reliability_fuzz_{os.getpid()}_{next(_COUNTER)}'
-    made = NodeHarness(context, name, RampMatcher(), queue_size=3)
-    yield made
-    made.close()
+    factory = harness_factory(context)
+    yield next(factory)(queue_size=3)
+    next(factory, None)  # closes it
 
 
 @pytest.mark.ros

@@ -11,7 +11,6 @@ disabled where it cannot be computed.
 
 from __future__ import annotations
 
-import os
 from collections import Counter
 from collections.abc import Iterator
 from pathlib import Path
@@ -20,15 +19,15 @@ from typing import Any
 import numpy as np
 import pytest
 from test_bag_support import fake_pipeline, keep_torch_threads, read_topic  # noqa: F401
-from test_node_support import BASELINE_M, RampMatcher, random_domain_id
+from test_node_support import BASELINE_M, plain_image, plain_infos
 from test_reliability_support import (
     NS,
     FrameSpec,
     ImageSpec,
     InfoSpec,
-    NodeHarness,
     good_infos,
-    make_context,
+    harness_factory,
+    rclpy_context,
     write_frames_bag,
 )
 
@@ -207,29 +206,14 @@ def test_offline_processor_accounts_for_every_bad_frame(tmp_path: Path, storage:
 # --- the live node ---------------------------------------------------------------------------
 
 
-_COUNTER = iter(range(1000))
-
-
 @pytest.fixture(scope='module')
 def context() -> Iterator[Any]:
-    ctx = make_context(random_domain_id())
-    yield ctx
-    rclpy.try_shutdown(context=ctx)
+    yield from rclpy_context()
 
 
 @pytest.fixture
 def make_harness(context: Any) -> Iterator[Any]:
-    made: list[NodeHarness] = []
-
-    def make(**params: Any) -> NodeHarness:
-        name = f'reliability_input_{os.getpid()}_{next(_COUNTER)}'
-        harness = NodeHarness(context, name, RampMatcher(), **params)
-        made.append(harness)
-        return harness
-
-    yield make
-    for harness in made:
-        harness.close()
+    yield from harness_factory(context)
 
 
 def _stamp(msg: Any) -> int:
@@ -303,14 +287,17 @@ def short_loop_frames(passes: int, frames_per_pass: int = 8) -> list[FrameSpec]:
     ]
 
 
-def test_a_short_loop_resets_the_synchroniser() -> None:
-    """Without the stale-run reset every pass after the first would be refused as stale."""
-    from test_node_support import plain_image, plain_infos
-
+def _calibrated_synchroniser() -> StereoSynchronizer:
     sync = StereoSynchronizer()
     left_info, right_info = plain_infos(W, H)
     sync.add_left_info(left_info)
     sync.add_right_info(right_info)
+    return sync
+
+
+def test_a_short_loop_resets_the_synchroniser() -> None:
+    """Without the stale-run reset every pass after the first would be refused as stale."""
+    sync = _calibrated_synchroniser()
     pixels = _pixels(1)
     paired = []
     for frame in short_loop_frames(3):
@@ -325,12 +312,7 @@ def test_a_short_loop_resets_the_synchroniser() -> None:
 
 def test_a_repeated_stamp_is_stale_but_does_not_reset() -> None:
     """A frozen driver re-sending its last stamp is refused, not paired again and again."""
-    from test_node_support import plain_image, plain_infos
-
-    sync = StereoSynchronizer()
-    left_info, right_info = plain_infos(W, H)
-    sync.add_left_info(left_info)
-    sync.add_right_info(right_info)
+    sync = _calibrated_synchroniser()
     pixels = _pixels(1)
     assert sync.add_left(plain_image(pixels, 'bgr8', T0)) is None
     assert sync.add_right(plain_image(pixels, 'bgr8', T0)) is not None

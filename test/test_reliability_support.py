@@ -17,6 +17,7 @@ import os
 import pickle
 import sys
 import time
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -156,7 +157,14 @@ class FrameSpec:
     right_stamp_ns: int | None = None
 
 
-def write_frames_bag(path: Path, frames: list[FrameSpec], *, storage: str = 'mcap') -> None:
+#: ``damage(side, cdr) -> cdr``: changes the serialized bytes of an image before storing.
+Damage = Callable[[str, bytes], bytes]
+#: ``extra(writer, log_ns)``: writes more records after a frame.
+Extra = Callable[[Any, int], None]
+
+
+def write_frames_bag(path: Path, frames: list[FrameSpec], *, storage: str = 'mcap',
+                     damage: Damage | None = None, extra: Extra | None = None) -> None:
     """The frames as a bag on the default topics, log times in list order."""
     from acv_ros.bag_io import BagWriter, TopicNames
 
@@ -176,12 +184,16 @@ def write_frames_bag(path: Path, frames: list[FrameSpec], *, storage: str = 'mca
                 writer.write(topics.right_info, log_ns + 2,
                              rosbags_info(ts, frame.infos[1], frame.stamp_ns))
             right_stamp = frame.stamp_ns if frame.right_stamp_ns is None else frame.right_stamp_ns
-            if frame.left is not None:
-                writer.write(topics.left, log_ns + 3,
-                             rosbags_image(ts, frame.left, frame.stamp_ns))
-            if frame.right is not None:
-                writer.write(topics.right, log_ns + 4,
-                             rosbags_image(ts, frame.right, right_stamp))
+            for side, spec, stamp, topic, delay in (
+                    ('left', frame.left, frame.stamp_ns, topics.left, 3),
+                    ('right', frame.right, right_stamp, topics.right, 4)):
+                if spec is None:
+                    continue
+                raw = writer.serialize(rosbags_image(ts, spec, stamp), 'sensor_msgs/msg/Image')
+                writer.write_raw(topic, log_ns + delay, raw if damage is None else damage(
+                    side, raw))
+            if extra is not None:
+                extra(writer, log_ns + 5)
 
 
 # --- an in-process StereoNode with its DDS peer -------------------------------------------
@@ -255,6 +267,38 @@ def make_context(domain_id: int) -> Any:
     ctx = rclpy.Context()
     rclpy.init(context=ctx, domain_id=domain_id)
     return ctx
+
+
+def rclpy_context() -> Iterator[Any]:
+    """An rclpy context on a random domain (the body of a module-scoped fixture)."""
+    import rclpy
+    from test_node_support import random_domain_id
+
+    ctx = make_context(random_domain_id())
+    yield ctx
+    rclpy.try_shutdown(context=ctx)
+
+
+_HARNESSES = iter(range(10_000))
+
+
+def harness_factory(context: Any) -> Iterator[Callable[..., NodeHarness]]:
+    """``make(matcher=None, **params)`` making NodeHarness objects, closed afterwards
+    (the body of a fixture)."""
+    from test_node_support import RampMatcher
+
+    made: list[NodeHarness] = []
+
+    def make(matcher: Any = None, **params: Any) -> NodeHarness:
+        # The pid keeps a concurrent run of this suite (same domain by chance) apart.
+        name = f'reliability_{os.getpid()}_{next(_HARNESSES)}'
+        harness = NodeHarness(context, name, matcher or RampMatcher(), **params)
+        made.append(harness)
+        return harness
+
+    yield make
+    for harness in made:
+        harness.close()
 
 
 
