@@ -24,7 +24,7 @@ from pathlib import Path
 
 import pytest
 from test_node_support import REPO, make_random_weights, start_node_process
-from test_reliability_support import rss_kb
+from test_reliability_support import memory_kb
 
 from acv_ros.bag_live import dds_environment, shm_profile
 
@@ -61,7 +61,7 @@ def test_30_hz_kitti_sized_pairs_for_a_minute_against_slow_inference(tmp_path: P
         env=env, log_path=node_log, extra_args=['-r', f'__ns:={namespace}'])
     report_path = tmp_path / 'report.json'
     publisher = None
-    samples: list[tuple[float, str, int]] = []  # (time, phase, VmRSS kB)
+    samples: list[tuple[float, str, int, int]] = []  # (time, phase, VmRSS, VmHWM) in kB
     try:
         deadline = time.monotonic() + START_TIMEOUT_S
         while 'ready:' not in node_log.read_text(errors='replace'):
@@ -79,8 +79,8 @@ def test_30_hz_kitti_sized_pairs_for_a_minute_against_slow_inference(tmp_path: P
             text = publisher_log.read_text(errors='replace')
             phase = 'done' if 'load: sent' in text else 'load' if 'load: warm' in text else (
                 'warm-up')
-            samples.append((time.monotonic(), phase, rss_kb(node.pid)))
-            time.sleep(0.5)
+            samples.append((time.monotonic(), phase, *memory_kb(node.pid)))
+            time.sleep(0.2)
         assert publisher.wait() == 0, publisher_log.read_text(errors='replace')
         assert node.poll() is None, node_log.read_text(errors='replace')
         node.send_signal(signal.SIGINT)
@@ -127,19 +127,20 @@ def test_30_hz_kitti_sized_pairs_for_a_minute_against_slow_inference(tmp_path: P
     assert float(status['latency_ms.max']) / 1000.0 < bound_s
 
     # Memory: no growth under load once warm. RSS swings by the network's working set
-    # within each inference, so like is compared with like: the peak of the first seconds
-    # of load (two inferences or more) with the peak of everything after, and the trough
-    # (between inferences) of the first seconds with that of the last seconds.
-    load = [(t, rss) for t, phase, rss in samples if phase == 'load']
+    # within each inference, so like is compared with like: the peak so far (VmHWM) at the
+    # end of the first seconds of load (two inferences or more) with the peak at the end,
+    # and the trough (between inferences) of the first seconds with that of the last.
+    load = [(t, rss, hwm) for t, phase, rss, hwm in samples if phase == 'load']
     assert load and load[-1][0] - load[0][0] > 0.9 * LOAD_S, len(load)
     window_s = max(WARM_WINDOW_S, 2.5 * inference_mean_s)
-    first = [rss for t, rss in load if t <= load[0][0] + window_s]
-    rest = [rss for t, rss in load if t > load[0][0] + window_s]
-    last = [rss for t, rss in load if t >= load[-1][0] - window_s]
-    assert first and rest and last
-    peak_growth_mb = (max(rest) - max(first)) / 1024.0
-    trough_growth_mb = (min(last) - min(first)) / 1024.0
-    trace = [round(rss / 1024) for _t, rss in load[:: 10]]
+    first = [(rss, hwm) for t, rss, hwm in load if t <= load[0][0] + window_s]
+    last = [(rss, hwm) for t, rss, hwm in load if t >= load[-1][0] - window_s]
+    assert len(first) > 10 and len(last) > 10
+    peak_kb = first[-1][1]
+    peak_growth_mb = (last[-1][1] - peak_kb) / 1024.0
+    trough_kb = min(rss for rss, _hwm in first)
+    trough_growth_mb = (min(rss for rss, _hwm in last) - trough_kb) / 1024.0
+    trace = [round(rss / 1024) for _t, rss, _hwm in load[:: 25]]
     assert peak_growth_mb < RSS_GROWTH_LIMIT_MB, (peak_growth_mb, trace)
     assert trough_growth_mb < RSS_GROWTH_LIMIT_MB, (trough_growth_mb, trace)
 
@@ -150,6 +151,6 @@ def test_30_hz_kitti_sized_pairs_for_a_minute_against_slow_inference(tmp_path: P
         f'inference mean {inference_mean_s:.2f} s max {inference_max_s:.2f} s; '
         f'age max {max(ages):.2f} s mean {sum(ages) / len(ages):.2f} s '
         f'({max(ages) / inference_mean_s:.2f} x mean inference); RSS after warm-up: peak '
-        f'{max(first) / 1024:.0f} MB then {peak_growth_mb:+.1f} MB, trough '
-        f'{min(first) / 1024:.0f} MB then {trough_growth_mb:+.1f} MB; every 5 s (MB): {trace}'
+        f'{peak_kb / 1024:.0f} MB then {peak_growth_mb:+.1f} MB, trough '
+        f'{trough_kb / 1024:.0f} MB then {trough_growth_mb:+.1f} MB; every 5 s (MB): {trace}'
     )

@@ -405,12 +405,14 @@ def is_unspecified(address: str) -> bool:
     return host in ('0.0.0.0', '::')
 
 
-def rss_kb(pid: int) -> int:
-    """VmRSS of ``pid`` in kB."""
+def memory_kb(pid: int) -> tuple[int, int]:
+    """``(VmRSS, VmHWM)`` of ``pid`` in kB: resident memory now, and its peak so far."""
+    values = {}
     for line in Path(f'/proc/{pid}/status').read_text().splitlines():
-        if line.startswith('VmRSS:'):
-            return int(line.split()[1])
-    raise AssertionError(f'no VmRSS for {pid}')
+        key, _, rest = line.partition(':')
+        if key in ('VmRSS', 'VmHWM'):
+            values[key] = int(rest.split()[0])
+    return values['VmRSS'], values['VmHWM']
 
 
 # --- the load-test publisher (its own process) --------------------------------------------
