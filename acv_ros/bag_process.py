@@ -84,6 +84,8 @@ class ProcessSummary:
     processed: int = 0
     skipped: Counter[str] = field(default_factory=Counter)
     right_unpaired: Counter[str] = field(default_factory=Counter)
+    #: camera_info records that could not be decoded (skipped; the previous one stays in use).
+    camera_info_undecodable: int = 0
     camera_warnings: dict[str, str] = field(default_factory=dict)
     examples: dict[str, str] = field(default_factory=dict)
     interrupted: bool = False
@@ -112,6 +114,8 @@ class ProcessSummary:
             f'right images {self.right_images}, unpaired {sum(self.right_unpaired.values())}: '
             f'{reasons(self.right_unpaired)}',
         ]
+        if self.camera_info_undecodable:
+            lines.append(f'camera_info undecodable {self.camera_info_undecodable} (skipped)')
         if self.processed:
             mean_ms = self.inference_ms_total / self.processed
             lines.append(
@@ -258,6 +262,8 @@ class _Processor:
                 self.sync.drops.add('undecodable')
             elif message.topic == t.right:
                 self.sync.right_drops.add('undecodable')
+            else:
+                self.summary.camera_info_undecodable += 1
             return is_left
         frame: StereoFrame | None = None
         if message.topic == t.left_info:

@@ -181,7 +181,10 @@ def test_humble_bag_with_other_topic_names(tmp_path, storage):
 
 
 def _bad_bag(path):
-    """Six frames: ok, unsupported encoding, truncated data, undecodable CDR, no right, ok."""
+    """Six frames: ok, unsupported encoding, truncated data, undecodable CDR, no right, ok.
+
+    The last frame's right camera_info is undecodable too: the previous one stays in use.
+    """
     ts = get_typestore(Stores.ROS2_KILTED)
     rows = stereo_messages(ts, 6, size=SIZE)
     topics = TopicNames()
@@ -203,6 +206,8 @@ def _bad_bag(path):
                 raw = raw[:40]
             elif side == 'right' and frame == 4:
                 continue
+            elif side == 'right_info' and frame == 5:
+                raw = raw[:20]
             writer.write_raw(names[side], t, raw)
 
 
@@ -217,6 +222,7 @@ def test_bad_frames_are_skipped_with_reasons_and_every_pair_accounted(tmp_path):
     # The right image of the undecodable left one never finds its partner.
     assert summary.right_images == 5 and dict(summary.right_unpaired) == {'no_partner': 1}
     assert 'yuv422' in summary.examples['bad_encoding']
+    assert summary.camera_info_undecodable == 1
     stamps = [stamp_ns(m) for _t, m, _r in read_topic(tmp_path / 'out', '/disparity')]
     assert stamps == [100 * NS, 100 * NS + 5 * NS // 10]
 
@@ -231,6 +237,7 @@ def test_cli_summary_of_bad_frames(tmp_path, capsys, monkeypatch):
     assert ('pairs found 6 (left images), processed 2, skipped 4: bad_encoding 1, '
             'no_partner 1, short_data 1, undecodable 1') in err
     assert 'right images 5, unpaired 1: no_partner 1' in err
+    assert 'camera_info undecodable 1 (skipped)' in err
 
 
 def test_missing_topics_one_line_listing_the_bag(tmp_path, samples, capsys):
