@@ -17,8 +17,10 @@ and sub-pixel disparities are exact. Ground truth is the left view's disparity a
 pixel, occluded ones included, as in SceneFlow; ``non_occluded`` marks left pixels whose
 surface point is visible in the right view.
 
-Each view then gets its own photometric differences: gain, gamma, vignetting, blur and
-noise. Everything is drawn from ``numpy.random.default_rng(seed)``, so a seed fixes the pair.
+Both views then pass through the same kind of camera: scene-wide gain, gamma, vignetting
+and blur, each view off by a small random amount (as two cameras of one rig differ), and
+independent noise. Everything is drawn from ``numpy.random.default_rng(seed)``, so a seed
+fixes the pair.
 :class:`SceneConfig` sets the distribution; :meth:`SceneConfig.training` and
 :meth:`SceneConfig.validation` differ on purpose (other photographs, object counts, sizes,
 texture mix and photometrics), and :func:`validation_set` uses seeds that training never
@@ -89,12 +91,16 @@ class SceneConfig:
         highlight_probability: chance that a layer carries view-dependent highlights.
         photos: photograph names (scikit-image data stems) to crop textures from.
         photo_dir: a folder of photographs to use instead of ``photos``.
-        gain: global brightness gain of the scene.
-        view_gain: per-view, per-channel multiplicative difference (1 +- this).
-        gamma: per-view gamma.
-        vignetting: per-view corner darkening (fraction).
-        blur_sigma_px: per-view Gaussian blur sigma.
-        noise_std: per-view additive Gaussian noise (image range 0..1).
+        gain: brightness gain of the scene's cameras.
+        view_gain: per-view gain difference (1 +- this).
+        channel_gain: per-view, per-channel gain difference (1 +- this).
+        gamma: gamma of the scene's cameras.
+        view_gamma: per-view gamma difference (+- this).
+        vignetting: corner darkening of the scene's cameras (fraction).
+        view_vignetting: per-view vignetting difference (+- this).
+        blur_sigma_px: Gaussian blur sigma of the scene's cameras.
+        view_blur_px: per-view blur sigma difference (+- this).
+        noise_std: per-view additive Gaussian noise (image range 0..1), drawn per view.
     """
 
     objects: tuple[int, int] = (6, 22)
@@ -112,11 +118,15 @@ class SceneConfig:
     photos: tuple[str, ...] = TRAINING_PHOTOS
     photo_dir: str | None = None
     gain: tuple[float, float] = (0.6, 1.3)
-    view_gain: float = 0.08
+    view_gain: float = 0.04
+    channel_gain: float = 0.015
     gamma: tuple[float, float] = (0.8, 1.25)
+    view_gamma: float = 0.03
     vignetting: tuple[float, float] = (0.0, 0.3)
+    view_vignetting: float = 0.05
     blur_sigma_px: tuple[float, float] = (0.0, 1.0)
-    noise_std: tuple[float, float] = (0.0, 0.025)
+    view_blur_px: float = 0.2
+    noise_std: tuple[float, float] = (0.0, 0.02)
 
     @classmethod
     def training(cls) -> SceneConfig:
@@ -141,10 +151,14 @@ class SceneConfig:
             highlight_probability=0.2,
             photos=VALIDATION_PHOTOS,
             gain=(0.7, 1.2),
-            view_gain=0.05,
+            view_gain=0.03,
+            channel_gain=0.01,
             gamma=(0.85, 1.2),
+            view_gamma=0.02,
             vignetting=(0.05, 0.25),
+            view_vignetting=0.04,
             blur_sigma_px=(0.2, 0.8),
+            view_blur_px=0.15,
             noise_std=(0.003, 0.015),
         )
 
@@ -499,24 +513,42 @@ def _noise_bank() -> NDArray[np.int16]:
     return np.round(bank * _NOISE_BANK_UNIT).astype(np.int16)
 
 
+@dataclass(frozen=True)
+class _Camera:
+    """Photometric settings shared by both views of a scene."""
+
+    gain: float
+    gamma: float
+    vignetting: float
+    blur_sigma_px: float
+
+    @classmethod
+    def draw(cls, rng: np.random.Generator, cfg: SceneConfig) -> _Camera:
+        return cls(gain=_uniform(rng, cfg.gain), gamma=_uniform(rng, cfg.gamma),
+                   vignetting=_uniform(rng, cfg.vignetting),
+                   blur_sigma_px=_uniform(rng, cfg.blur_sigma_px))
+
+
 def _photometric(rng: np.random.Generator, cfg: SceneConfig, image: NDArray[np.float32],
-                 gain: float) -> NDArray[np.uint8]:
-    """One view's camera: per-channel gain and gamma, vignetting, blur, noise; to uint8."""
+                 camera: _Camera) -> NDArray[np.uint8]:
+    """One view through the scene's camera, off by this view's small differences:
+    per-channel gain and gamma, vignetting, blur, then noise; to uint8."""
     h, w = image.shape[:2]
-    channel_gain = gain * (1.0 + rng.uniform(-cfg.view_gain, cfg.view_gain, 3))
-    gamma = _uniform(rng, cfg.gamma)
+    view_gain = camera.gain * (1.0 + rng.uniform(-cfg.view_gain, cfg.view_gain))
+    channel_gain = view_gain * (1.0 + rng.uniform(-cfg.channel_gain, cfg.channel_gain, 3))
+    gamma = max(0.1, camera.gamma + rng.uniform(-cfg.view_gamma, cfg.view_gamma))
     ramp = np.linspace(0.0, 1.0, 256)[:, None]
     lut = np.power(np.clip(ramp * channel_gain[None, :], 0.0, 1.0), gamma) * 255.0 + 0.5
     out = cv2.LUT(cv2.convertScaleAbs(image, alpha=255.0), lut.astype(np.uint8)[None])
-    strength = _uniform(rng, cfg.vignetting)
+    strength = camera.vignetting + rng.uniform(-cfg.view_vignetting, cfg.view_vignetting)
     if strength > 0:
-        cy = h / 2 + rng.uniform(-0.1, 0.1) * h
-        cx = w / 2 + rng.uniform(-0.1, 0.1) * w
+        cy = h / 2 + rng.uniform(-0.05, 0.05) * h
+        cx = w / 2 + rng.uniform(-0.05, 0.05) * w
         yy = ((np.arange(h, dtype=np.float32) - cy) / (h / 2)) ** 2
         xx = ((np.arange(w, dtype=np.float32) - cx) / (w / 2)) ** 2
         falloff = 1.0 - strength * np.minimum((yy[:, None] + xx[None, :]) / 2.0, 1.5)
         out = cv2.multiply(out, cv2.merge([falloff.astype(np.float32)] * 3), dtype=cv2.CV_8U)
-    sigma = _uniform(rng, cfg.blur_sigma_px)
+    sigma = camera.blur_sigma_px + rng.uniform(-cfg.view_blur_px, cfg.view_blur_px)
     if sigma > 0.25:
         out = cv2.GaussianBlur(out, (0, 0), sigma)
     std = _uniform(rng, cfg.noise_std)
@@ -561,9 +593,9 @@ def generate_pair(seed: int, *, height: int, width: int, max_disparity_px: float
     rng = np.random.default_rng(seed)
     layers, _canvas_w = _build_layers(rng, cfg, height, width, max_disparity_px)
     cl, cr, zl, zr, il, ir = _render(layers, height, width)
-    gain = _uniform(rng, cfg.gain)
-    left = _photometric(rng, cfg, cl, gain)
-    right = _photometric(rng, cfg, cr, gain)
+    camera = _Camera.draw(rng, cfg)
+    left = _photometric(rng, cfg, cl, camera)
+    right = _photometric(rng, cfg, cr, camera)
     disparity = zl.astype(np.float32)
     return SyntheticPair(left=left, right=right, disparity=disparity,
                          non_occluded=_non_occluded(disparity, il, ir, zr))

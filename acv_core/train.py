@@ -115,6 +115,10 @@ CHECKPOINT_FORMAT = 1
 CPU_BF16_MAX_VOXELS = 6 * 96 * 192
 NUM_HYPOTHESES = 6
 PROBE_TIMEOUT_S = 300.0
+#: Share of samples whose views get different colour jitter, and by how much (relative
+#: spread of brightness, contrast, saturation and gamma around the shared values).
+ASYMMETRIC_JITTER_PROBABILITY = 0.2
+ASYMMETRIC_JITTER_SPREAD = (0.15, 0.15, 0.2, 0.08)
 #: Generated scenes are this much larger than the crop (random crop position).
 CROP_MARGIN = 0.25
 LOG_COLUMNS = (
@@ -377,24 +381,32 @@ def _jitter_params(rng: np.random.Generator) -> tuple[float, float, float, float
             float(rng.uniform(0.5, 1.5)), float(rng.uniform(0.8, 1.25)))
 
 
+def _perturbed(rng: np.random.Generator, params: tuple[float, float, float, float],
+               ) -> tuple[float, float, float, float]:
+    """One view's jitter: the shared parameters, each off by up to its spread."""
+    return tuple(p * (1.0 + float(rng.uniform(-d, d)))  # type: ignore[return-value]
+                 for p, d in zip(params, ASYMMETRIC_JITTER_SPREAD, strict=True))
+
+
 def augment_pair(rng: np.random.Generator, left: NDArray[np.uint8], right: NDArray[np.uint8],
                  disparity: NDArray[np.float32], crop: tuple[int, int],
                  ) -> tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.float32]]:
-    """Random crop, colour jitter (asymmetric 20 % of the time), vertical flip of both views
-    and right-image occlusion patches. Images come back as float32 in [0, 1]."""
+    """Random crop, colour jitter (slightly different per view 20 % of the time), vertical
+    flip of both views and right-image occlusion patches. Images come back as float32 in
+    [0, 1]."""
     h, w = crop
     y0 = int(rng.integers(0, left.shape[0] - h + 1))
     x0 = int(rng.integers(0, left.shape[1] - w + 1))
     lf = left[y0:y0 + h, x0:x0 + w].astype(np.float32) / 255.0
     rf = right[y0:y0 + h, x0:x0 + w].astype(np.float32) / 255.0
     gt = disparity[y0:y0 + h, x0:x0 + w]
-    if rng.random() < 0.8:
-        params = _jitter_params(rng)
+    params = _jitter_params(rng)
+    if rng.random() < ASYMMETRIC_JITTER_PROBABILITY:
+        lf = _colour_jitter(rng, lf, _perturbed(rng, params))
+        rf = _colour_jitter(rng, rf, _perturbed(rng, params))
+    else:
         lf = _colour_jitter(rng, lf, params)
         rf = _colour_jitter(rng, rf, params)
-    else:
-        lf = _colour_jitter(rng, lf, _jitter_params(rng))
-        rf = _colour_jitter(rng, rf, _jitter_params(rng))
     if rng.random() < 0.5:
         lf, rf, gt = lf[::-1], rf[::-1], gt[::-1]
     if rng.random() < 0.5:

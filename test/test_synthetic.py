@@ -22,8 +22,9 @@ from acv_core.textures import TEXTURE_KINDS, render_texture
 H, W, MAX_D = 96, 160, 48.0
 
 #: No camera differences and no view-dependent highlights: the views differ only by geometry.
-IDEAL = replace(SceneConfig.training(), gain=(1.0, 1.0), view_gain=0.0, gamma=(1.0, 1.0),
-                vignetting=(0.0, 0.0), blur_sigma_px=(0.0, 0.0), noise_std=(0.0, 0.0),
+IDEAL = replace(SceneConfig.training(), gain=(1.0, 1.0), view_gain=0.0, channel_gain=0.0,
+                gamma=(1.0, 1.0), view_gamma=0.0, vignetting=(0.0, 0.0), view_vignetting=0.0,
+                blur_sigma_px=(0.0, 0.0), view_blur_px=0.0, noise_std=(0.0, 0.0),
                 highlight_probability=0.0)
 
 
