@@ -50,11 +50,12 @@ Choices made where the paper is silent (rows of the specification's ACVNet-Fast 
                                       each d_k and a softmax over the 6 values gives the
                                       sparse attention (the specification's alternative).
                                       An earlier prototype sampled the full-range softmax
-                                      without renormalising: those weights are of order
-                                      1/(D/2) and vary by orders of magnitude between
-                                      pixels, the sparse volume was badly scaled and the
-                                      refinement never learned. Gradients flow through the
-                                      sampled logits into the attention branch.
+                                      without renormalising (the 6 samples then sum to
+                                      anything between about 0 and 1, depending on how
+                                      peaked the attention is): the sparse volume was badly
+                                      scaled and the refinement never learned. Gradients
+                                      flow through the sampled logits into the attention
+                                      branch.
  9    sparse concatenation volume     left features repeated for every hypothesis (never
                                       zeroed), right features sampled at x - d_k by linear
                                       interpolation along x, zeros outside the image.
@@ -80,8 +81,8 @@ Further details:
   bottleneck is padded (the 1/8 branch pads e.g. 12x39 to 12x40 for 384x1248); the
   official one-sided-padding quirk is an ACVNet compatibility matter only.
 * Left and right images go through separate trunk / concatconv calls in training, as in
-  ACVNet, so batch statistics are per image; in eval mode they run as one batch (same
-  result, faster).
+  ACVNet, so batch statistics are per image; in eval mode they run as one batch (the same
+  result up to float rounding, faster on CPU).
 * Confidence: at half resolution, ``sum_k p_k * max(0, 1 - |d_k - d| / 1.5)`` over the final
   6-hypothesis distribution (1.5 half-res px = 3 input px, the KITTI error threshold),
   bilinearly upsampled. It is 1 when the mass sits on the estimate and small for flat or
