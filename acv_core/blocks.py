@@ -323,6 +323,20 @@ class WindowAttention3d(nn.Module):
         # Same mask for every depth window and for every depth offset inside a window.
         return plane.repeat(windows_d, wd, wd).unsqueeze(0).unsqueeze(2)
 
+    def attend(self, query: Tensor, key: Tensor, value: Tensor, mask: Tensor | None) -> Tensor:
+        """``softmax(q k^T * scale + mask) v`` per window and head.
+
+        Args:
+            query, key, value: (B, N, heads, T, head_dim), N windows of T tokens.
+            mask: None or the (1, N, 1, T, T) additive mask of :meth:`_padding_mask`.
+        Returns:
+            (B, N, heads, T, head_dim).
+        """
+        logits = (query @ key.transpose(-2, -1)) * self.scale  # (B, N, heads, T, T)
+        if mask is not None:
+            logits = logits + mask
+        return torch.softmax(logits, dim=-1) @ value
+
     def forward(self, x: Tensor) -> Tensor:
         batch, channels, depth, height0, width0 = x.shape
         wd, wh, ww = self.window
@@ -342,13 +356,10 @@ class WindowAttention3d(nn.Module):
         qkv = self.qkv_3d(tokens).reshape(batch, nd * nh * nw, wd * wh * ww, 3, heads, head_dim)
         qkv = qkv.permute(3, 0, 1, 4, 2, 5)  # (3, B, N, heads, T, head_dim)
         query, key, value = qkv[0], qkv[1], qkv[2]
-        logits = (query @ key.transpose(-2, -1)) * self.scale  # (B, N, heads, T, T)
         mask = self._padding_mask(
-            logits, height=height, width=width, pad_b=pad_b, pad_r=pad_r, windows_d=nd
+            query, height=height, width=width, pad_b=pad_b, pad_r=pad_r, windows_d=nd
         )
-        if mask is not None:
-            logits = logits + mask
-        attended = torch.softmax(logits, dim=-1) @ value  # (B, N, heads, T, head_dim)
+        attended = self.attend(query, key, value, mask)  # (B, N, heads, T, head_dim)
 
         out = attended.view(batch, nd, nh, nw, heads, wd, wh, ww, head_dim)
         out = out.permute(0, 4, 8, 1, 5, 2, 6, 3, 7).reshape(batch, channels, depth, height, width)
