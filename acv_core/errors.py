@@ -6,7 +6,7 @@ print one line and exit non-zero without a traceback.
 
 from __future__ import annotations
 
-__all__ = ['AcvError', 'InputError', 'WeightsError', 'DeviceError']
+__all__ = ['AcvError', 'DeviceError', 'InputError', 'WeightsError']
 
 
 class AcvError(Exception):
