@@ -6,6 +6,11 @@ the official ACVNet code does (RGB, divide by 255, ImageNet mean and std), optio
 the network on a smaller copy (``input_scale``) and scales the disparity back to input
 pixels, all under :func:`torch.inference_mode` and, where chosen, autocast.
 
+By default the network runs as an inference-only copy made by
+:func:`acv_core.optimize.optimize_for_inference` (BatchNorm folded into the convolutions,
+oneDNN convolutions with fused ReLU, fused attention): the same disparities within float
+rounding, in less time. ``StereoMatcher.model`` stays the network as loaded.
+
 Images:
 
 - ``H x W`` (mono, replicated to three channels), ``H x W x 1`` or ``H x W x 3`` whose
@@ -33,9 +38,11 @@ import numpy.typing as npt
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+from torch.profiler import record_function
 
 from acv_core.errors import DeviceError, InputError
 from acv_core.models import run_network
+from acv_core.optimize import InferenceOptions, optimize_for_inference
 from acv_core.weights import WeightsMetadata, load_model, load_state_dict_strict, load_weights
 
 __all__ = [
@@ -237,6 +244,11 @@ class StereoMatcher:
         threads: CPU threads for PyTorch (process wide); ``None`` leaves the setting alone.
         model: an already built network to use instead of building ``variant`` (its
             ``variant`` attribute wins); ``weights``, if given, are loaded into it strictly.
+        optimize: run an inference copy of the network made by
+            :func:`~acv_core.optimize.optimize_for_inference` (``True``: the default
+            rewrites; an :class:`~acv_core.optimize.InferenceOptions` chooses them;
+            ``False`` runs ``model`` itself). The copy is made here: weights changed in
+            ``model`` later do not reach it.
     """
 
     def __init__(
@@ -250,6 +262,7 @@ class StereoMatcher:
         input_scale: float = 1.0,
         threads: int | None = None,
         model: nn.Module | None = None,
+        optimize: bool | InferenceOptions = True,
     ) -> None:
         if threads is not None:
             if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
@@ -270,6 +283,11 @@ class StereoMatcher:
         self.variant: str = variant
         self.metadata: WeightsMetadata | None = metadata
         self.model: nn.Module = model.to(self._device).eval()
+        if optimize is False:
+            self._network: nn.Module = self.model
+        else:
+            options = optimize if isinstance(optimize, InferenceOptions) else None
+            self._network = optimize_for_inference(self.model, options)
         # Constants live on the device once; the per-frame path allocates only image tensors.
         self._mean = torch.tensor(IMAGENET_MEAN, device=self._device).view(1, 3, 1, 1)
         self._std = torch.tensor(IMAGENET_STD, device=self._device).view(1, 3, 1, 1)
@@ -368,38 +386,40 @@ class StereoMatcher:
         run_max_disp = max(1, math.ceil(max_disp * width_ratio)) if resized else max_disp
 
         with torch.inference_mode():
-            left_t = self._to_tensor(left, color_order)
-            right_t = self._to_tensor(right, color_order)
-            if resized:
-                size = (run_height, run_width)
-                left_t = F.interpolate(
-                    left_t, size=size, mode='bilinear', align_corners=False, antialias=True
-                )
-                right_t = F.interpolate(
-                    right_t, size=size, mode='bilinear', align_corners=False, antialias=True
-                )
+            with record_function('preprocess'):
+                left_t = self._to_tensor(left, color_order)
+                right_t = self._to_tensor(right, color_order)
+                if resized:
+                    size = (run_height, run_width)
+                    left_t = F.interpolate(
+                        left_t, size=size, mode='bilinear', align_corners=False, antialias=True
+                    )
+                    right_t = F.interpolate(
+                        right_t, size=size, mode='bilinear', align_corners=False, antialias=True
+                    )
             with self._autocast():
-                out = run_network(self.model, left_t, right_t, max_disparity_px=run_max_disp)
-            disparity = out.disparity.float()
-            confidence = out.confidence.float()
-            valid = out.valid
-            if resized:
-                size = (height, width)
-                disparity = (
-                    F.interpolate(
-                        disparity.unsqueeze(1), size=size, mode='bilinear', align_corners=False
+                out = run_network(self._network, left_t, right_t, max_disparity_px=run_max_disp)
+            with record_function('postprocess'):
+                disparity = out.disparity.float()
+                confidence = out.confidence.float()
+                valid = out.valid
+                if resized:
+                    size = (height, width)
+                    disparity = (
+                        F.interpolate(
+                            disparity.unsqueeze(1), size=size, mode='bilinear', align_corners=False
+                        ).squeeze(1)
+                        / width_ratio
+                    )
+                    confidence = F.interpolate(
+                        confidence.unsqueeze(1), size=size, mode='bilinear', align_corners=False
                     ).squeeze(1)
-                    / width_ratio
-                )
-                confidence = F.interpolate(
-                    confidence.unsqueeze(1), size=size, mode='bilinear', align_corners=False
-                ).squeeze(1)
-                valid = F.interpolate(valid.unsqueeze(1).float(), size=size, mode='nearest')
-                valid = valid.squeeze(1) > 0.5
-            valid = valid & torch.isfinite(disparity) & (disparity <= max_disp)
-            disparity_np = disparity[0].cpu().numpy()
-            confidence_np = confidence[0].clamp(0.0, 1.0).cpu().numpy()
-            valid_np = valid[0].cpu().numpy()
+                    valid = F.interpolate(valid.unsqueeze(1).float(), size=size, mode='nearest')
+                    valid = valid.squeeze(1) > 0.5
+                valid = valid & torch.isfinite(disparity) & (disparity <= max_disp)
+                disparity_np = disparity[0].cpu().numpy()
+                confidence_np = confidence[0].clamp(0.0, 1.0).cpu().numpy()
+                valid_np = valid[0].cpu().numpy()
         return StereoResult(
             disparity=disparity_np,
             confidence=confidence_np,

@@ -1,0 +1,280 @@
+"""Inference rewrites: BatchNorm folding, fused convolutions, fused attention, memory format.
+
+Every rewrite must leave the results as they were (within float32 rounding): checked per
+block on random weights and BatchNorm statistics, and for the whole network through
+run_network and StereoMatcher.
+"""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import pytest
+import torch
+from torch import Tensor, nn
+
+from acv_core.blocks import (
+    Hourglass3d,
+    WindowAttention3d,
+    classifier_head,
+    conv_bn_2d,
+    conv_bn_3d,
+    conv_pair_3d,
+    with_relu,
+)
+from acv_core.errors import InputError
+from acv_core.models import build_model, run_network
+from acv_core.optimize import (
+    FusedConv,
+    InferenceOptions,
+    SdpaWindowAttention3d,
+    fold_batch_norm,
+    fuse_convolutions,
+    onednn_available,
+    optimize_for_inference,
+    to_channels_last,
+    use_sdpa_attention,
+)
+from acv_core.session import StereoMatcher
+
+MAX_DISP = 64
+
+
+@pytest.fixture(autouse=True)
+def _one_thread() -> None:
+    torch.set_num_threads(1)
+
+
+def randomise_batch_norm(module: nn.Module, seed: int = 0) -> nn.Module:
+    """Non-trivial BN statistics and affine parameters, so that folding has work to do."""
+    generator = torch.Generator().manual_seed(seed)
+    for m in module.modules():
+        if isinstance(m, nn.BatchNorm2d | nn.BatchNorm3d):
+            n = m.num_features
+            with torch.no_grad():
+                m.running_mean.copy_(torch.rand(n, generator=generator) * 0.4 - 0.2)
+                m.running_var.copy_(torch.rand(n, generator=generator) * 1.5 + 0.5)
+                m.weight.copy_(torch.rand(n, generator=generator) + 0.5)
+                m.bias.copy_(torch.rand(n, generator=generator) * 0.2 - 0.1)
+    return module
+
+
+def relative_error(a: Tensor, b: Tensor) -> float:
+    return float((a - b).abs().max() / b.abs().max().clamp(min=1e-12))
+
+
+def tempered_network(variant: str = 'acvnet_fast') -> nn.Module:
+    """Random weights with small classifier outputs: the softmaxes stay smooth, so the
+    disparity is a smooth function of the weights and rounding shows as rounding (with raw
+    random weights a 1e-6 change of the input already moves single pixels by a pixel)."""
+    torch.manual_seed(0)
+    model = randomise_batch_norm(build_model(variant, max_disparity_px=MAX_DISP))
+    with torch.no_grad():
+        for name, module in model.named_modules():
+            is_head = name.startswith('classif') and isinstance(module, nn.Conv3d)
+            if is_head and module.out_channels == 1:
+                module.weight.mul_(0.01)
+    return model.eval()
+
+
+# -- BatchNorm folding ---------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    'block, shape',
+    [
+        (lambda: conv_bn_2d(8, 16, stride=2), (2, 8, 20, 24)),
+        (lambda: conv_bn_2d(8, 8, dilation=2), (1, 8, 16, 16)),
+        (lambda: conv_bn_3d(8, 16, stride=(1, 2, 2)), (1, 8, 4, 12, 16)),
+        (lambda: conv_pair_3d(8, 8, final_relu=True), (1, 8, 4, 8, 8)),
+        (lambda: Hourglass3d(8, stride=(1, 2, 2), window=(4, 4, 4)), (1, 8, 4, 16, 16)),
+        (lambda: Hourglass3d(8, stride=(2, 2, 2), window=(2, 4, 4)), (1, 8, 8, 16, 20)),
+    ],
+)
+def test_folding_keeps_each_block_s_output(block: object, shape: tuple[int, ...]) -> None:
+    torch.manual_seed(1)
+    original = randomise_batch_norm(block()).eval()  # type: ignore[operator]
+    folded = copy.deepcopy(original)
+    assert fold_batch_norm(folded) > 0
+    assert not any(isinstance(m, nn.BatchNorm2d | nn.BatchNorm3d) for m in folded.modules())
+    x = torch.randn(shape)
+    with torch.no_grad():
+        assert relative_error(folded(x), original(x)) < 1e-5
+
+
+def test_folding_a_transposed_convolution() -> None:
+    """The BN scale applies to dim 1 of a ConvTranspose weight (in, out, k...)."""
+    torch.manual_seed(2)
+    conv = nn.ConvTranspose3d(8, 4, 3, stride=(1, 2, 2), padding=1, output_padding=(0, 1, 1),
+                              bias=False)
+    original = randomise_batch_norm(nn.Sequential(conv, nn.BatchNorm3d(4))).eval()
+    folded = copy.deepcopy(original)
+    assert fold_batch_norm(folded) == 1
+    assert isinstance(folded[1], nn.Identity) and folded[0].bias is not None
+    x = torch.randn(1, 8, 3, 6, 7)
+    with torch.no_grad():
+        assert relative_error(folded(x), original(x)) < 1e-5
+
+
+def test_folding_leaves_unrelated_layers() -> None:
+    seq = nn.Sequential(nn.Conv2d(3, 4, 3), nn.ReLU(), nn.BatchNorm2d(4), nn.BatchNorm2d(4))
+    assert fold_batch_norm(seq) == 0
+    mismatched = nn.Sequential(nn.Conv2d(3, 4, 3), nn.BatchNorm2d(5))
+    assert fold_batch_norm(mismatched) == 0
+    untracked = nn.Sequential(nn.Conv2d(3, 4, 3), nn.BatchNorm2d(4, track_running_stats=False))
+    with pytest.raises(InputError, match='running statistics'):
+        fold_batch_norm(untracked)
+
+
+# -- fused convolutions -------------------------------------------------------------------
+
+
+def test_fused_convolutions_and_relus() -> None:
+    torch.manual_seed(3)
+    original = nn.Sequential(
+        with_relu(conv_bn_3d(4, 8)),  # ReLU after a nested conv-BN
+        conv_bn_3d(8, 8),
+        nn.ReLU(inplace=True),  # ReLU right after a conv-BN
+        classifier_head(8),  # ends in a bare conv, no ReLU
+    )
+    original = randomise_batch_norm(original).eval()
+    fused = copy.deepcopy(original)
+    fold_batch_norm(fused)
+    assert fuse_convolutions(fused) == 4
+    convs = [m for m in fused.modules() if isinstance(m, FusedConv)]
+    assert [c.relu for c in convs] == [True, True, True, False]
+    assert not any(isinstance(m, nn.ReLU) for m in fused.modules())
+    # Small sizes: below PyTorch's own oneDNN threshold, where FusedConv still uses oneDNN.
+    x = torch.randn(1, 4, 4, 6, 10)
+    with torch.no_grad():
+        assert relative_error(fused(x), original(x)) < 1e-5
+
+
+def test_fused_conv_matches_conv2d_with_groups_and_dilation() -> None:
+    torch.manual_seed(4)
+    conv = nn.Conv2d(8, 8, 3, padding=2, dilation=2, groups=8, bias=True)
+    fused = FusedConv(conv, relu=True)
+    x = torch.randn(2, 8, 9, 11)
+    with torch.no_grad():
+        assert relative_error(fused(x), torch.relu(conv(x))) < 1e-5
+    assert 'relu=True' in repr(fused)
+    with pytest.raises(InputError, match='zero padding'):
+        FusedConv(nn.Conv2d(2, 2, 3, padding=1, padding_mode='reflect'), relu=False)
+
+
+def test_fused_conv_falls_back_outside_float32_cpu() -> None:
+    """float64 and autocast go through the ordinary functions (autocast then casts)."""
+    torch.manual_seed(5)
+    conv = nn.Conv3d(4, 4, 3, padding=1)
+    fused = FusedConv(conv, relu=False)
+    x = torch.randn(1, 4, 3, 5, 6)
+    with torch.no_grad():
+        assert relative_error(fused.double()(x.double()), conv.double()(x.double())) < 1e-12
+        with torch.autocast('cpu', dtype=torch.bfloat16):
+            out = FusedConv(conv.float(), relu=False)(x)
+    assert out.dtype == torch.bfloat16
+
+
+def test_onednn_is_available_in_this_build() -> None:
+    assert onednn_available()
+
+
+# -- attention -----------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize('official_mask', [False, True])
+@pytest.mark.parametrize('shape', [(1, 32, 4, 8, 8), (2, 32, 4, 6, 10), (1, 32, 4, 7, 8)])
+def test_sdpa_attention_equals_the_block(official_mask: bool, shape: tuple[int, ...]) -> None:
+    torch.manual_seed(6)
+    block = WindowAttention3d(32, num_heads=4, window=(2, 4, 4), official_mask=official_mask)
+    fast = SdpaWindowAttention3d.from_module(block)
+    x = torch.randn(shape)
+    with torch.no_grad():
+        assert relative_error(fast(x), block(x)) < 1e-5
+        assert relative_error(fast(x), block(x)) < 1e-5  # the cached mask, second call
+
+
+def test_use_sdpa_attention_swaps_every_block() -> None:
+    model = build_model('acvnet_fast', max_disparity_px=MAX_DISP)
+    assert use_sdpa_attention(model) == 2
+    assert all(
+        type(m) is SdpaWindowAttention3d
+        for m in model.modules() if isinstance(m, WindowAttention3d)
+    )
+
+
+# -- the whole network ---------------------------------------------------------------------
+
+
+def _run(model: nn.Module, left: Tensor, right: Tensor) -> tuple[Tensor, Tensor]:
+    with torch.inference_mode():
+        out = run_network(model, left, right, max_disparity_px=MAX_DISP)
+    return out.disparity, out.confidence
+
+
+@pytest.mark.parametrize(
+    'options',
+    [
+        InferenceOptions(fuse_convolutions=False, sdpa_attention=False, channels_last=False),
+        InferenceOptions(channels_last=False),
+        InferenceOptions(),
+    ],
+    ids=['fold-only', 'contiguous', 'default'],
+)
+def test_optimized_network_gives_the_same_disparity(options: InferenceOptions) -> None:
+    model = tempered_network()
+    torch.manual_seed(7)
+    left, right = torch.randn(1, 3, 64, 128), torch.randn(1, 3, 64, 128)
+    reference = _run(model, left, right)
+    optimized = optimize_for_inference(model, options)
+    disparity, confidence = _run(optimized, left, right)
+    assert float((disparity - reference[0]).abs().max()) < 0.01
+    assert float((disparity - reference[0]).abs().mean()) < 1e-3
+    assert float((confidence - reference[1]).abs().max()) < 1e-3
+    assert float(reference[0].std()) > 1.0  # a real disparity map, not a constant
+
+
+def test_optimizing_copies_and_leaves_the_original() -> None:
+    model = build_model('acvnet_fast', max_disparity_px=MAX_DISP)
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    optimized = optimize_for_inference(model)
+    assert model.training and not optimized.training
+    assert type(optimized) is type(model)
+    assert all(torch.equal(v, before[k]) for k, v in model.state_dict().items())
+    assert all(p.requires_grad for p in model.parameters())
+    assert not any(p.requires_grad for p in optimized.parameters())
+    assert any(isinstance(m, nn.BatchNorm2d) for m in model.modules())
+    assert not any(isinstance(m, nn.BatchNorm2d) for m in optimized.modules())
+
+
+def test_channels_last_weights() -> None:
+    seq = nn.Sequential(nn.Conv2d(3, 8, 3), nn.Conv3d(8, 8, 3), nn.ConvTranspose3d(8, 4, 3))
+    assert to_channels_last(seq) == 3
+    assert seq[0].weight.is_contiguous(memory_format=torch.channels_last)
+    assert seq[1].weight.is_contiguous(memory_format=torch.channels_last_3d)
+    assert seq[2].weight.is_contiguous(memory_format=torch.channels_last_3d)
+
+
+def test_optimized_acvnet_gives_the_same_disparity() -> None:
+    model = tempered_network('acvnet')
+    torch.manual_seed(8)
+    left, right = torch.randn(1, 3, 64, 96), torch.randn(1, 3, 64, 96)
+    reference = _run(model, left, right)
+    disparity, _ = _run(optimize_for_inference(model), left, right)
+    assert float((disparity - reference[0]).abs().max()) < 0.02
+    assert float((disparity - reference[0]).abs().mean()) < 1e-3
+
+
+def test_stereo_matcher_optimizes_by_default() -> None:
+    model = tempered_network()
+    rng = np.random.default_rng(0)
+    left = rng.integers(0, 256, size=(64, 128, 3), dtype=np.uint8)
+    right = np.roll(left, -6, axis=1)
+    plain = StereoMatcher(model=model, device='cpu', precision='fp32',
+                          max_disparity_px=MAX_DISP, optimize=False)
+    fast = StereoMatcher(model=model, device='cpu', precision='fp32', max_disparity_px=MAX_DISP)
+    assert fast.model is model and plain.model is model
+    a, b = plain.match(left, right), fast.match(left, right)
+    np.testing.assert_allclose(b.disparity, a.disparity, atol=0.01)
+    np.testing.assert_array_equal(b.valid, a.valid)
