@@ -250,10 +250,12 @@ class SdpaWindowAttention3d(WindowAttention3d):
         new.to(device=module.qkv_3d.weight.device, dtype=module.qkv_3d.weight.dtype)
         return new.train(module.training)
 
+    @torch.compiler.disable  # type: ignore[untyped-decorator]
     def _padding_mask(
         self, like: Tensor, *, height: int, width: int, pad_b: int, pad_r: int, windows_d: int
     ) -> Tensor | None:
-        # The mask depends only on the sizes: built once per size, not once per frame.
+        # The mask depends only on the sizes: built once per size, not once per frame (and
+        # outside torch.compile graphs, whose CPU code generation fails on it).
         key = (height, width, pad_b, pad_r, windows_d, like.dtype, like.device)
         cache: dict[tuple[Any, ...], Tensor | None] = self.__dict__.setdefault('_masks', {})
         if key not in cache:

@@ -1,0 +1,513 @@
+"""``acv-stereo bench``: inference latency, per stage, against OpenCV SGBM on the same pair.
+
+One synthetic stereo pair of the requested size (:func:`acv_core.synthetic.generate_pair`)
+goes through :meth:`acv_core.session.StereoMatcher.match` -- NumPy images in, NumPy
+disparity out, exactly what ``stereo_node`` and ``acv-bag process`` call -- ``--warmup``
+times untimed, then ``--runs`` times timed. Reported:
+
+- ``median_ms`` / ``min_ms`` / ``max_ms`` of the whole inference (wall clock, unprofiled);
+- ``stages``: the median time of each stage, from separate passes under
+  :mod:`torch.profiler` (interleaved with the timed ones, so that both see the same machine
+  load) that read the ``record_function`` ranges of the session (``preprocess``,
+  ``postprocess``) and of the networks (``features``, ``cost_volumes``, ``attention``,
+  ``aggregation``, ``regression``; regression includes the upsampling to full resolution).
+  ``other`` is the rest of a profiled pass (input padding, cropping, Python);
+- ``peak_mem_mb``: the process's resident-memory high-water mark (``VmHWM`` of
+  ``/proc/self/status``, reset before the first inference where the kernel allows) and
+  ``inference_mem_mb``, that peak minus the resident memory before the first inference;
+- ``flops``: multiply-adds x 2 of the convolutions and matrix products of one frame
+  (:class:`torch.utils.flop_counter.FlopCounterMode` on the network as loaded; elementwise
+  work is not counted), the achieved rate, and its fraction of the CPU's nominal peak
+  (threads x 2 FMA units x SIMD fp32 lanes x 2 flops x the ``cpu MHz`` of
+  ``/proc/cpuinfo``; on CUDA no peak is assumed);
+- ``sgbm_ms``: OpenCV semi-global matching (:func:`acv_core.evaluate.sgbm_disparity`, the
+  evaluation's settings) on the same pair with the same number of threads and runs.
+
+``--node`` adds the ROS pipeline around the same matcher (this imports :mod:`acv_ros`, so it
+needs the ROS side installed): per frame the synchroniser, :class:`acv_ros.pipeline.
+StereoPipeline` (message conversion, inference, depth and masks) and the three output
+messages, interleaved with pure inference; ``--dds`` also runs ``stereo_node`` in this
+process over real DDS (localhost) and times publish-to-receive of each disparity.
+``--bag`` processes a synthetic bag of ``--runs`` pairs with ``acv-bag process``'s code
+and compares its pair rate with pure inference.
+
+Timings depend on the machine and its load: compare numbers from one run only.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import math
+import os
+import platform
+import re
+import statistics
+import sys
+import time
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+import torch
+from torch import nn
+from torch.utils.flop_counter import FlopCounterMode
+
+from acv_core.errors import InputError
+from acv_core.models import VARIANTS, build_model, round_max_disparity, run_network
+from acv_core.optimize import InferenceOptions
+from acv_core.session import PRECISIONS, StereoMatcher
+from acv_core.synthetic import SceneConfig, generate_pair
+from acv_core.weights import default_weights_path
+
+__all__ = [
+    'BENCH_SEED',
+    'NETWORK_STAGES',
+    'STAGES',
+    'configure_parser',
+    'count_flops',
+    'cpu_peak_gflops',
+    'run',
+    'run_benchmark',
+    'stage_times_ms',
+    'timed_ms',
+]
+
+#: Stages in pipeline order: the session's two and the networks' record_function ranges.
+NETWORK_STAGES = ('features', 'cost_volumes', 'attention', 'aggregation', 'regression')
+STAGES = ('preprocess', *NETWORK_STAGES, 'postprocess')
+#: Seed of the benchmark scene (a fixed, reproducible pair).
+BENCH_SEED = 20_220_601
+#: FMA units per core assumed for the peak (true for AVX2 / AVX-512 server cores).
+FMA_UNITS_PER_CORE = 2
+_SIMD_FP32_LANES = {'AVX512': 16, 'AVX2': 8}
+_DEFAULT_SIMD_LANES = 4
+_KIB_PER_MIB = 1024.0
+#: On/off options of the command line.
+_SWITCHES = (
+    ('--no-optimize', 'run the network as loaded (no BatchNorm folding or fused kernels)'),
+    ('--no-channels-last', 'keep contiguous (NCHW / NCDHW) convolution weights'),
+    ('--compile', 'torch.compile the network (it compiles during the warm-up)'),
+    ('--no-sgbm', 'skip OpenCV SGBM'),
+    ('--no-flops', 'skip the FLOP count'),
+    ('--node', 'also time the ROS pipeline (sync, conversion, messages) around the matcher'),
+    ('--dds', 'with --node: also run stereo_node in this process over DDS (localhost)'),
+    ('--bag', 'also process a synthetic bag of --runs pairs as acv-bag process does'),
+)
+_STATUS = Path('/proc/self/status')
+_CLEAR_REFS = Path('/proc/self/clear_refs')
+_CPUINFO = Path('/proc/cpuinfo')
+
+
+def configure_parser(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument('--model', choices=VARIANTS, default='acvnet_fast', help='network')
+    parser.add_argument(
+        '--weights', type=Path, default=None,
+        help='weights file (default: the shipped weights, else random weights)',
+    )
+    parser.add_argument('--height', type=int, default=384, help='image height (384)')
+    parser.add_argument('--width', type=int, default=1248, help='image width (1248)')
+    parser.add_argument('--precision', choices=PRECISIONS, default='auto', help='(auto)')
+    parser.add_argument('--device', default='auto', help="'auto', 'cpu', 'cuda' or 'cuda:N'")
+    parser.add_argument(
+        '--threads', type=int, default=None,
+        help="CPU threads for PyTorch and OpenCV (default: PyTorch's)",
+    )
+    parser.add_argument('--runs', type=int, default=5, help='timed runs (5)')
+    parser.add_argument('--warmup', type=int, default=1, help='untimed runs first (1)')
+    parser.add_argument(
+        '--max-disparity', type=int, default=192, metavar='PX', help='(192)'
+    )
+    for flag, help_text in _SWITCHES:
+        parser.add_argument(flag, action='store_true', help=help_text)
+    parser.add_argument('--json', action='store_true', help='print one JSON object')
+
+
+# --------------------------------------------------------------------------------------
+# Measurement helpers
+
+
+def _stats(values_ms: Sequence[float]) -> dict[str, float]:
+    return {
+        'median_ms': statistics.median(values_ms),
+        'min_ms': min(values_ms),
+        'max_ms': max(values_ms),
+    }
+
+
+def timed_ms(fn: Callable[[], Any]) -> float:
+    """Wall time of one call of ``fn``, in milliseconds."""
+    start = time.perf_counter()
+    fn()
+    return (time.perf_counter() - start) * 1e3
+
+
+def stage_times_ms(fn: Callable[[], Any]) -> dict[str, float]:
+    """Run ``fn`` once under the profiler; milliseconds per stage, plus ``other`` and ``total``.
+
+    A stage's time is the sum of its ``record_function`` ranges (ACVNet-Fast enters
+    ``features`` and ``cost_volumes`` twice); ``other`` is the wall time outside all of them.
+    """
+    from torch.profiler import ProfilerActivity, profile
+
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        start = time.perf_counter()
+        fn()
+        total_ms = (time.perf_counter() - start) * 1e3
+    times = dict.fromkeys(STAGES, 0.0)
+    for event in prof.events():
+        if event.name in times:
+            times[event.name] += event.time_range.elapsed_us() / 1e3
+    times['other'] = max(0.0, total_ms - sum(times.values()))
+    times['total'] = total_ms
+    return times
+
+
+def _warm_profiler() -> None:
+    """Start and stop the profiler once: its first start takes seconds."""
+    from torch.profiler import ProfilerActivity, profile
+
+    with profile(activities=[ProfilerActivity.CPU]):
+        torch.zeros(1).add_(1)
+
+
+def _status_kib(field: str) -> int | None:
+    try:
+        text = _STATUS.read_text(encoding='ascii')
+    except OSError:
+        return None
+    found = re.search(rf'^{field}:\s+(\d+)\s+kB', text, re.MULTILINE)
+    return int(found.group(1)) if found else None
+
+
+def _reset_peak_rss() -> bool:
+    """Reset VmHWM to the current resident size (Linux >= 4.0); False where refused."""
+    try:
+        _CLEAR_REFS.write_text('5', encoding='ascii')
+    except OSError:
+        return False
+    return True
+
+
+def count_flops(
+    model: nn.Module, left: torch.Tensor, right: torch.Tensor, *, max_disparity_px: int
+) -> int:
+    """Convolution and matrix-product FLOPs of one :func:`run_network` call."""
+    counter = FlopCounterMode(display=False)
+    with torch.inference_mode(), counter:
+        run_network(model, left, right, max_disparity_px=max_disparity_px)
+    return int(counter.get_total_flops())
+
+
+def _cpu_mhz(cpuinfo: Path | None = None) -> float | None:
+    try:
+        text = (cpuinfo or _CPUINFO).read_text(encoding='ascii', errors='replace')
+    except OSError:
+        return None
+    found = re.search(r'^cpu MHz\s*:\s*([0-9.]+)', text, re.MULTILINE)
+    return float(found.group(1)) if found else None
+
+
+def _cpu_name(cpuinfo: Path | None = None) -> str:
+    try:
+        text = (cpuinfo or _CPUINFO).read_text(encoding='ascii', errors='replace')
+    except OSError:
+        return platform.processor() or platform.machine()
+    found = re.search(r'^model name\s*:\s*(.+)$', text, re.MULTILINE)
+    return found.group(1).strip() if found else platform.machine()
+
+
+def cpu_peak_gflops(threads: int) -> tuple[float | None, str]:
+    """Nominal fp32 peak of ``threads`` cores and the assumption it rests on."""
+    capability = str(torch.backends.cpu.get_cpu_capability())
+    lanes = next(
+        (n for name, n in _SIMD_FP32_LANES.items() if capability.startswith(name)),
+        _DEFAULT_SIMD_LANES,
+    )
+    mhz = _cpu_mhz()
+    if mhz is None:
+        return None, 'no cpu MHz in /proc/cpuinfo: peak unknown'
+    peak = threads * FMA_UNITS_PER_CORE * lanes * 2 * mhz / 1e3
+    assumption = (
+        f'{threads} cores x {FMA_UNITS_PER_CORE} FMA units x {lanes} fp32 lanes ({capability})'
+        f' x 2 flops x {mhz:.0f} MHz (/proc/cpuinfo cpu MHz, no boost assumed)'
+    )
+    return peak, assumption
+
+
+# --------------------------------------------------------------------------------------
+# The benchmark
+
+
+@dataclass
+class _Setup:
+    matcher: StereoMatcher
+    left: npt.NDArray[np.uint8]
+    right: npt.NDArray[np.uint8]
+    weights: str
+
+
+def _build(args: argparse.Namespace) -> _Setup:
+    if args.runs < 1 or args.warmup < 0:
+        raise InputError(f'--runs must be >= 1 and --warmup >= 0, got {args.runs}, {args.warmup}')
+    if args.threads is not None and args.threads < 1:
+        raise InputError(f'--threads must be a positive integer, got {args.threads}')
+    if args.dds and not args.node:
+        raise InputError('--dds needs --node')
+    max_disp = round_max_disparity(args.model, args.max_disparity)
+    weights: Path | None = args.weights or default_weights_path(args.model)
+    model = build_model(args.model, max_disparity_px=max_disp)
+    optimize: bool | InferenceOptions = False
+    if not args.no_optimize:
+        optimize = InferenceOptions(channels_last=not args.no_channels_last, compile=args.compile)
+    matcher = StereoMatcher(
+        args.model, weights=weights, device=args.device, precision=args.precision,
+        max_disparity_px=args.max_disparity, threads=args.threads, model=model,
+        optimize=optimize,
+    )
+    scene = generate_pair(
+        BENCH_SEED, height=args.height, width=args.width,
+        max_disparity_px=float(min(args.max_disparity, args.width // 4)),
+        config=SceneConfig.validation(),
+    )
+    return _Setup(matcher, scene.left, scene.right, 'random' if weights is None else str(weights))
+
+
+def run_benchmark(args: argparse.Namespace) -> dict[str, Any]:
+    """Everything ``acv-stereo bench`` reports, as one dictionary (see the module docstring)."""
+    setup = _build(args)
+    matcher, left, right = setup.matcher, setup.left, setup.right
+    threads = torch.get_num_threads()
+
+    def infer() -> Any:
+        return matcher.match(left, right, max_disparity_px=args.max_disparity)
+
+    _warm_profiler()
+    rss_before_kib = _status_kib('VmRSS')
+    peak_reset = _reset_peak_rss()
+    hwm_before_kib = _status_kib('VmHWM')
+    for _ in range(args.warmup):
+        infer()
+    whole: list[float] = []
+    stages: list[dict[str, float]] = []
+    for _ in range(args.runs):
+        whole.append(timed_ms(infer))
+        stages.append(stage_times_ms(infer))
+    hwm_kib = _status_kib('VmHWM')
+
+    report: dict[str, Any] = {
+        'model': args.model,
+        'height': args.height,
+        'width': args.width,
+        'precision': matcher.precision,
+        'requested_precision': args.precision,
+        'threads': threads,
+        'device': str(matcher.device),
+        'runs': args.runs,
+        'warmup': args.warmup,
+        'max_disparity_px': args.max_disparity,
+        'weights': setup.weights,
+        'optimized': not args.no_optimize,
+        'channels_last': not (args.no_optimize or args.no_channels_last),
+        'compiled': bool(args.compile) and not args.no_optimize,
+        **_stats(whole),
+        'stages': {
+            name: statistics.median(s[name] for s in stages) for name in (*STAGES, 'other')
+        },
+        'profiled_median_ms': statistics.median(s['total'] for s in stages),
+        'peak_mem_mb': None if hwm_kib is None else hwm_kib / _KIB_PER_MIB,
+        'inference_mem_mb': (
+            None if hwm_kib is None or rss_before_kib is None
+            else (hwm_kib - rss_before_kib) / _KIB_PER_MIB
+        ),
+        'peak_mem_method': (
+            'VmHWM of /proc/self/status, reset before the first inference' if peak_reset
+            else 'VmHWM of /proc/self/status (not resettable here: includes loading)'
+            if hwm_before_kib is not None else 'unavailable'
+        ),
+        'machine': {
+            'cpu': _cpu_name(),
+            'cpu_capability': str(torch.backends.cpu.get_cpu_capability()),
+            'cpu_count': os.cpu_count(),
+            'torch': torch.__version__,
+            'python': platform.python_version(),
+        },
+    }
+    if matcher.device.type == 'cuda':
+        report['machine']['gpu'] = torch.cuda.get_device_name(matcher.device)
+    _add_flops(report, args, matcher, left, threads)
+    if not args.no_sgbm:
+        report.update(_sgbm(left, right, args, threads))
+    if args.node:
+        report['node'] = _node_benchmark(matcher, left, right, args)
+    if args.bag:
+        report['bag'] = _bag_benchmark(matcher, left, right, args)
+    return report
+
+
+def _add_flops(
+    report: dict[str, Any], args: argparse.Namespace, matcher: StereoMatcher,
+    left: npt.NDArray[np.uint8], threads: int,
+) -> None:
+    report['flops'] = None
+    if args.no_flops:
+        return
+    height, width = left.shape[:2]
+    stride = int(getattr(matcher.model, 'stride', 1))
+    padded = (1, 3, math.ceil(height / stride) * stride, math.ceil(width / stride) * stride)
+    zeros = torch.zeros(padded, device=matcher.device)
+    flops = count_flops(
+        matcher.model, zeros, zeros,
+        max_disparity_px=round_max_disparity(args.model, args.max_disparity),
+    )
+    achieved = flops / (report['median_ms'] / 1e3) / 1e9
+    report['flops'] = flops
+    report['gflops_per_s'] = achieved
+    if matcher.device.type == 'cpu':
+        peak, assumption = cpu_peak_gflops(threads)
+        report['peak_gflops'] = peak
+        report['peak_assumption'] = assumption
+        report['fraction_of_peak'] = None if peak is None else achieved / peak
+
+
+def _sgbm(
+    left: npt.NDArray[np.uint8], right: npt.NDArray[np.uint8], args: argparse.Namespace,
+    threads: int,
+) -> dict[str, Any]:
+    import cv2
+
+    from acv_core.evaluate import sgbm_disparity
+
+    previous = cv2.getNumThreads()
+    cv2.setNumThreads(threads)
+    try:
+        def sgbm() -> Any:
+            return sgbm_disparity(left, right, max_disparity_px=args.max_disparity)
+
+        for _ in range(args.warmup):
+            sgbm()
+        times = [timed_ms(sgbm) for _ in range(args.runs)]
+    finally:
+        cv2.setNumThreads(previous)
+    stats = _stats(times)
+    return {'sgbm_ms': stats['median_ms'], 'sgbm_min_ms': stats['min_ms'],
+            'sgbm_max_ms': stats['max_ms']}
+
+
+# --------------------------------------------------------------------------------------
+# The ROS side lives in acv_ros (imported by name, only with --node / --bag)
+
+
+def _ros_benchmarks() -> Any:
+    try:
+        return importlib.import_module('acv_ros.bench_node')
+    except ImportError as exc:
+        raise InputError(f'--node and --bag need the ROS side (acv_ros): {exc}') from exc
+
+
+def _node_benchmark(
+    matcher: StereoMatcher, left: npt.NDArray[np.uint8], right: npt.NDArray[np.uint8],
+    args: argparse.Namespace,
+) -> dict[str, Any]:
+    result: dict[str, Any] = _ros_benchmarks().node_benchmark(
+        matcher, left, right, runs=args.runs, warmup=args.warmup,
+        max_disparity_px=args.max_disparity, dds=args.dds,
+    )
+    return result
+
+
+def _bag_benchmark(
+    matcher: StereoMatcher, left: npt.NDArray[np.uint8], right: npt.NDArray[np.uint8],
+    args: argparse.Namespace,
+) -> dict[str, Any]:
+    result: dict[str, Any] = _ros_benchmarks().bag_benchmark(
+        matcher, left, right, pairs=args.runs, max_disparity_px=args.max_disparity,
+    )
+    return result
+
+
+# --------------------------------------------------------------------------------------
+# Output
+
+
+def _fmt(value: float | None, unit: str = 'ms') -> str:
+    return 'n/a' if value is None else f'{value:,.1f} {unit}'
+
+
+def format_report(report: dict[str, Any]) -> str:
+    """The human-readable table of a report."""
+    lines = [
+        f'{report["model"]} {report["height"]}x{report["width"]}, {report["precision"]}, '
+        f'{report["threads"]} threads on {report["device"]} ({report["machine"]["cpu"]}, '
+        f'{report["machine"]["cpu_capability"]}), weights: {report["weights"]}',
+        f'inference (match, {report["runs"]} runs after {report["warmup"]} warm-up): median '
+        f'{_fmt(report["median_ms"])}, min {_fmt(report["min_ms"])}, '
+        f'max {_fmt(report["max_ms"])}',
+        'stages (median of profiled passes):',
+    ]
+    for name, value in report['stages'].items():
+        lines.append(f'  {name:<14}{_fmt(value):>14}')
+    lines.append(f'  {"(profiled)":<14}{_fmt(report["profiled_median_ms"]):>14}')
+    lines.append(
+        f'peak memory: {_fmt(report["peak_mem_mb"], "MiB")} resident, '
+        f'{_fmt(report["inference_mem_mb"], "MiB")} above the loaded model'
+    )
+    if report.get('flops'):
+        lines.append(
+            f'FLOPs per frame: {report["flops"] / 1e9:,.1f} G, achieved '
+            f'{report["gflops_per_s"]:.1f} GFLOP/s'
+        )
+        if report.get('peak_gflops'):
+            lines.append(
+                f'  {100 * report["fraction_of_peak"]:.1f}% of a {report["peak_gflops"]:.0f} '
+                f'GFLOP/s peak: {report["peak_assumption"]}'
+            )
+    if 'sgbm_ms' in report:
+        lines.append(
+            f'OpenCV SGBM: median {_fmt(report["sgbm_ms"])}, min {_fmt(report["sgbm_min_ms"])}'
+        )
+    node = report.get('node')
+    if node:
+        lines.append('node pipeline (median per frame):')
+        for key, value in node.items():
+            if key.endswith('_ms'):
+                lines.append(f'  {key[:-3]:<22}{_fmt(value):>14}')
+        lines.append(f'  end-to-end / pure inference: {node["ratio"]:.3f}')
+        if 'dds_ratio' in node:
+            lines.append(f'  DDS end-to-end / pure inference: {node["dds_ratio"]:.3f}')
+    bag = report.get('bag')
+    if bag:
+        lines.append(
+            f'bag processing: {bag["pairs"]} pairs, {bag["pairs_per_s"]:.3f} pairs/s against '
+            f'{bag["inference_pairs_per_s"]:.3f} for pure inference (ratio {bag["ratio"]:.3f})'
+        )
+    return '\n'.join(lines)
+
+
+@contextmanager
+def _quiet_stdout(enabled: bool) -> Iterator[None]:
+    """Keep stray prints of libraries out of the JSON on stdout."""
+    if not enabled:
+        yield
+        return
+    saved = sys.stdout
+    sys.stdout = sys.stderr
+    try:
+        yield
+    finally:
+        sys.stdout = saved
+
+
+def run(args: argparse.Namespace) -> int:
+    with _quiet_stdout(args.json):
+        report = run_benchmark(args)
+    if args.json:
+        print(json.dumps(report, sort_keys=False))
+    else:
+        print(format_report(report))
+    return 0

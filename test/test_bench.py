@@ -1,0 +1,149 @@
+"""``acv-stereo bench``: the structure of its report on a tiny input (never its timings)."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import pytest
+import torch
+from torch.profiler import record_function
+
+from acv_core import bench
+from acv_core.cli import main
+
+TINY = ['--height', '64', '--width', '128', '--max-disparity', '64', '--threads', '1']
+
+
+def run_json(capsys: pytest.CaptureFixture[str], *extra: str) -> dict[str, Any]:
+    before = torch.get_num_threads()
+    try:
+        code = main(['bench', *TINY, '--runs', '1', '--warmup', '0', '--json', *extra])
+    finally:
+        torch.set_num_threads(before)
+    out = capsys.readouterr().out
+    assert code == 0
+    lines = out.strip().splitlines()
+    assert len(lines) == 1, 'the JSON report is one line on stdout, nothing else'
+    report: dict[str, Any] = json.loads(lines[0])
+    return report
+
+
+def positive(value: Any) -> bool:
+    return isinstance(value, int | float) and math.isfinite(value) and value > 0
+
+
+def test_json_report(capsys: pytest.CaptureFixture[str]) -> None:
+    report = run_json(capsys)
+    assert report['model'] == 'acvnet_fast'
+    assert (report['height'], report['width']) == (64, 128)
+    assert report['precision'] == 'fp32'  # auto resolves to fp32 on a CPU without AMX
+    assert report['threads'] == 1
+    assert report['weights'] in ('random', str(bench.default_weights_path('acvnet_fast')))
+    assert report['optimized'] is True and report['channels_last'] is True
+    assert list(report['stages']) == [*bench.STAGES, 'other']
+    assert bench.STAGES == (
+        'preprocess', 'features', 'cost_volumes', 'attention', 'aggregation', 'regression',
+        'postprocess',
+    )
+    for name in bench.STAGES:
+        assert positive(report['stages'][name]), name
+    for key in ('median_ms', 'min_ms', 'max_ms', 'sgbm_ms', 'peak_mem_mb', 'flops',
+                'gflops_per_s', 'peak_gflops', 'fraction_of_peak', 'profiled_median_ms'):
+        assert positive(report[key]), key
+    assert report['min_ms'] <= report['median_ms'] <= report['max_ms']
+    assert isinstance(report['flops'], int)
+    assert report['inference_mem_mb'] is not None
+    assert 'FMA' in report['peak_assumption'] and 'MHz' in report['peak_assumption']
+    assert report['machine']['cpu_capability'] == str(torch.backends.cpu.get_cpu_capability())
+    assert 'node' not in report and 'bag' not in report
+
+
+def test_json_report_without_extras(capsys: pytest.CaptureFixture[str]) -> None:
+    report = run_json(capsys, '--no-sgbm', '--no-flops', '--no-optimize')
+    assert 'sgbm_ms' not in report
+    assert report['flops'] is None and 'fraction_of_peak' not in report
+    assert report['optimized'] is False and report['channels_last'] is False
+
+
+def test_text_report(capsys: pytest.CaptureFixture[str]) -> None:
+    before = torch.get_num_threads()
+    try:
+        assert main(['bench', *TINY, '--runs', '1', '--warmup', '0', '--no-flops']) == 0
+    finally:
+        torch.set_num_threads(before)
+    out = capsys.readouterr().out
+    for name in (*bench.STAGES, 'OpenCV SGBM', 'peak memory', 'median'):
+        assert name in out, name
+
+
+@pytest.mark.parametrize(
+    'args, message',
+    [
+        (['--runs', '0'], '--runs must be >= 1'),
+        (['--warmup', '-1'], '--warmup >= 0'),
+        (['--threads', '0'], '--threads must be a positive integer'),
+        (['--dds'], '--dds needs --node'),
+    ],
+)
+def test_bad_arguments(capsys: pytest.CaptureFixture[str], args: list[str], message: str) -> None:
+    assert main(['bench', '--height', '64', '--width', '128', *args]) == 2
+    assert message in capsys.readouterr().err
+
+
+def test_stage_times_sum_the_ranges() -> None:
+    def work() -> None:
+        with record_function('features'):
+            torch.ones(64, 64).matmul(torch.ones(64, 64))
+        with record_function('features'):
+            torch.ones(8)
+        with record_function('regression'):
+            torch.ones(8)
+
+    times = bench.stage_times_ms(work)
+    assert set(times) == {*bench.STAGES, 'other', 'total'}
+    assert times['features'] > 0 and times['regression'] > 0
+    assert times['attention'] == 0.0 and times['preprocess'] == 0.0
+    parts = sum(times[name] for name in (*bench.STAGES, 'other'))
+    assert parts == pytest.approx(times['total'], rel=1e-6)
+
+
+def test_cpu_peak(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    cpuinfo = tmp_path / 'cpuinfo'
+    cpuinfo.write_text('processor\t: 0\nmodel name\t: Test CPU\ncpu MHz\t\t: 2000.000\n')
+    monkeypatch.setattr(bench, '_CPUINFO', cpuinfo)
+    monkeypatch.setattr(torch.backends.cpu, 'get_cpu_capability', lambda: 'AVX2')
+    peak, assumption = bench.cpu_peak_gflops(2)
+    assert peak == pytest.approx(2 * 2 * 8 * 2 * 2.0)  # 128 GFLOP/s
+    assert '2 cores' in assumption and '8 fp32 lanes' in assumption and '2000 MHz' in assumption
+    monkeypatch.setattr(torch.backends.cpu, 'get_cpu_capability', lambda: 'AVX512')
+    assert bench.cpu_peak_gflops(1)[0] == pytest.approx(2 * 16 * 2 * 2.0)
+    cpuinfo.write_text('processor\t: 0\n')
+    assert bench.cpu_peak_gflops(1)[0] is None
+
+
+@pytest.mark.ros
+def test_node_and_bag_reports(capsys: pytest.CaptureFixture[str]) -> None:
+    pytest.importorskip('rclpy')
+    report = run_json(capsys, '--node', '--bag', '--no-sgbm', '--no-flops')
+    node = report['node']
+    for key in ('pure_inference_ms', 'sync_ms', 'pipeline_ms', 'inference_ms', 'messages_ms',
+                'end_to_end_ms', 'conversion_and_depth_ms', 'ratio'):
+        assert isinstance(node[key], float), key
+    assert node['end_to_end_ms'] >= node['pipeline_ms'] >= node['inference_ms'] > 0
+    bag = report['bag']
+    assert bag['pairs'] == 1
+    for key in ('elapsed_s', 'pairs_per_s', 'inference_pairs_per_s', 'ratio'):
+        assert positive(bag[key]), key
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_dds_report(capsys: pytest.CaptureFixture[str]) -> None:
+    pytest.importorskip('rclpy')
+    report = run_json(capsys, '--node', '--dds', '--no-sgbm', '--no-flops')
+    node = report['node']
+    assert positive(node['dds_end_to_end_ms']) and positive(node['dds_ratio'])
