@@ -39,6 +39,7 @@ from acv_core.blocks import WindowAttention3d
 from acv_core.errors import InputError
 
 __all__ = [
+    'ContiguousOutputs',
     'FusedConv',
     'InferenceOptions',
     'SdpaWindowAttention3d',
@@ -314,6 +315,30 @@ def to_channels_last(module: nn.Module) -> int:
     return count
 
 
+class ContiguousOutputs(nn.Module):
+    """Runs ``module`` and returns its tensors (or NamedTuple of tensors) contiguous.
+
+    With channels-last weights the 2D trunk produces NHWC features; the cost-volume code
+    indexes them along width and disparity, which is faster on contiguous NCHW data.
+    """
+
+    def __init__(self, module: nn.Module) -> None:
+        super().__init__()
+        self.module = module
+
+    def forward(self, x: Tensor) -> Any:
+        out = self.module(x)
+        if isinstance(out, Tensor):
+            return out.contiguous()
+        if isinstance(out, tuple) and hasattr(out, '_fields'):
+            return type(out)(*(t.contiguous() if isinstance(t, Tensor) else t for t in out))
+        return out
+
+
+#: Children of the networks whose outputs feed the cost volumes.
+_FEATURE_MODULES = ('feature_extraction', 'concatconv')
+
+
 def optimize_for_inference(
     model: nn.Module, options: InferenceOptions | None = None
 ) -> nn.Module:
@@ -334,6 +359,10 @@ def optimize_for_inference(
         use_sdpa_attention(optimized)
     if opts.channels_last:
         to_channels_last(optimized)
+        for name in _FEATURE_MODULES:
+            child = getattr(optimized, name, None)
+            if isinstance(child, nn.Module):
+                setattr(optimized, name, ContiguousOutputs(child))
     for param in optimized.parameters():
         param.requires_grad_(False)
     if opts.compile:

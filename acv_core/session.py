@@ -8,8 +8,9 @@ pixels, all under :func:`torch.inference_mode` and, where chosen, autocast.
 
 By default the network runs as an inference-only copy made by
 :func:`acv_core.optimize.optimize_for_inference` (BatchNorm folded into the convolutions,
-oneDNN convolutions with fused ReLU, fused attention): the same disparities within float
-rounding, in less time. ``StereoMatcher.model`` stays the network as loaded.
+oneDNN convolutions with fused ReLU, fused attention, channels-last weights): the same
+disparities within float rounding, in less time. ``StereoMatcher.model`` stays the network
+as loaded.
 
 Images:
 

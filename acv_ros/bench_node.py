@@ -53,6 +53,8 @@ _FIRST_STAMP_NS = 1_700_000_000 * 1_000_000_000
 _PERIOD_NS = 100_000_000
 _DDS_TIMEOUT_S = 120.0
 _DISCOVERY_TIMEOUT_S = 30.0
+#: Longest wait of one executor turn (stereo_node's main() waits 0.1 s).
+_SPIN_TIMEOUT_S = 0.1
 _NS_PER_S = 1_000_000_000
 
 
@@ -159,7 +161,7 @@ class _DdsRig:
         while not done():
             if time.monotonic() > deadline:
                 return False
-            self.executor.spin_once(timeout_sec=0.01)
+            self.executor.spin_once(timeout_sec=_SPIN_TIMEOUT_S)
         return True
 
     def close(self) -> None:
@@ -172,7 +174,7 @@ class _DdsRig:
 def _dds_rig(matcher: Any, max_disparity_px: int) -> _DdsRig:
     os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
     import rclpy
-    from rclpy.executors import MultiThreadedExecutor
+    from rclpy.executors import SingleThreadedExecutor
     from rclpy.parameter import Parameter
     from rclpy.qos import qos_profile_sensor_data
     from sensor_msgs.msg import CameraInfo, Image
@@ -203,7 +205,8 @@ def _dds_rig(matcher: Any, max_disparity_px: int) -> _DdsRig:
         received[_stamp_ns(msg.header)] = time.perf_counter()
 
     driver.create_subscription(DisparityImage, 'disparity', on_disparity, 1)
-    executor = MultiThreadedExecutor(num_threads=2, context=context)
+    # As stereo_node's main(): one executor thread; inference runs in the node's worker.
+    executor = SingleThreadedExecutor(context=context)
     executor.add_node(stereo)
     executor.add_node(driver)
     return _DdsRig(context, executor, stereo, driver, publishers, received)

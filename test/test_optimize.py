@@ -26,6 +26,7 @@ from acv_core.blocks import (
 from acv_core.errors import InputError
 from acv_core.models import build_model, run_network
 from acv_core.optimize import (
+    ContiguousOutputs,
     FusedConv,
     InferenceOptions,
     SdpaWindowAttention3d,
@@ -278,3 +279,17 @@ def test_stereo_matcher_optimizes_by_default() -> None:
     a, b = plain.match(left, right), fast.match(left, right)
     np.testing.assert_allclose(b.disparity, a.disparity, atol=0.01)
     np.testing.assert_array_equal(b.valid, a.valid)
+
+
+def test_features_reach_the_cost_volumes_contiguous() -> None:
+    model = optimize_for_inference(build_model('acvnet_fast', max_disparity_px=MAX_DISP))
+    assert isinstance(model.feature_extraction, ContiguousOutputs)
+    assert isinstance(model.concatconv, ContiguousOutputs)
+    with torch.inference_mode():
+        features = model.feature_extraction(torch.randn(1, 3, 64, 64))
+        concat = model.concatconv(features.half)
+    assert features.correlation.is_contiguous() and features.half.is_contiguous()
+    assert concat.is_contiguous()
+    contiguous = InferenceOptions(channels_last=False)
+    plain = optimize_for_inference(build_model('acvnet_fast'), contiguous)
+    assert not isinstance(plain.feature_extraction, ContiguousOutputs)
