@@ -11,6 +11,9 @@
   follows fused into the kernel. PyTorch's own dispatch sends a 3D convolution whose
   ``N * C * D * H`` is below 20480 (the 1/8 and 1/32 levels of ACVNet-Fast's attention
   hourglass, for example) to a reference implementation several times slower.
+- **transposed convolutions through oneDNN** (:class:`FusedConvTranspose`): PyTorch runs
+  every float32 ``ConvTranspose3d`` on CPU through ``slow_conv_transpose3d``, about 2.7x
+  slower than oneDNN's kernel on the hourglasses' upsampling layers.
 - **windowed attention through** :func:`torch.nn.functional.scaled_dot_product_attention`
   (:class:`SdpaWindowAttention3d`, a fused kernel, about twice as fast on CPU).
 - ``channels_last`` / ``channels_last_3d`` convolution weights, so that oneDNN keeps its
@@ -41,6 +44,7 @@ from acv_core.errors import InputError
 __all__ = [
     'ContiguousOutputs',
     'FusedConv',
+    'FusedConvTranspose',
     'InferenceOptions',
     'SdpaWindowAttention3d',
     'fold_batch_norm',
@@ -166,13 +170,7 @@ class FusedConv(nn.Module):
         )
 
     def forward(self, x: Tensor) -> Tensor:
-        if (
-            x.device.type == 'cpu'
-            and x.dtype == torch.float32
-            and self.weight.dtype == torch.float32
-            and not torch.is_autocast_enabled('cpu')
-            and onednn_available()
-        ):
+        if _onednn_eligible(x, self.weight):
             out: Tensor = torch.ops.mkldnn._convolution_pointwise(
                 x, self.weight, self.bias, self.padding, self.stride, self.dilation,
                 self.groups, 'relu' if self.relu else 'none', [], '',
@@ -184,9 +182,67 @@ class FusedConv(nn.Module):
         return F.relu(y, inplace=True) if self.relu else y
 
 
-def _trailing_conv(module: nn.Module) -> FusedConv | None:
-    """The :class:`FusedConv` a module ends with (identities after it skipped), if any."""
-    if isinstance(module, FusedConv):
+def _onednn_eligible(x: Tensor, weight: Tensor) -> bool:
+    return (
+        x.device.type == 'cpu'
+        and x.dtype == torch.float32
+        and weight.dtype == torch.float32
+        and not torch.is_autocast_enabled('cpu')
+        and onednn_available()
+    )
+
+
+class FusedConvTranspose(nn.Module):
+    """A (BN-folded) ``ConvTranspose2d`` / ``ConvTranspose3d`` run by oneDNN on CPU float32,
+    with an optional fused ReLU; otherwise ``F.conv_transpose2d`` / ``3d``. Frozen."""
+
+    def __init__(self, conv: nn.ConvTranspose2d | nn.ConvTranspose3d, *, relu: bool) -> None:
+        super().__init__()
+        if conv.padding_mode != 'zeros':
+            raise InputError('FusedConvTranspose needs zero padding')
+        self.weight = nn.Parameter(conv.weight.detach().clone(), requires_grad=False)
+        self.bias = (
+            None
+            if conv.bias is None
+            else nn.Parameter(conv.bias.detach().clone(), requires_grad=False)
+        )
+        self.stride = [int(s) for s in conv.stride]
+        self.padding = [int(p) for p in cast(tuple[int, ...], conv.padding)]
+        self.output_padding = [int(p) for p in conv.output_padding]
+        self.dilation = [int(d) for d in conv.dilation]
+        self.groups = int(conv.groups)
+        self.relu = relu
+        self._functional: Callable[..., Tensor] = (
+            F.conv_transpose3d if isinstance(conv, nn.ConvTranspose3d) else F.conv_transpose2d
+        )
+
+    def extra_repr(self) -> str:
+        return (
+            f'{self.weight.shape[0]}, {self.weight.shape[1] * self.groups}, '
+            f'kernel_size={tuple(self.weight.shape[2:])}, stride={tuple(self.stride)}, '
+            f'relu={self.relu}'
+        )
+
+    def forward(self, x: Tensor) -> Tensor:
+        if _onednn_eligible(x, self.weight):
+            out: Tensor = torch.ops.mkldnn._convolution_transpose_pointwise(
+                x, self.weight, self.bias, self.padding, self.output_padding, self.stride,
+                self.dilation, self.groups, 'relu' if self.relu else 'none', [], '',
+            )
+            return out
+        y = self._functional(
+            x, self.weight, self.bias, self.stride, self.padding, self.output_padding,
+            self.groups, self.dilation,
+        )
+        return F.relu(y, inplace=True) if self.relu else y
+
+
+_Fused = FusedConv | FusedConvTranspose
+
+
+def _trailing_conv(module: nn.Module) -> _Fused | None:
+    """The fused convolution a module ends with (identities after it skipped), if any."""
+    if isinstance(module, FusedConv | FusedConvTranspose):
         return module
     if not isinstance(module, nn.Sequential):
         return None
@@ -205,7 +261,8 @@ def _fusable(conv: nn.Module) -> bool:
 
 
 def fuse_convolutions(module: nn.Module) -> int:
-    """Replace the convolutions inside every ``nn.Sequential`` by :class:`FusedConv`, in place.
+    """Replace the (transposed) convolutions inside every ``nn.Sequential`` by :class:`FusedConv`
+    / :class:`FusedConvTranspose`, in place.
 
     A ``ReLU`` right after a convolution (directly, or after a nested Sequential that ends in
     one, such as a folded conv-BN) is fused into it and replaced by ``nn.Identity``.
@@ -219,6 +276,12 @@ def fuse_convolutions(module: nn.Module) -> int:
         for name, child in list(parent.named_children()):
             if _fusable(child):
                 setattr(parent, name, FusedConv(cast(nn.Conv2d, child), relu=False))
+                count += 1
+            elif (
+                isinstance(child, nn.ConvTranspose2d | nn.ConvTranspose3d)
+                and child.padding_mode == 'zeros'
+            ):
+                setattr(parent, name, FusedConvTranspose(child, relu=False))
                 count += 1
     for parent in list(module.modules()):
         if not isinstance(parent, nn.Sequential):
@@ -304,7 +367,7 @@ def to_channels_last(module: nn.Module) -> int:
     count = 0
     for sub in module.modules():
         weight = getattr(sub, 'weight', None)
-        if not isinstance(sub, (FusedConv, *_CONVS)) or weight is None:
+        if not isinstance(sub, (FusedConv, FusedConvTranspose, *_CONVS)) or weight is None:
             continue
         fmt = torch.channels_last if weight.dim() == 4 else torch.channels_last_3d
         with torch.no_grad():

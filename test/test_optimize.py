@@ -28,6 +28,7 @@ from acv_core.models import build_model, run_network
 from acv_core.optimize import (
     ContiguousOutputs,
     FusedConv,
+    FusedConvTranspose,
     InferenceOptions,
     SdpaWindowAttention3d,
     fold_batch_norm,
@@ -175,6 +176,47 @@ def test_fused_conv_falls_back_outside_float32_cpu() -> None:
         with torch.autocast('cpu', dtype=torch.bfloat16):
             out = FusedConv(conv.float(), relu=False)(x)
     assert out.dtype == torch.bfloat16
+
+
+@pytest.mark.parametrize(
+    ('conv', 'shape'),
+    [
+        (nn.ConvTranspose3d(6, 4, 3, stride=(1, 2, 2), padding=1, output_padding=(0, 1, 1),
+                            bias=False), (1, 6, 3, 5, 7)),
+        (nn.ConvTranspose3d(6, 4, 3, stride=2, padding=1, output_padding=1), (2, 6, 3, 4, 5)),
+        (nn.ConvTranspose2d(6, 4, 3, stride=2, padding=1, output_padding=1), (2, 6, 5, 7)),
+    ],
+)
+@pytest.mark.parametrize('channels_last', [False, True])
+def test_fused_transposed_conv_matches_the_module(
+    conv: nn.Module, shape: tuple[int, ...], channels_last: bool
+) -> None:
+    torch.manual_seed(6)
+    fused = FusedConvTranspose(conv, relu=True)  # type: ignore[arg-type]
+    if channels_last:
+        assert to_channels_last(fused) == 1
+    x = torch.randn(*shape)
+    with torch.no_grad():
+        expected = torch.relu(conv(x))
+        out = fused(x)
+        assert out.shape == expected.shape
+        assert relative_error(out, expected) < 1e-5
+        # float64 takes the ordinary function.
+        assert relative_error(fused.double()(x.double()), expected.double()) < 1e-5
+    assert 'relu=True' in repr(fused)
+
+
+def test_hourglass_upsampling_layers_are_fused() -> None:
+    torch.manual_seed(7)
+    original = randomise_batch_norm(Hourglass3d(4, stride=(1, 2, 2), window=(2, 2, 2))).eval()
+    fused = copy.deepcopy(original)
+    fold_batch_norm(fused)
+    fuse_convolutions(fused)
+    assert isinstance(fused.conv5[0], FusedConvTranspose)
+    assert isinstance(fused.conv6[0], FusedConvTranspose)
+    x = torch.randn(1, 4, 2, 8, 8)
+    with torch.no_grad():
+        assert relative_error(fused(x), original(x)) < 1e-5
 
 
 def test_onednn_is_available_in_this_build() -> None:
