@@ -135,18 +135,23 @@ def onednn_available() -> bool:
     return bool(torch.backends.mkldnn.is_available())  # type: ignore[no-untyped-call]
 
 
-class FusedConv(nn.Module):
-    """A (BN-folded) ``Conv2d`` / ``Conv3d`` with an optional fused ReLU.
+def _onednn_eligible(x: Tensor, weight: Tensor) -> bool:
+    return (
+        x.device.type == 'cpu'
+        and x.dtype == torch.float32
+        and weight.dtype == torch.float32
+        and not torch.is_autocast_enabled('cpu')
+        and onednn_available()
+    )
 
-    On CPU with float32 tensors outside autocast it runs oneDNN's convolution with the ReLU
-    as a post-op, whatever the tensor sizes; otherwise ``F.conv2d`` / ``F.conv3d`` and
-    ``F.relu``. Parameters are frozen (inference only).
-    """
 
-    def __init__(self, conv: nn.Conv2d | nn.Conv3d, *, relu: bool) -> None:
+class _FrozenConv(nn.Module):
+    """Frozen copy of a convolution's parameters and geometry, plus a ReLU flag."""
+
+    def __init__(self, conv: _ConvModule, *, relu: bool) -> None:
         super().__init__()
         if conv.padding_mode != 'zeros' or isinstance(conv.padding, str):
-            raise InputError('FusedConv needs explicit zero padding')
+            raise InputError(f'{type(self).__name__} needs explicit zero padding')
         self.weight = nn.Parameter(conv.weight.detach().clone(), requires_grad=False)
         self.bias = (
             None
@@ -158,15 +163,32 @@ class FusedConv(nn.Module):
         self.dilation = [int(d) for d in conv.dilation]
         self.groups = int(conv.groups)
         self.relu = relu
-        self._functional: Callable[..., Tensor] = (
-            F.conv3d if isinstance(conv, nn.Conv3d) else F.conv2d
-        )
 
     def extra_repr(self) -> str:
+        out_dim = 1 if isinstance(self, FusedConvTranspose) else 0
+        in_channels = self.weight.shape[1 - out_dim] * (self.groups if out_dim == 0 else 1)
+        out_channels = self.weight.shape[out_dim] * (self.groups if out_dim == 1 else 1)
         return (
-            f'{self.weight.shape[1] * self.groups}, {self.weight.shape[0]}, '
-            f'kernel_size={tuple(self.weight.shape[2:])}, stride={tuple(self.stride)}, '
-            f'relu={self.relu}'
+            f'{in_channels}, {out_channels}, kernel_size={tuple(self.weight.shape[2:])}, '
+            f'stride={tuple(self.stride)}, relu={self.relu}'
+        )
+
+    def _finish(self, y: Tensor) -> Tensor:
+        return F.relu(y, inplace=True) if self.relu else y
+
+
+class FusedConv(_FrozenConv):
+    """A (BN-folded) ``Conv2d`` / ``Conv3d`` with an optional fused ReLU.
+
+    On CPU with float32 tensors outside autocast it runs oneDNN's convolution with the ReLU
+    as a post-op, whatever the tensor sizes; otherwise ``F.conv2d`` / ``F.conv3d`` and
+    ``F.relu``. Parameters are frozen (inference only).
+    """
+
+    def __init__(self, conv: nn.Conv2d | nn.Conv3d, *, relu: bool) -> None:
+        super().__init__(conv, relu=relu)
+        self._functional: Callable[..., Tensor] = (
+            F.conv3d if isinstance(conv, nn.Conv3d) else F.conv2d
         )
 
     def forward(self, x: Tensor) -> Tensor:
@@ -176,51 +198,20 @@ class FusedConv(nn.Module):
                 self.groups, 'relu' if self.relu else 'none', [], '',
             )
             return out
-        y = self._functional(
+        return self._finish(self._functional(
             x, self.weight, self.bias, self.stride, self.padding, self.dilation, self.groups
-        )
-        return F.relu(y, inplace=True) if self.relu else y
+        ))
 
 
-def _onednn_eligible(x: Tensor, weight: Tensor) -> bool:
-    return (
-        x.device.type == 'cpu'
-        and x.dtype == torch.float32
-        and weight.dtype == torch.float32
-        and not torch.is_autocast_enabled('cpu')
-        and onednn_available()
-    )
-
-
-class FusedConvTranspose(nn.Module):
+class FusedConvTranspose(_FrozenConv):
     """A (BN-folded) ``ConvTranspose2d`` / ``ConvTranspose3d`` run by oneDNN on CPU float32,
     with an optional fused ReLU; otherwise ``F.conv_transpose2d`` / ``3d``. Frozen."""
 
     def __init__(self, conv: nn.ConvTranspose2d | nn.ConvTranspose3d, *, relu: bool) -> None:
-        super().__init__()
-        if conv.padding_mode != 'zeros':
-            raise InputError('FusedConvTranspose needs zero padding')
-        self.weight = nn.Parameter(conv.weight.detach().clone(), requires_grad=False)
-        self.bias = (
-            None
-            if conv.bias is None
-            else nn.Parameter(conv.bias.detach().clone(), requires_grad=False)
-        )
-        self.stride = [int(s) for s in conv.stride]
-        self.padding = [int(p) for p in cast(tuple[int, ...], conv.padding)]
+        super().__init__(conv, relu=relu)
         self.output_padding = [int(p) for p in conv.output_padding]
-        self.dilation = [int(d) for d in conv.dilation]
-        self.groups = int(conv.groups)
-        self.relu = relu
         self._functional: Callable[..., Tensor] = (
             F.conv_transpose3d if isinstance(conv, nn.ConvTranspose3d) else F.conv_transpose2d
-        )
-
-    def extra_repr(self) -> str:
-        return (
-            f'{self.weight.shape[0]}, {self.weight.shape[1] * self.groups}, '
-            f'kernel_size={tuple(self.weight.shape[2:])}, stride={tuple(self.stride)}, '
-            f'relu={self.relu}'
         )
 
     def forward(self, x: Tensor) -> Tensor:
@@ -230,11 +221,10 @@ class FusedConvTranspose(nn.Module):
                 self.dilation, self.groups, 'relu' if self.relu else 'none', [], '',
             )
             return out
-        y = self._functional(
+        return self._finish(self._functional(
             x, self.weight, self.bias, self.stride, self.padding, self.output_padding,
             self.groups, self.dilation,
-        )
-        return F.relu(y, inplace=True) if self.relu else y
+        ))
 
 
 _Fused = FusedConv | FusedConvTranspose
