@@ -172,6 +172,7 @@ class TrainConfig:
     warmup_steps: int = 50
     decay_stages: tuple[str, ...] = ('joint',)
     seed: int = 0
+    init_weights: str | None = None
     workers: int = 1
     device: str = 'auto'
     precision: str = 'auto'
@@ -665,6 +666,7 @@ def _metadata(cfg: TrainConfig, *, step: int, samples: int, stage: str,
             {k: stage_loss_weights(cfg.variant, k) for k in STAGE_KINDS}),
         'precision': precision, 'seed': cfg.seed,
         'scene_max_disparity_px': cfg.scene_max_disparity_px,
+        'init_weights': None if cfg.init_weights is None else Path(cfg.init_weights).name,
     }
     extra = {
         'recipe': json.dumps(recipe),
@@ -720,8 +722,13 @@ def train(cfg: TrainConfig, *, model: nn.Module | None = None) -> TrainResult:
 
         torch.manual_seed(cfg.seed)  # the same initial weights for the same seed
         model = build_model(cfg.variant, max_disparity_px=cfg.max_disparity_px)
-    model.to(device)
     ckpt_path = run_dir / CHECKPOINT_NAME
+    if cfg.init_weights is not None and not ckpt_path.exists():
+        from acv_core.weights import load_state_dict_strict, load_weights
+
+        init_state, _meta = load_weights(cfg.init_weights, variant=cfg.variant)
+        load_state_dict_strict(model, init_state, source=cfg.init_weights)
+    model.to(device)
     step = samples = 0
     optimizer_stage = -1
     optimizer_state: Any = None
@@ -917,6 +924,10 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
                         help="stage kinds that get the paper's learning-rate halvings; short "
                              'stages keep a constant rate (default: %(default)s)')
     parser.add_argument('--seed', type=int, default=d.seed, help='data and init seed')
+    parser.add_argument('--init-weights', default=None, metavar='PATH',
+                        help='start a new run from these weights (.safetensors or a '
+                             'checkpoint) instead of a random initialisation; ignored when '
+                             'the run resumes')
     parser.add_argument('--workers', type=int, default=d.workers,
                         help='DataLoader worker processes generating scenes (default: 1)')
     parser.add_argument('--device', default=d.device, help="'auto', 'cpu', 'cuda' or 'cuda:N'")
@@ -953,7 +964,8 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         scene_max_disparity_px=scene_max, stages=stages, batch_size=args.batch_size,
         accumulate=args.accumulate, crop=crop, lr=args.lr, warmup_steps=args.warmup_steps,
         decay_stages=tuple(k.strip() for k in str(args.decay_stages).split(',') if k.strip()),
-        seed=args.seed, workers=args.workers, device=args.device, precision=args.precision,
+        seed=args.seed, init_weights=args.init_weights, workers=args.workers,
+        device=args.device, precision=args.precision,
         threads=args.threads, checkpoint_minutes=args.checkpoint_minutes,
         validate_every=args.validate_every, val_pairs=args.val_pairs, val_size=val_size,
         log_every=args.log_every, stop_at_step=args.stop_at_step,

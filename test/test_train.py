@@ -15,7 +15,7 @@ from acv_core import train as train_mod
 from acv_core.acvnet_fast import FastTrainOutput
 from acv_core.blocks import DisparityPrediction, StereoNetwork
 from acv_core.cli import main as cli_main
-from acv_core.errors import InputError
+from acv_core.errors import InputError, WeightsError
 from acv_core.models import build_model
 from acv_core.train import (
     Stage,
@@ -247,6 +247,40 @@ def test_exact_resume_of_the_real_network(tmp_path: Path) -> None:
     train(cfg_b, model=fresh)
     for key, value in straight.state_dict().items():
         torch.testing.assert_close(fresh.state_dict()[key], value, rtol=0, atol=0, msg=key)
+
+
+def test_init_weights_start_a_new_run_from_a_file(tmp_path: Path) -> None:
+    from acv_core.weights import WeightsMetadata, save_weights
+
+    def meta(variant: str) -> WeightsMetadata:
+        return WeightsMetadata(variant=variant, max_disparity_px=64, training_data='test',
+                               version='0')
+
+    torch.manual_seed(5)
+    start = ToyStereo()
+    init = tmp_path / 'init.safetensors'
+    save_weights(init, start, meta('acvnet_fast'))
+    direct = ToyStereo()
+    direct.load_state_dict(start.state_dict())
+    train(_cfg(tmp_path / 'direct', val_pairs=0), model=direct)
+    torch.manual_seed(99)  # other random weights: the file must replace them
+    from_file = ToyStereo()
+    cfg = _cfg(tmp_path / 'from_file', val_pairs=0, init_weights=str(init))
+    train(cfg, model=from_file)
+    for key, value in direct.state_dict().items():
+        torch.testing.assert_close(from_file.state_dict()[key], value, rtol=0, atol=0, msg=key)
+    # A resumed run keeps its checkpoint: the (now different) init file is not read again.
+    save_weights(init, ToyStereo(), meta('acvnet_fast'))
+    again = ToyStereo()
+    result = train(cfg, model=again)
+    assert result.finished
+    for key, value in direct.state_dict().items():
+        torch.testing.assert_close(again.state_dict()[key], value, rtol=0, atol=0, msg=key)
+    # Weights of another variant are refused with the file named.
+    other = tmp_path / 'other.safetensors'
+    save_weights(other, start.state_dict(), meta('acvnet'))
+    with pytest.raises(WeightsError, match=r'other\.safetensors'):
+        train(_cfg(tmp_path / 'bad', val_pairs=0, init_weights=str(other)), model=ToyStereo())
 
 
 def test_resume_refuses_other_settings(tmp_path: Path) -> None:
