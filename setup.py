@@ -30,6 +30,7 @@ setup(
         'rosbags>=0.10',
         'safetensors>=0.4',
         'tqdm>=4.60',
+        'scikit-image>=0.22',
     ],
     extras_require={
         # rclpy and the message packages from PyPI wheels, for machines without a system ROS 2.

@@ -107,6 +107,19 @@ def test_folder_errors(tmp_path: Path) -> None:
         load_dataset(tmp_path / 'p')
 
 
+def test_motorcycle_is_a_real_pair_with_ground_truth() -> None:
+    """scikit-image is a dependency: its data folder ships the Middlebury Motorcycle pair."""
+    (pair,) = load_dataset('motorcycle')
+    assert pair.left.shape == pair.right.shape and pair.left.shape[2] == 3
+    assert pair.disparity.shape == pair.left.shape[:2]
+    valid = np.isfinite(pair.disparity) & (pair.disparity > 0)
+    assert valid.mean() > 0.8
+    assert 5.0 < float(np.median(pair.disparity[valid])) < float(pair.disparity[valid].max()) < 64
+    # The pair is rectified: SGBM matches most pixels to within 3 px.
+    sgbm, _matched = sgbm_disparity(pair.left, pair.right, max_disparity_px=64)
+    assert np.mean(np.abs(sgbm[valid] - pair.disparity[valid]) < 3.0) > 0.8
+
+
 def test_evaluate_scores_both_methods_on_the_same_pixels() -> None:
     gt = np.array([[10.0, 20.0, 0.0, np.inf]], np.float32)
     pair = EvalPair('x', np.zeros((1, 4, 3), np.uint8), np.zeros((1, 4, 3), np.uint8), gt)
