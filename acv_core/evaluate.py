@@ -42,7 +42,7 @@ import numpy as np
 import numpy.typing as npt
 
 from acv_core.errors import InputError
-from acv_core.io_utils import read_disparity, read_image
+from acv_core.io_utils import colorize_disparity, read_disparity, read_image
 from acv_core.metrics import disparity_metrics
 
 __all__ = [
@@ -50,6 +50,7 @@ __all__ = [
     'METRIC_KEYS',
     'EvalPair',
     'MethodScore',
+    'comparison_picture',
     'configure_parser',
     'evaluate',
     'fill_row_holes',
@@ -307,6 +308,40 @@ def format_table(scores: Sequence[MethodScore], *, title: str) -> str:
     return '\n'.join(lines)
 
 
+def comparison_picture(pair: EvalPair, predictions: dict[str, npt.NDArray[np.float32]], *,
+                       max_width_px: int = 1600) -> npt.NDArray[np.uint8]:
+    """A BGR grid, two tiles a row: the left image, each prediction, then the ground truth.
+
+    Every disparity is coloured on the same scale (0 to the largest ground-truth disparity)
+    and labelled; unknown ground truth is black. Tiles are shrunk so that a row fits in
+    ``max_width_px``.
+    """
+    gt = pair.disparity
+    known = np.isfinite(gt) & (gt > 0)
+    top = float(gt[known].max()) if known.any() else None
+    tiles = [('left', cv2.cvtColor(pair.left, cv2.COLOR_RGB2BGR))]
+    tiles += [(name, colorize_disparity(d, max_disparity_px=top))
+              for name, d in predictions.items()]
+    tiles.append(('ground truth', colorize_disparity(np.where(known, gt, 0.0), known,
+                                                     max_disparity_px=top)))
+    if len(tiles) % 2:
+        tiles.append(('', np.zeros_like(tiles[0][1])))
+    h, w = gt.shape
+    scale = min(1.0, max_width_px / (2 * w))
+    size = (max(1, round(w * scale)), max(1, round(h * scale)))
+    shown = []
+    for label, tile in tiles:
+        small = cv2.resize(tile, size, interpolation=cv2.INTER_AREA) if scale < 1.0 else tile
+        small = np.ascontiguousarray(small)
+        if label:
+            for colour, thickness in (((0, 0, 0), 4), ((255, 255, 255), 1)):
+                cv2.putText(small, label, (8, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.6, colour,
+                            thickness, cv2.LINE_AA)
+        shown.append(small)
+    rows = [np.concatenate(shown[i:i + 2], axis=1) for i in range(0, len(shown), 2)]
+    return np.concatenate(rows, axis=0)
+
+
 # --------------------------------------------------------------------------------------
 # Command line
 
@@ -342,6 +377,9 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--methods', default='network,sgbm',
                         help='comma-separated: network, sgbm (default: both)')
     parser.add_argument('--json', type=Path, default=None, help='also write the scores as JSON')
+    parser.add_argument('--picture', type=Path, default=None, metavar='PNG',
+                        help='also write the first pair: left image, each method and the '
+                             'ground truth, coloured on one scale')
 
 
 def run(args: argparse.Namespace) -> int:
@@ -373,7 +411,23 @@ def run(args: argparse.Namespace) -> int:
             return sgbm_disparity(pair.left, pair.right, max_disparity_px=args.max_disparity)[0]
 
         methods['OpenCV SGBM (3-way, filled)'] = sgbm
-    scores = evaluate(pairs, methods)
+    first: dict[str, npt.NDArray[np.float32]] = {}
+
+    def remembered(name: str, method: Method) -> Method:
+        def call(pair: EvalPair) -> npt.NDArray[np.float32]:
+            out = method(pair)
+            if pair is pairs[0]:
+                first[name] = np.asarray(out, dtype=np.float32)
+            return out
+        return call
+
+    scores = evaluate(pairs, {name: remembered(name, m) for name, m in methods.items()})
+    if args.picture is not None:
+        picture = comparison_picture(pairs[0], {name.split(' (')[0]: first[name]
+                                                for name in methods})
+        args.picture.parent.mkdir(parents=True, exist_ok=True)
+        if not cv2.imwrite(str(args.picture), picture):
+            raise InputError(f'{args.picture}: cannot write the picture (use .png or .jpg)')
     h, w = pairs[0].disparity.shape
     title = (f'dataset: {args.dataset} ({len(pairs)} pair{"s" if len(pairs) > 1 else ""}, '
              f'first {h}x{w}), max disparity {args.max_disparity} px, '

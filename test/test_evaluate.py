@@ -14,6 +14,7 @@ from acv_core.cli import main as cli_main
 from acv_core.errors import InputError
 from acv_core.evaluate import (
     EvalPair,
+    comparison_picture,
     evaluate,
     fill_row_holes,
     format_table,
@@ -120,6 +121,25 @@ def test_motorcycle_is_a_real_pair_with_ground_truth() -> None:
     assert np.mean(np.abs(sgbm[valid] - pair.disparity[valid]) < 3.0) > 0.8
 
 
+def test_comparison_picture_tiles_share_the_ground_truth_scale() -> None:
+    gt = np.full((100, 1000), 20.0, np.float32)
+    gt[:, :10] = np.inf  # unknown
+    left = np.full((100, 1000, 3), 100, np.uint8)
+    pair = EvalPair('p', left, left, gt)
+    pic = comparison_picture(pair, {'same': gt.clip(0, 20), 'half': gt.clip(0, 10)},
+                             max_width_px=1000)
+    # Four tiles, 2 a row, each shrunk to 500x50.
+    assert pic.shape == (100, 1000, 3) and pic.dtype == np.uint8
+    same, half, truth = pic[:50, 500:], pic[50:, :500], pic[50:, 500:]
+    # Well away from the labels: the exact prediction looks like the ground truth, the
+    # half-disparity one does not, and unknown ground truth is black.
+    np.testing.assert_array_equal(same[35:, 100:], truth[35:, 100:])
+    assert np.abs(half[35:, 100:].astype(int) - truth[35:, 100:].astype(int)).max() > 50
+    assert truth[35:, :4].max() == 0
+    # An odd number of tiles is padded with a black one.
+    assert comparison_picture(pair, {'one': gt}, max_width_px=2000).shape == (200, 2000, 3)
+
+
 def test_evaluate_scores_both_methods_on_the_same_pixels() -> None:
     gt = np.array([[10.0, 20.0, 0.0, np.inf]], np.float32)
     pair = EvalPair('x', np.zeros((1, 4, 3), np.uint8), np.zeros((1, 4, 3), np.uint8), gt)
@@ -139,8 +159,12 @@ def test_eval_cli_prints_network_and_sgbm_rows(tmp_path: Path,
     out_json = tmp_path / 'scores.json'
     code = cli_main(['eval', '--dataset', 'synthetic-val', '--pairs', '2', '--size', '64x128',
                      '--max-disparity', '64', '--weights', str(weights), '--device', 'cpu',
-                     '--precision', 'fp32', '--threads', '1', '--json', str(out_json)])
+                     '--precision', 'fp32', '--threads', '1', '--json', str(out_json),
+                     '--picture', str(tmp_path / 'pic' / 'first.png')])
     assert code == 0
+    # left | network, SGBM | ground truth, each 64x128 (no shrinking below 1600 px a row).
+    picture = cv2.imread(str(tmp_path / 'pic' / 'first.png'))
+    assert picture is not None and picture.shape == (128, 256, 3)
     text = capsys.readouterr().out
     assert '| acvnet_fast (test-random) |' in text
     assert '| OpenCV SGBM (3-way, filled) |' in text
