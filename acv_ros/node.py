@@ -50,12 +50,14 @@ from acv_ros.pipeline import (
 )
 from acv_ros.sync import LatestPairWorker, StereoFrame, StereoSynchronizer
 
-__all__ = ['EXIT_STARTUP_ERROR', 'StereoNode', 'main']
+__all__ = ['EXIT_STARTUP_ERROR', 'UNPAIRED_IMAGES', 'StereoNode', 'main']
 
 # Exit status when the node cannot start (bad weights, device, or parameter values).
 EXIT_STARTUP_ERROR = 2
 
 _LOG_PERIOD_S = 5.0
+#: Images of one side arriving without a new pair before diagnostics warn that none form.
+UNPAIRED_IMAGES = 3
 # Drop reasons logged as errors (the sender is wrong); the others are warnings.
 _INPUT_ERRORS = frozenset({'bad_encoding', 'bad_step', 'short_data', 'bad_input', 'bad_message'})
 _WORKER_STOP_TIMEOUT_S = 10.0
@@ -112,7 +114,8 @@ class StereoNode(Node):
         )
         self._last_stamps: dict[str, int] = {}
         self._camera_warnings: tuple[str, ...] = ()
-        self._pairs_at_last_report = 0
+        # (pairs, left images, right images) when the pair count last changed.
+        self._pairing_mark = (0, 0, 0)
 
         overriding = qos.overriding_options()
         self.disparity_pub = self.create_publisher(
@@ -301,7 +304,7 @@ class StereoNode(Node):
         if summary.left_images == 0:
             status.level = DiagnosticStatus.WARN
             status.message = 'no input images'
-        elif summary.pairs == self._pairs_at_last_report and summary.input_rate_hz > 0.0:
+        elif self._unpaired(summary.pairs, summary.left_images, summary.right_images):
             status.level = DiagnosticStatus.WARN
             status.message = self._no_pair_message(summary.drops)
             self._log_throttled('warning', 'no_pairs', status.message)
@@ -311,11 +314,22 @@ class StereoNode(Node):
                 f'{summary.input_rate_hz:.1f} Hz in, {summary.output_rate_hz:.1f} Hz out, '
                 f'{summary.dropped} dropped'
             ) + ('; suspicious camera_info' if camera_warnings else '')
-        self._pairs_at_last_report = summary.pairs
         array = DiagnosticArray()
         array.header.stamp = self.get_clock().now().to_msg()
         array.status = [status]
         self.diagnostics_pub.publish(array)
+
+    def _unpaired(self, pairs: int, left: int, right: int) -> bool:
+        """Whether :data:`UNPAIRED_IMAGES` images of one side came since the last new pair.
+
+        Counting images, not diagnostics periods, keeps a slow but healthy stream (pairs
+        further apart than the diagnostics period) from being reported as unpaired.
+        """
+        mark_pairs, mark_left, mark_right = self._pairing_mark
+        if pairs != mark_pairs:
+            self._pairing_mark = (pairs, left, right)
+            return False
+        return max(left - mark_left, right - mark_right) >= UNPAIRED_IMAGES
 
     def _no_pair_message(self, drops: dict[str, int]) -> str:
         left, right = self._last_stamps.get('left'), self._last_stamps.get('right')

@@ -215,6 +215,24 @@ def test_diagnostics_report_counts_and_timings(make_harness: Any) -> None:
     assert int(values['left_images']) == accounted + int(values['in_progress'])
 
 
+def test_pairs_slower_than_the_diagnostics_period_are_not_reported_unpaired(
+    make_harness: Any,
+) -> None:
+    """A healthy 2 Hz stream against a 0.2 s diagnostics period: every status is OK."""
+    harness = make_harness(diagnostics_period_seconds=0.2)
+    image = pixels()
+    harness.request_disparity(1, image)  # camera_info in place
+    first = len(harness.messages('diagnostics'))
+    for i in range(5):
+        harness.publish_pair(2_000_000_000 + i * 500_000_000, image)
+        time.sleep(0.5)
+    assert harness.wait(lambda: harness.count('disparity') >= 6, 5.0)
+    statuses = [status for array in harness.messages('diagnostics')[first:]
+                for status in array.status if status.name == harness.status_name]
+    assert len(statuses) >= 8  # about 12 reports in 2.5 s, several between two pairs
+    assert [s.message for s in statuses if s.level != s.OK] == []
+
+
 def test_slow_inference_drops_superseded_pairs_and_never_blocks(make_harness: Any) -> None:
     harness = make_harness(delay_s=0.3)
     image = pixels()
