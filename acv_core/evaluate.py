@@ -309,7 +309,7 @@ def format_table(scores: Sequence[MethodScore], *, title: str) -> str:
 
 
 def comparison_picture(pair: EvalPair, predictions: dict[str, npt.NDArray[np.float32]], *,
-                       max_width_px: int = 1600) -> npt.NDArray[np.uint8]:
+                       max_width_px: int = 1000) -> npt.NDArray[np.uint8]:
     """A BGR grid, two tiles a row: the left image, each prediction, then the ground truth.
 
     Every disparity is coloured on the same scale (0 to the largest ground-truth disparity)

@@ -162,7 +162,7 @@ def test_eval_cli_prints_network_and_sgbm_rows(tmp_path: Path,
                      '--precision', 'fp32', '--threads', '1', '--json', str(out_json),
                      '--picture', str(tmp_path / 'pic' / 'first.png')])
     assert code == 0
-    # left | network, SGBM | ground truth, each 64x128 (no shrinking below 1600 px a row).
+    # left | network, SGBM | ground truth, each 64x128 (no shrinking below 1000 px a row).
     picture = cv2.imread(str(tmp_path / 'pic' / 'first.png'))
     assert picture is not None and picture.shape == (128, 256, 3)
     text = capsys.readouterr().out
