@@ -26,6 +26,8 @@ __all__ = ['PlayStats', 'configure_parser', 'play', 'run']
 PUBLISH_DEPTH = 10
 #: Longest single sleep, so that shutdown is noticed promptly.
 MAX_SLEEP_S = 0.05
+#: After --wait-for-subscribers found every subscriber: time for their side of the match.
+DISCOVERY_GRACE_S = 0.5
 #: How long the player waits at the end for reliable subscribers to acknowledge.
 DRAIN_TIMEOUT_S = 2.0
 
@@ -110,6 +112,9 @@ def play(
             waiting = [t for t, p in publishers.items() if p.get_subscription_count() == 0]
             if waiting:
                 say(f'no subscriber after {wait_for_subscribers:g} s on: {", ".join(waiting)}')
+            # This side has matched the subscribers; a best-effort subscriber drops what
+            # arrives before it has matched this publisher in turn.
+            _sleep_until(time.monotonic() + DISCOVERY_GRACE_S, running)
         start_ns = bag.start_time_ns + int(start_offset_s * 1e9)
         while running():
             t0_wall = time.monotonic()

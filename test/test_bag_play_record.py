@@ -20,7 +20,8 @@ pytestmark = [pytest.mark.ros, pytest.mark.timeout(240)]
 FRAMES = 5
 TOPICS = ['/left/image_rect', '/right/image_rect', '/left/camera_info', '/right/camera_info']
 START_TIMEOUT_S = 60.0
-LOOP_S = 4.0
+#: Player start-up and discovery take a few seconds of this; the rest is several passes.
+LOOP_S = 8.0
 
 
 @pytest.fixture(scope='module')
