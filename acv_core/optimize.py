@@ -32,7 +32,7 @@ import functools
 import itertools
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, cast
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -148,6 +148,9 @@ def _onednn_eligible(x: Tensor, weight: Tensor) -> bool:
 class _FrozenConv(nn.Module):
     """Frozen copy of a convolution's parameters and geometry, plus a ReLU flag."""
 
+    #: Transposed weights are (in, out / groups, ...), ordinary ones (out, in / groups, ...).
+    transposed = False
+
     def __init__(self, conv: _ConvModule, *, relu: bool) -> None:
         super().__init__()
         if conv.padding_mode != 'zeros' or isinstance(conv.padding, str):
@@ -165,9 +168,8 @@ class _FrozenConv(nn.Module):
         self.relu = relu
 
     def extra_repr(self) -> str:
-        out_dim = 1 if isinstance(self, FusedConvTranspose) else 0
-        in_channels = self.weight.shape[1 - out_dim] * (self.groups if out_dim == 0 else 1)
-        out_channels = self.weight.shape[out_dim] * (self.groups if out_dim == 1 else 1)
+        first, second = int(self.weight.shape[0]), int(self.weight.shape[1]) * self.groups
+        in_channels, out_channels = (first, second) if self.transposed else (second, first)
         return (
             f'{in_channels}, {out_channels}, kernel_size={tuple(self.weight.shape[2:])}, '
             f'stride={tuple(self.stride)}, relu={self.relu}'
@@ -207,6 +209,8 @@ class FusedConvTranspose(_FrozenConv):
     """A (BN-folded) ``ConvTranspose2d`` / ``ConvTranspose3d`` run by oneDNN on CPU float32,
     with an optional fused ReLU; otherwise ``F.conv_transpose2d`` / ``3d``. Frozen."""
 
+    transposed = True
+
     def __init__(self, conv: nn.ConvTranspose2d | nn.ConvTranspose3d, *, relu: bool) -> None:
         super().__init__(conv, relu=relu)
         self.output_padding = [int(p) for p in conv.output_padding]
@@ -227,12 +231,9 @@ class FusedConvTranspose(_FrozenConv):
         ))
 
 
-_Fused = FusedConv | FusedConvTranspose
-
-
-def _trailing_conv(module: nn.Module) -> _Fused | None:
+def _trailing_conv(module: nn.Module) -> _FrozenConv | None:
     """The fused convolution a module ends with (identities after it skipped), if any."""
-    if isinstance(module, FusedConv | FusedConvTranspose):
+    if isinstance(module, _FrozenConv):
         return module
     if not isinstance(module, nn.Sequential):
         return None
@@ -242,12 +243,15 @@ def _trailing_conv(module: nn.Module) -> _Fused | None:
     return None
 
 
-def _fusable(conv: nn.Module) -> bool:
-    return (
-        isinstance(conv, nn.Conv2d | nn.Conv3d)
-        and conv.padding_mode == 'zeros'
-        and not isinstance(conv.padding, str)
-    )
+def _fused(conv: nn.Module) -> _FrozenConv | None:
+    """The fused replacement of a zero-padded (transposed) convolution, else None."""
+    if not isinstance(conv, _CONVS) or conv.padding_mode != 'zeros':
+        return None
+    if isinstance(conv, nn.ConvTranspose2d | nn.ConvTranspose3d):
+        return FusedConvTranspose(conv, relu=False)
+    if isinstance(conv.padding, str):
+        return None
+    return FusedConv(conv, relu=False)
 
 
 def fuse_convolutions(module: nn.Module) -> int:
@@ -264,14 +268,9 @@ def fuse_convolutions(module: nn.Module) -> int:
         if not isinstance(parent, nn.Sequential):
             continue
         for name, child in list(parent.named_children()):
-            if _fusable(child):
-                setattr(parent, name, FusedConv(cast(nn.Conv2d, child), relu=False))
-                count += 1
-            elif (
-                isinstance(child, nn.ConvTranspose2d | nn.ConvTranspose3d)
-                and child.padding_mode == 'zeros'
-            ):
-                setattr(parent, name, FusedConvTranspose(child, relu=False))
+            fused = _fused(child)
+            if fused is not None:
+                setattr(parent, name, fused)
                 count += 1
     for parent in list(module.modules()):
         if not isinstance(parent, nn.Sequential):
@@ -357,7 +356,7 @@ def to_channels_last(module: nn.Module) -> int:
     count = 0
     for sub in module.modules():
         weight = getattr(sub, 'weight', None)
-        if not isinstance(sub, (FusedConv, FusedConvTranspose, *_CONVS)) or weight is None:
+        if not isinstance(sub, (_FrozenConv, *_CONVS)) or weight is None:
             continue
         fmt = torch.channels_last if weight.dim() == 4 else torch.channels_last_3d
         with torch.no_grad():
