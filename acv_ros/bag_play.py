@@ -112,9 +112,10 @@ def play(
             waiting = [t for t, p in publishers.items() if p.get_subscription_count() == 0]
             if waiting:
                 say(f'no subscriber after {wait_for_subscribers:g} s on: {", ".join(waiting)}')
-            # This side has matched the subscribers; a best-effort subscriber drops what
-            # arrives before it has matched this publisher in turn.
-            _sleep_until(time.monotonic() + DISCOVERY_GRACE_S, running)
+            else:
+                # This side has matched the subscribers; a best-effort subscriber drops what
+                # arrives before it has matched this publisher in turn.
+                _sleep_until(time.monotonic() + DISCOVERY_GRACE_S, running)
         start_ns = bag.start_time_ns + int(start_offset_s * 1e9)
         while running():
             t0_wall = time.monotonic()
