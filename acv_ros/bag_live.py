@@ -18,7 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
 
-from acv_ros.bag_io import BagError, TopicNames
+from acv_ros.bag_io import BagError, BagReader, TopicNames
 
 __all__ = [
     'ChildProcess',
@@ -140,23 +140,39 @@ def run_live(
     log_dir: Path,
     record_topics: Sequence[str] = ('/disparity',),
     topics: TopicNames | None = None,
-    settle_s: float = 2.0,
+    settle_s: float = 10.0,
     env: Mapping[str, str] | None = None,
     start_timeout_s: float = START_TIMEOUT_S,
     overwrite: bool = False,
+    reliable_inputs: bool = True,
 ) -> LiveRun:
     """Play ``sample`` at ``rate`` into a fresh ``stereo_node`` and record its outputs.
 
     The recorder starts first and subscribes once the node's publishers exist; the player
-    waits for the node's subscriptions; after the last message, ``settle_s`` lets the last
-    pair through. Every process is stopped with SIGINT (and killed if it hangs).
+    waits for the node's subscriptions. Each recorded topic carries one message per pair,
+    so the recorder stops by itself once it has one for every left image of ``sample``;
+    ``settle_s`` is the longest wait for that after the last message was played (it is
+    reached only when the node dropped a pair). Every process still running is then stopped
+    with SIGINT (and killed if it hangs).
+
+    ``reliable_inputs`` subscribes the node reliably (``qos_overrides``): a best-effort
+    reader drops what arrives before it has matched the player, so the first pair could be
+    lost; a reliable one gets it resent.
     """
     topics = topics or TopicNames()
+    with BagReader(sample) as bag:
+        pairs = bag.message_counts.get(topics.left, 0)
     environment = dict(env) if env is not None else dds_environment()
     log_dir.mkdir(parents=True, exist_ok=True)
     logs = {name: log_dir / f'{name}.log' for name in ('node', 'record', 'play')}
-    node = ChildProcess(node_command(node_parameters), environment, logs['node'])
+    parameters = dict(node_parameters)
+    if reliable_inputs:
+        for topic in topics.as_tuple():
+            parameters.setdefault(f'qos_overrides.{topic}.subscription.reliability', 'reliable')
+    node = ChildProcess(node_command(parameters), environment, logs['node'])
     record_args = [*BAG_COMMAND, 'record', str(recorded), '--topics', *record_topics]
+    if pairs:
+        record_args += ['--max-messages', str(pairs * len(record_topics))]
     if overwrite:
         record_args.append('--overwrite')
     recorder = ChildProcess(record_args, environment, logs['record'])
@@ -173,7 +189,7 @@ def run_live(
             if not node.running():
                 raise BagError('stereo_node ended during playback: ' + _tail(node.text()))
             time.sleep(0.2)
-        time.sleep(settle_s)
+        recorder.wait(settle_s)
     finally:
         if player is not None:
             codes['play'] = player.stop()

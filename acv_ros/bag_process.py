@@ -267,9 +267,9 @@ class _Processor:
             return is_left
         frame: StereoFrame | None = None
         if message.topic == t.left_info:
-            self.sync.add_left_info(msg)
+            frame = self.sync.add_left_info(msg)
         elif message.topic == t.right_info:
-            self.sync.add_right_info(msg)
+            frame = self.sync.add_right_info(msg)
         elif is_left:
             frame = self.sync.add_left(msg)
         else:
@@ -316,6 +316,7 @@ class _Processor:
     def finish(self, *, interrupted: bool) -> None:
         """Count what the synchroniser still holds, and what was never read."""
         s = self.summary
+        self.sync.drop_held()  # a pair still waiting for camera_info (through on_problem)
         drops = Counter(self.sync.drops.snapshot())
         queued_left = self.sync.queued
         drops['no_partner'] += queued_left

@@ -38,6 +38,9 @@ __all__ = ['main']
 VARIANT = 'acvnet_fast'
 #: The player leaves this many measured inference times between two pairs.
 PERIOD_PER_INFERENCE = 2.5
+#: Longest wait (s) for the last outputs once the player is done (normally much shorter:
+#: the recorder stops as soon as it has every pair).
+SETTLE_S = 10.0
 #: Errors at and above this many pixels are shown saturated in the strip.
 ERROR_SCALE_PX = 4.0
 EXIT_ERROR = 2
@@ -143,6 +146,11 @@ def _frames(sample: Path, live: Path) -> dict[int, dict[str, np.ndarray]]:
     return {stamp: f for stamp, f in frames.items() if len(f) == 3}
 
 
+def _last_line(text: str) -> str:
+    lines = text.strip().splitlines()
+    return lines[-1] if lines else '(no output)'
+
+
 def _labelled(tile: np.ndarray, text: str) -> np.ndarray:
     """``tile`` under a black band with ``text``, shrunk to fit the tile's width."""
     band = np.zeros((_LABEL_HEIGHT, tile.shape[1], 3), np.uint8)
@@ -216,13 +224,16 @@ def run(args: argparse.Namespace) -> int:
     parameters = {'weights': str(weights), 'model': VARIANT, 'max_disparity': args.max_disparity,
                   'device': args.device, 'precision': args.precision, 'threads': args.threads}
     result = run_live(sample, live, node_parameters=parameters, rate=rate,
-                      log_dir=out / 'logs', settle_s=2 * period_s + 1.0,
+                      log_dir=out / 'logs', settle_s=max(SETTLE_S, 4 * period_s),
                       record_topics=('/disparity', '/depth', '/confidence'), overwrite=True)
     if result.node_exit != 0:
         raise BagError(f'stereo_node exited with {result.node_exit}; see {out / "logs"}')
 
     frames = _frames(sample, live)
     _say(f'3/4 {len(frames)} of {args.pairs} pairs came back from the node; recorded in {live}')
+    if len(frames) < args.pairs:
+        for name in ('play', 'node', 'record'):
+            _say(f'  {name}: {_last_line(result.logs[name])}')
     if not frames:
         raise BagError(f'no disparity came back from the node; see the logs in {out / "logs"}')
     report: EvalReport = evaluate_bag(live, gt_path=sample)

@@ -15,6 +15,7 @@ one arrives is dropped and counted. Parameters are listed in :mod:`acv_ros.param
 
 from __future__ import annotations
 
+import copy
 import os
 import signal
 import sys
@@ -118,14 +119,19 @@ class StereoNode(Node):
         self._pairing_mark = (0, 0, 0)
 
         overriding = qos.overriding_options()
+        # rclpy writes the overrides into the profile it is given: each endpoint gets a copy,
+        # or one topic's override would leak into the next endpoints (and other nodes).
         self.disparity_pub = self.create_publisher(
-            DisparityImage, 'disparity', qos.OUTPUT_QOS, qos_overriding_options=overriding
+            DisparityImage, 'disparity', copy.copy(qos.OUTPUT_QOS),
+            qos_overriding_options=overriding,
         )
         self.depth_pub = self.create_publisher(
-            Image, 'depth', qos.OUTPUT_QOS, qos_overriding_options=overriding
+            Image, 'depth', copy.copy(qos.OUTPUT_QOS),
+            qos_overriding_options=overriding,
         )
         self.confidence_pub = self.create_publisher(
-            Image, 'confidence', qos.OUTPUT_QOS, qos_overriding_options=overriding
+            Image, 'confidence', copy.copy(qos.OUTPUT_QOS),
+            qos_overriding_options=overriding,
         )
         self.diagnostics_pub = self.create_publisher(
             DiagnosticArray, '/diagnostics', qos.DIAGNOSTICS_QOS
@@ -133,21 +139,24 @@ class StereoNode(Node):
 
         self._worker: LatestPairWorker[StereoFrame] = LatestPairWorker(
             self._process_frame,
-            on_superseded=lambda _frame: self.stats.drops.add('superseded'),
+            on_superseded=self._on_superseded,
             on_error=self._on_worker_error,
         )
         self._worker.start()
 
         input_qos = qos.input_qos(use_system_default=values['use_system_default_qos'])
+        overridden: list[str] = []
         for kind, topic, callback in (
             (Image, 'left/image_rect', self._on_left),
             (Image, 'right/image_rect', self._on_right),
             (CameraInfo, 'left/camera_info', self._on_left_info),
             (CameraInfo, 'right/camera_info', self._on_right_info),
         ):
-            self.create_subscription(
-                kind, topic, callback, input_qos, qos_overriding_options=overriding
+            subscription = self.create_subscription(
+                kind, topic, callback, copy.copy(input_qos), qos_overriding_options=overriding
             )
+            if subscription.qos_profile != input_qos:
+                overridden.append(f'{subscription.topic_name} {_describe_qos(subscription)}')
         # Steady time: diagnostics keep coming with use_sim_time and a paused or looping bag.
         self.create_timer(
             values['diagnostics_period_seconds'], self._publish_diagnostics,
@@ -157,7 +166,7 @@ class StereoNode(Node):
             f'ready: {_describe_matcher(self.matcher)}, max_disparity {values["max_disparity"]}, '
             f'{"approximate" if values["approximate_sync"] else "exact"} sync, '
             f'{"system default" if values["use_system_default_qos"] else "SensorData"} '
-            'input QoS'
+            'input QoS' + (f' (overridden: {"; ".join(overridden)})' if overridden else '')
         )
 
     def _values(self) -> dict[str, Any]:
@@ -208,11 +217,13 @@ class StereoNode(Node):
 
     def _on_left_info(self, msg: Any) -> None:
         with self._sync_lock:
-            self._sync.add_left_info(msg)
+            frame = self._sync.add_left_info(msg)
+        self._submit(frame)
 
     def _on_right_info(self, msg: Any) -> None:
         with self._sync_lock:
-            self._sync.add_right_info(msg)
+            frame = self._sync.add_right_info(msg)
+        self._submit(frame)
 
     def _submit(self, frame: StereoFrame | None) -> None:
         if frame is not None:
@@ -237,8 +248,13 @@ class StereoNode(Node):
             return
         self._camera_warnings = tuple(w.message for w in result.warnings)
         if self._worker.stopping:
+            self.stats.drops.add('shutdown')
             return
         self._publish(result, frame)
+
+    def _on_superseded(self, _frame: StereoFrame) -> None:
+        # The worker drops its waiting pair when it stops, too.
+        self.stats.drops.add('shutdown' if self._worker.stopping else 'superseded')
 
     def _on_worker_error(self, frame: StereoFrame, exc: BaseException) -> None:
         self.stats.drops.add('inference_error')
@@ -357,9 +373,47 @@ class StereoNode(Node):
     # --- shutdown --------------------------------------------------------------------------
 
     def stop(self, timeout: float | None = _WORKER_STOP_TIMEOUT_S) -> bool:
-        """Stop the worker after the frame in progress; False if it is still running."""
+        """Stop the worker after the frame in progress; False if it is still running.
+
+        The pairs it had not published yet are counted as dropped (``shutdown``, or
+        ``no_camera_info`` for a pair still waiting for camera_info).
+        """
         worker = getattr(self, '_worker', None)
-        return True if worker is None else worker.stop(timeout)
+        if worker is None:
+            return True
+        with self._sync_lock:
+            self._sync.drop_held()
+        return worker.stop(timeout)
+
+    def accounting(self) -> str:
+        """One line that accounts for every image received (logged when the node stops)."""
+        summary = self.stats.summary(in_progress=self._worker.in_flight)
+        with self._sync_lock:
+            queued = self._sync.queued
+        parts = [
+            f'{summary.left_images} left and {summary.right_images} right images',
+            f'{summary.pairs} pairs',
+            f'{summary.published} published',
+            f'{summary.dropped} dropped' + _by_reason(summary.drops),
+        ]
+        if queued:
+            parts.append(f'{queued} left images never paired')
+        if summary.in_progress:
+            parts.append(f'{summary.in_progress} still in inference')
+        unpaired = sum(summary.right_drops.values())
+        if unpaired:
+            parts.append(f'{unpaired} right images dropped' + _by_reason(summary.right_drops))
+        return ', '.join(parts)
+
+
+def _by_reason(counts: dict[str, int]) -> str:
+    shown = ', '.join(f'{reason} {count}' for reason, count in sorted(counts.items()) if count)
+    return f' ({shown})' if shown else ''
+
+
+def _describe_qos(endpoint: Any) -> str:
+    profile = endpoint.qos_profile
+    return f'{profile.reliability.name.lower()}, {profile.history.name.lower()} {profile.depth}'
 
 
 def _describe_matcher(matcher: Any) -> str:
@@ -414,6 +468,7 @@ def main(args: list[str] | None = None) -> int:
     finally:
         if node is not None:
             stopped_cleanly = node.stop()
+            node.get_logger().info(f'stopped: {node.accounting()}')
             node.destroy_node()
         rclpy.try_shutdown()
         for sig, handler in previous.items():

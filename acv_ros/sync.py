@@ -2,7 +2,10 @@
 
 :class:`StereoSynchronizer` pairs left and right images by their header stamps, exactly
 (the default, like ``message_filters.ExactTime``) or approximately within a tolerance, and
-attaches the newest camera_info of each side. Every left image that does not become a
+attaches the newest camera_info of each side; a pair completed before the first camera_info
+of a side has arrived waits for it (only the newest such pair waits, an older one is dropped as
+``'no_camera_info'``), and the camera_info call that completes it returns it. Every left image
+that does not become a
 :class:`StereoFrame` is counted in a :class:`DropCounter` under its reason; right images
 that find no partner are counted separately. A stamp that jumps back by more than
 ``reset_threshold_s`` (a bag played on loop, a restarted player) resets the queues, and so
@@ -51,6 +54,7 @@ DROP_REASONS: tuple[str, ...] = (
     'superseded',
     'bad_input',
     'inference_error',
+    'shutdown',
 )
 
 _NS_PER_S = 1_000_000_000
@@ -143,19 +147,39 @@ class StereoSynchronizer:
         self._on_problem = on_problem
         self._left = _Side()
         self._right = _Side()
+        # The newest pair that found no camera_info yet: (left, right, left stamp).
+        self._held: tuple[Any, Any, int] | None = None
 
     # camera_info: the newest of each side is used for every pair (calibrations are static,
     # and drivers and bag tools often stamp camera_info differently from the images).
-    def add_left_info(self, msg: Any) -> None:
+    def add_left_info(self, msg: Any) -> StereoFrame | None:
+        """Set the left camera_info; returns the pair that waited for it, if now complete."""
         self._left.info = msg
+        return self._release_held()
 
-    def add_right_info(self, msg: Any) -> None:
+    def add_right_info(self, msg: Any) -> StereoFrame | None:
+        """Set the right camera_info; returns the pair that waited for it, if now complete."""
         self._right.info = msg
+        return self._release_held()
 
     @property
     def queued(self) -> int:
-        """Left images waiting for a partner."""
-        return len(self._left.queue)
+        """Left images waiting for a partner, or (at most one pair) for camera_info."""
+        return len(self._left.queue) + int(self._held is not None)
+
+    def drop_held(self, reason: str = 'no_camera_info') -> int:
+        """Drop the pair waiting for camera_info (at the end, or on a reset); 1 if there was one.
+
+        It is reported like any dropped pair (counted, and passed to ``on_problem``).
+        """
+        if self._held is None:
+            return 0
+        self._held = None
+        if reason == 'no_camera_info':
+            self._report(self._no_info_problem())
+        else:
+            self._report((reason, 'a pair waiting for camera_info was dropped by a reset'))
+        return 1
 
     def add_left(self, msg: Any) -> StereoFrame | None:
         """Add a left image; returns the completed frame, if this image completed one."""
@@ -169,6 +193,7 @@ class StereoSynchronizer:
         """Forget every queued image (counted as ``'time_jump'``) and the stamp history."""
         self.drops.add('time_jump', len(self._left.queue))
         self.right_drops.add('time_jump', len(self._right.queue))
+        self.drop_held('time_jump')
         for side in (self._left, self._right):
             side.queue.clear()
             side.newest_ns = None
@@ -241,18 +266,39 @@ class StereoSynchronizer:
 
     def _complete(self, left: Any, right: Any, stamp: int) -> StereoFrame | None:
         problem = _pair_problem(left, right)
-        if problem is None and (self._left.info is None or self._right.info is None):
-            missing = ' and '.join(
-                side
-                for side, info in (('left', self._left.info), ('right', self._right.info))
-                if info is None
-            )
-            problem = ('no_camera_info', f'no {missing} camera_info received yet')
         if problem is not None:
-            self.drops.add(problem[0])
-            if self._on_problem is not None:
-                self._on_problem(*problem)
+            self._report(problem)
             return None
+        if self._left.info is None or self._right.info is None:
+            # Drivers publish camera_info just after the image, and an executor may take the
+            # images first: the newest pair waits for it, an older waiting pair is dropped.
+            if self._held is not None:
+                self._report(self._no_info_problem())
+            self._held = (left, right, stamp)
+            return None
+        return self._frame(left, right, stamp)
+
+    def _release_held(self) -> StereoFrame | None:
+        if self._held is None or self._left.info is None or self._right.info is None:
+            return None
+        left, right, stamp = self._held
+        self._held = None
+        return self._frame(left, right, stamp)
+
+    def _no_info_problem(self) -> tuple[str, str]:
+        missing = ' and '.join(
+            side
+            for side, info in (('left', self._left.info), ('right', self._right.info))
+            if info is None
+        )
+        return ('no_camera_info', f'no {missing} camera_info received yet')
+
+    def _report(self, problem: tuple[str, str]) -> None:
+        self.drops.add(problem[0])
+        if self._on_problem is not None:
+            self._on_problem(*problem)
+
+    def _frame(self, left: Any, right: Any, stamp: int) -> StereoFrame:
         return StereoFrame(
             left=left,
             right=right,

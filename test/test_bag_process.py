@@ -417,12 +417,14 @@ def test_camera_info_arriving_late_and_a_zero_baseline(tmp_path):
     pipeline = build_pipeline(bag_process.node_params.defaults(), matcher=FakeMatcher(),
                               on_warning=warnings.setdefault)
     summary = process_bag(source, tmp_path / 'out', pipeline=pipeline)
-    assert (summary.processed, dict(summary.skipped)) == (2, {'no_camera_info': 4})
+    # Frames 1-3 are dropped; frame 4, the newest without camera_info, waits for it.
+    assert (summary.processed, dict(summary.skipped)) == (3, {'no_camera_info': 3})
     assert summary.accounted == summary.pairs_found == 6
     assert 'camera_info' in summary.examples['no_camera_info']
     assert 'baseline_nonpositive' in warnings
     outputs = read_topic(tmp_path / 'out', '/disparity')
-    assert [stamp_ns(m) for _t, m, _r in outputs] == [100 * NS + 2 * NS, 100 * NS + 5 * NS // 2]
+    assert [stamp_ns(m) for _t, m, _r in outputs] == [
+        100 * NS + 3 * NS // 2, 100 * NS + 2 * NS, 100 * NS + 5 * NS // 2]
     assert all(m.t == 0.0 for _t, m, _r in outputs)
 
 

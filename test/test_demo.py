@@ -62,6 +62,10 @@ def test_small_demo_end_to_end(tmp_path, capsys):
     assert strip.shape == (48 + demo._LABEL_HEIGHT, 4 * 64, 3)
     with BagReader(out / 'live') as bag:
         assert bag.message_counts == {'/disparity': 2, '/depth': 2, '/confidence': 2}
+    # The recorder stopped by itself once every pair was in, not at a timeout.
+    assert '6 messages recorded' in (out / 'logs' / 'record.log').read_text()
+    assert 'stopped: 2 left and 2 right images, 2 pairs, 2 published, 0 dropped' in (
+        out / 'logs' / 'node.log').read_text()
     # A second run replaces the previous outputs.
     assert demo.main(['--out', str(out), '--pairs', '1', '--size', '64x48',
                       '--scene-max-disparity', '12', '--max-disparity', '16', '--threads', '1',

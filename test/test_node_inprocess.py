@@ -257,7 +257,7 @@ def test_slow_inference_drops_superseded_pairs_and_never_blocks(make_harness: An
 
 def test_qos_defaults_and_overrides(make_harness: Any) -> None:
     from rclpy.parameter import Parameter
-    from rclpy.qos import ReliabilityPolicy
+    from rclpy.qos import ReliabilityPolicy, qos_profile_sensor_data
 
     def reliability(node: StereoNode, topic: str) -> Any:
         infos = node.get_subscriptions_info_by_topic(topic)
@@ -287,7 +287,11 @@ def test_qos_defaults_and_overrides(make_harness: Any) -> None:
     )
     try:
         assert reliability(node, topic) == ReliabilityPolicy.RELIABLE
-        assert reliability(node, f'/{name}_ns/left/image_rect') == ReliabilityPolicy.BEST_EFFORT
+        # The override stays on its topic: not the subscriptions made after it, nor rclpy's
+        # shared SensorData profile.
+        for other in ('left/image_rect', 'left/camera_info', 'right/camera_info'):
+            assert reliability(node, f'/{name}_ns/{other}') == ReliabilityPolicy.BEST_EFFORT
+        assert qos_profile_sensor_data.reliability == ReliabilityPolicy.BEST_EFFORT
     finally:
         node.stop(5)
         node.destroy_node()

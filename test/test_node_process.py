@@ -9,6 +9,7 @@ latency are all checked on what the real node publishes.
 from __future__ import annotations
 
 import os
+import re
 import signal
 import subprocess
 import time
@@ -235,6 +236,15 @@ def test_sigint_during_inference_exits_cleanly(launch: Any, weights: Path) -> No
     output_text = node.output()
     assert 'Traceback' not in output_text and 'KeyboardInterrupt' not in output_text
     assert 'shutting down' in output_text
+    # The last line accounts for every left image; the pair in inference is a shutdown drop.
+    account = re.search(r'stopped: (\d+) left and (\d+) right images, (\d+) pairs, (\d+) '
+                        r'published, (\d+) dropped \(([^)]*)\)', output_text)
+    assert account is not None, output_text
+    left, right, pairs, published, dropped = (int(v) for v in account.groups()[:5])
+    reasons = dict(item.split(' ') for item in account.group(6).split(', '))
+    assert left == right == pairs == published + dropped, account.group(0)
+    assert int(reasons.get('shutdown', 0)) >= 1, account.group(0)
+    assert sum(int(v) for v in reasons.values()) == dropped
 
 
 def _run_to_exit(domain_id: int, params: dict[str, Any], tmp_path: Path) -> tuple[int, str]:

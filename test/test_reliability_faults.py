@@ -176,15 +176,20 @@ def test_node_camera_info_seconds_after_the_images(make_harness: Any) -> None:
         harness.send(FrameSpec('no info yet', stamp, image, image))
         waiting += 1
         time.sleep(0.1)
-    assert harness.summary().drops == {'no_camera_info': waiting}
+    # The newest pair waits for camera_info; the older ones are dropped.
+    assert harness.summary().drops == {'no_camera_info': waiting - 1}
+    assert harness.stereo._sync.queued == 1
     assert harness.count('disparity') == 0
+    last_waiting = stamp
     infos = good_infos(width, height)
     for _ in range(5):
         stamp += NS // 10
         harness.send(FrameSpec('with info', stamp, image, image, infos))
     summary = harness.summary()
-    assert summary.published == 5 and summary.drops == {'no_camera_info': waiting}
-    assert harness.wait(lambda: harness.count('disparity') == 5, 10.0)
+    assert summary.published == 6 and summary.drops == {'no_camera_info': waiting - 1}
+    assert harness.wait(lambda: harness.count('disparity') == 6, 10.0)
+    published = [stamp_ns(m) for m in harness.messages('disparity')]
+    assert published == [last_waiting + k * NS // 10 for k in range(6)]
 
 
 # --- acv-bag process interrupted from outside, mid-inference ------------------------------

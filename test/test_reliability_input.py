@@ -85,6 +85,8 @@ def bad_input_frames() -> list[FrameSpec]:
         frames.append(FrameSpec(name, stamp, left_spec, right_spec, cal, expect, right_stamp))
 
     add('no camera_info yet', left, right, 'no_camera_info', cal=None)
+    # The newest pair without camera_info waits: the next frame's camera_info completes it.
+    add('no camera_info yet, waits for it', left, right, 'output', cal=None)
     add('good bgr8', left, right, 'output')
     for encoding, bpp, fill in UNSUPPORTED:
         bad = _unsupported(encoding, bpp, fill)

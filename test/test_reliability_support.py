@@ -246,6 +246,8 @@ class NodeHarness(DdsPeer):
             self.pubs['left/camera_info'].publish(rclpy_info(frame.infos[0], frame.stamp_ns))
             self.pubs['right/camera_info'].publish(rclpy_info(frame.infos[1], frame.stamp_ns))
             assert self.wait(lambda: self._infos_in_place(frame.infos), timeout_s), frame.name
+            # A pair that waited for camera_info may be in inference now.
+            assert self.wait(self.accounted, timeout_s), (frame.name, self.summary())
         right_stamp = frame.stamp_ns if frame.right_stamp_ns is None else frame.right_stamp_ns
         if frame.left is not None:
             self.lefts_sent += 1

@@ -141,17 +141,51 @@ def test_size_and_encoding_mismatch_and_bad_images() -> None:
 
 
 def test_no_camera_info_yet_then_late_camera_info() -> None:
-    sync = StereoSynchronizer()
+    problems: list[tuple[str, str]] = []
+    sync = StereoSynchronizer(on_problem=lambda r, m: problems.append((r, m)))
     sync.add_left(img(1 * MS))
-    assert sync.add_right(img(1 * MS)) is None
+    assert sync.add_right(img(1 * MS)) is None  # waits for camera_info
+    assert sync.queued == 1 and not problems
     left, right = plain_infos(6, 4)
-    sync.add_left_info(left)
+    assert sync.add_left_info(left) is None  # the right one is still missing
     sync.add_left(img(2 * MS))
-    assert sync.add_right(img(2 * MS)) is None
-    sync.add_right_info(right)
+    assert sync.add_right(img(2 * MS)) is None  # replaces the waiting pair, which is dropped
+    assert problems == [('no_camera_info', 'no right camera_info received yet')]
+    frame = sync.add_right_info(right)
+    assert frame is not None and frame.stamp_ns == 2 * MS
+    assert (frame.left_info, frame.right_info) == (left, right)
+    assert sync.queued == 0 and sync.add_right_info(right) is None  # released once only
     sync.add_left(img(3 * MS))
     assert sync.add_right(img(3 * MS)) is not None
-    assert sync.drops.snapshot() == {'no_camera_info': 2}
+    assert sync.drops.snapshot() == {'no_camera_info': 1}
+
+
+def test_images_taken_before_their_camera_info_are_not_dropped() -> None:
+    """An executor may hand over a frame's images before the camera_info sent just before
+    (or, as drivers do, just after) them: the first pair waits instead of being lost."""
+    sync = StereoSynchronizer()
+    left_info, right_info = plain_infos(6, 4)
+    sync.add_left(img(1 * MS))
+    assert sync.add_right(img(1 * MS)) is None
+    assert sync.add_right_info(right_info) is None
+    frame = sync.add_left_info(left_info)
+    assert frame is not None and frame.stamp_ns == 1 * MS and frame.left.header.stamp.sec == 0
+    assert sync.drops.total() == 0
+
+
+def test_a_pair_still_waiting_for_camera_info_is_counted_at_the_end_and_on_reset() -> None:
+    problems: list[tuple[str, str]] = []
+    sync = StereoSynchronizer(on_problem=lambda r, m: problems.append((r, m)))
+    sync.add_left(img(5_000 * MS))
+    sync.add_right(img(5_000 * MS))
+    assert sync.drop_held() == 1 and sync.drop_held() == 0
+    assert problems == [('no_camera_info', 'no left and right camera_info received yet')]
+    sync.add_left(img(6_000 * MS))
+    sync.add_right(img(6_000 * MS))
+    sync.add_left(img(1 * MS))  # more than reset_threshold_s back: the stream restarted
+    assert sync.resets == 1 and sync.queued == 1  # the new left image
+    assert sync.drops.snapshot() == {'no_camera_info': 1, 'time_jump': 1}
+    assert problems[-1][0] == 'time_jump'
 
 
 def test_message_without_header_is_counted() -> None:

@@ -17,7 +17,7 @@ from test_node_support import RampMatcher, header
 from acv_ros.camera import StereoCamera
 from acv_ros.conversions import SUPPORTED_ENCODINGS, FrameError, image_to_array
 from acv_ros.pipeline import StereoPipeline
-from acv_ros.sync import StereoSynchronizer
+from acv_ros.sync import StereoFrame, StereoSynchronizer
 
 MESSAGES = 4000
 BOGUS_ENCODINGS = ('yuv422', '32FC1', '16UC1', 'bayer_rggb8', '', 'MONO8', 'rgb16', '8UC4')
@@ -80,6 +80,26 @@ def test_fuzz_conversion_sync_and_pipeline() -> None:
     )
     pipeline = StereoPipeline(TinyMatcher(), on_warning=lambda key, message: None)
     lefts = pairs = processed = refused = 0
+
+    def handle(frame: StereoFrame | None) -> None:
+        nonlocal pairs, processed
+        if frame is None:
+            return
+        pairs += 1
+        StereoCamera.from_camera_info(frame.left_info, frame.right_info, image_size=(12, 8))
+        try:
+            result = pipeline.process(frame.left, frame.right, frame.left_info, frame.right_info)
+        except FrameError as exc:
+            assert exc.reason
+            return
+        processed += 1
+        assert np.isfinite(result.disparity).all()
+        assert np.all(result.disparity[~result.valid] < result.min_disparity)
+        if result.camera.usable_for_depth:
+            assert not np.isnan(result.depth[result.valid & (result.disparity > 0)]).any()
+        else:
+            assert np.isnan(result.depth).all()
+
     stamp = 10_000_000_000
     for _ in range(MESSAGES // 2):
         stamp += int(rng.integers(-2, 40)) * 1_000_000
@@ -87,9 +107,9 @@ def test_fuzz_conversion_sync_and_pipeline() -> None:
             stamp -= 5_000_000_000  # a bag on loop
         stamp = max(stamp, 0)
         if rng.random() < 0.05:
-            sync.add_left_info(random_info(rng, right=False))
+            handle(sync.add_left_info(random_info(rng, right=False)))
         if rng.random() < 0.05:
-            sync.add_right_info(random_info(rng, right=True))
+            handle(sync.add_right_info(random_info(rng, right=True)))
         layout = (str(rng.choice(SUPPORTED_ENCODINGS)), 8, 12)
         messages = []
         for is_left in (True, False):
@@ -106,25 +126,7 @@ def test_fuzz_conversion_sync_and_pipeline() -> None:
                 refused += 1
             if is_left:
                 lefts += 1
-            frame = sync.add_left(msg) if is_left else sync.add_right(msg)
-            if frame is None:
-                continue
-            pairs += 1
-            StereoCamera.from_camera_info(frame.left_info, frame.right_info, image_size=(12, 8))
-            try:
-                result = pipeline.process(
-                    frame.left, frame.right, frame.left_info, frame.right_info
-                )
-            except FrameError as exc:
-                assert exc.reason
-                continue
-            processed += 1
-            assert np.isfinite(result.disparity).all()
-            assert np.all(result.disparity[~result.valid] < result.min_disparity)
-            if result.camera.usable_for_depth:
-                assert not np.isnan(result.depth[result.valid & (result.disparity > 0)]).any()
-            else:
-                assert np.isnan(result.depth).all()
+            handle(sync.add_left(msg) if is_left else sync.add_right(msg))
     assert lefts == pairs + sync.drops.total() + sync.queued
     # The generator exercised the paths it is meant to.
     assert processed > 200 and refused > 300 and sync.resets > 5, (processed, refused)
