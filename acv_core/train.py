@@ -472,6 +472,11 @@ class _IndexStream(torch.utils.data.Sampler[int]):
 def _worker_init(_worker_id: int) -> None:
     cv2.setNumThreads(1)
     torch.set_num_threads(1)
+    # Ctrl-C (and a SIGTERM to the process group, as service managers send) reaches the
+    # workers too: only the main process stops, at a step boundary with a checkpoint, and
+    # then ends its workers itself.
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, signal.SIG_IGN)
 
 
 def _loader(cfg: TrainConfig, *, start: int, rank: int, world: int,

@@ -330,6 +330,43 @@ def test_stop_signal_checkpoints_at_a_step_boundary(tmp_path: Path) -> None:
     assert load_checkpoint(tmp_path / 'last.pt')['step'] == 2
 
 
+@pytest.mark.slow
+def test_sigterm_to_the_process_group_stops_with_a_checkpoint(tmp_path: Path) -> None:
+    """Ctrl-C in a terminal and service managers signal the data workers too: the main
+    process still stops at a step boundary, checkpoints and exits 0."""
+    import os
+    import subprocess
+    import sys
+    import time
+
+    run_dir = tmp_path / 'run'
+    cmd = [sys.executable, '-m', 'acv_core.cli', 'train', '--run-dir', str(run_dir),
+           '--max-disparity', '64', '--stages', 'attention=500', '--batch-size', '1',
+           '--crop', '64x64', '--val-pairs', '0', '--threads', '1', '--workers', '1',
+           '--log-every', '1', '--no-progress', '--device', 'cpu']
+    env = dict(os.environ, OMP_NUM_THREADS='1')
+    child = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                             env=env, start_new_session=True)
+    try:
+        log = run_dir / 'log.csv'
+        deadline = time.monotonic() + 240
+        while time.monotonic() < deadline and child.poll() is None:
+            if log.is_file() and len(log.read_text().splitlines()) >= 3:
+                break
+            time.sleep(0.2)
+        assert child.poll() is None, child.communicate()[0][-2000:]
+        os.killpg(child.pid, signal.SIGTERM)
+        output, _ = child.communicate(timeout=120)
+    finally:
+        if child.poll() is None:
+            os.killpg(child.pid, signal.SIGKILL)
+    assert child.returncode == 0, output[-2000:]
+    assert 'stopped (resume with the same command) at step' in output, output[-2000:]
+    assert 'Traceback' not in output and 'killed by signal' not in output, output[-2000:]
+    step = load_checkpoint(run_dir / 'last.pt')['step']
+    assert 2 <= step < 500
+
+
 def test_cli_errors_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert cli_main(['train', '--run-dir', str(tmp_path), '--export-best',
                      str(tmp_path / 'w.safetensors')]) == 2
