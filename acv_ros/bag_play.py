@@ -116,6 +116,9 @@ def play(
                 # This side has matched the subscribers; a best-effort subscriber drops what
                 # arrives before it has matched this publisher in turn.
                 _sleep_until(time.monotonic() + DISCOVERY_GRACE_S, running)
+        if not running():  # stopped while waiting for subscribers
+            stats.interrupted = True
+            return stats
         start_ns = bag.start_time_ns + int(start_offset_s * 1e9)
         while running():
             t0_wall = time.monotonic()

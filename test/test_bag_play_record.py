@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import signal
+import threading
 import time
 
 import numpy as np
@@ -12,6 +13,7 @@ from test_node_support import random_domain_id
 
 from acv_ros.bag_io import BagError, BagReader
 from acv_ros.bag_live import BAG_COMMAND, ChildProcess, dds_environment
+from acv_ros.bag_play import play
 from acv_ros.bag_record import parse_topic_specs
 from acv_ros.bag_sample import write_sample
 
@@ -130,6 +132,28 @@ def test_player_refuses_missing_topics_with_one_line(tmp_path, sample):
     player.stop()
     lines = [line for line in player.text().splitlines() if line.strip()]
     assert len(lines) == 1 and 'missing topic(s) /nope' in lines[0]
+
+
+def test_stop_while_waiting_for_subscribers_is_reported_as_interrupted(sample):
+    import rclpy
+    from rclpy.node import Node
+    from test_reliability_support import make_context
+
+    context = make_context(random_domain_id())
+    node = Node('player_waiting', context=context)
+    stop = threading.Event()
+    timer = threading.Timer(0.5, stop.set)
+    timer.start()
+    started = time.monotonic()
+    try:
+        stats = play(sample, node=node, topics=['/left/image_rect'], wait_for_subscribers=30.0,
+                     stop=stop)
+    finally:
+        timer.cancel()
+        node.destroy_node()
+        rclpy.try_shutdown(context=context)
+    assert time.monotonic() - started < 10.0
+    assert stats.interrupted and stats.total == 0 and stats.loops == 0
 
 
 def test_topic_specs():
