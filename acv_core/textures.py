@@ -63,8 +63,36 @@ def _package_photo_dir() -> Path | None:
     return folder if folder.is_dir() else None
 
 
+_PNG_SIGNATURE = b'\x89PNG\r\n\x1a\n'
+
+
+def without_png_colour_profile(data: bytes) -> bytes:
+    """``data`` without its iCCP chunks if it is a PNG (else unchanged).
+
+    Textures ignore colour profiles, and OpenCV's libpng prints a warning for each malformed
+    one (scikit-image's ``page.png`` has one) in every training and evaluation process.
+    """
+    if not data.startswith(_PNG_SIGNATURE):
+        return data
+    kept = [_PNG_SIGNATURE]
+    pos = len(_PNG_SIGNATURE)
+    while pos + 8 <= len(data):
+        length = int.from_bytes(data[pos:pos + 4], 'big')
+        end = pos + 12 + length  # length, type, data, CRC
+        if data[pos + 4:pos + 8] != b'iCCP':
+            kept.append(data[pos:end])
+        pos = end
+    kept.append(data[pos:])
+    return b''.join(kept)
+
+
 def _read_photo(path: Path) -> Texture | None:
-    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    try:
+        data = path.read_bytes()
+    except OSError:
+        return None
+    encoded = np.frombuffer(without_png_colour_profile(data), np.uint8)
+    image = cv2.imdecode(encoded, cv2.IMREAD_UNCHANGED) if encoded.size else None
     if image is None or image.ndim not in (2, 3) or min(image.shape[:2]) < 64:
         return None
     if image.dtype == np.uint16:

@@ -139,3 +139,22 @@ def test_generation_speed_is_reported() -> None:
         generate_pair(seed, height=256, width=512, max_disparity_px=192)
         times.append(time.perf_counter() - start)
     print(f'synthetic 256x512 pair: median {1000 * np.median(times):.1f} ms')
+
+
+def test_photographs_decode_without_libpng_warnings(capfd: pytest.CaptureFixture[str]) -> None:
+    from acv_core.textures import _package_photo_dir, _read_photo, without_png_colour_profile
+
+    folder = _package_photo_dir()
+    assert folder is not None, 'scikit-image (a declared dependency) is not installed'
+    page = folder / 'page.png'  # carries a malformed colour profile
+    data = page.read_bytes()
+    stripped = without_png_colour_profile(data)
+    assert b'iCCP' in data and b'iCCP' not in stripped
+    assert without_png_colour_profile(b'\xff\xd8 not a PNG') == b'\xff\xd8 not a PNG'
+    reference = cv2.imread(str(page), cv2.IMREAD_UNCHANGED)
+    decoded = cv2.imdecode(np.frombuffer(stripped, np.uint8), cv2.IMREAD_UNCHANGED)
+    np.testing.assert_array_equal(decoded, reference)  # the same pixels
+    capfd.readouterr()
+    photo = _read_photo(page)
+    assert photo is not None and photo.shape[2] == 3
+    assert 'libpng' not in capfd.readouterr().err
