@@ -24,6 +24,7 @@ __all__ = [
     'ChildProcess',
     'LiveRun',
     'dds_environment',
+    'log_tail',
     'node_command',
     'run_live',
     'shm_profile',
@@ -180,14 +181,14 @@ def run_live(
     codes = {'node': -1, 'record': -1, 'play': -1}
     try:
         if not recorder.wait_for(f'recording {record_topics[0]}', start_timeout_s):
-            raise BagError('the node did not come up: ' + _tail(node.text() or recorder.text()))
+            raise BagError('the node did not come up: ' + log_tail(node.text() or recorder.text()))
         player = ChildProcess(
             [*BAG_COMMAND, 'play', str(sample), '--topics', *topics.as_tuple(),
              '--rate', repr(rate), '--wait-for-subscribers', str(start_timeout_s)],
             environment, logs['play'])
         while player.running():
             if not node.running():
-                raise BagError('stereo_node ended during playback: ' + _tail(node.text()))
+                raise BagError('stereo_node ended during playback: ' + log_tail(node.text()))
             time.sleep(0.2)
         recorder.wait(settle_s)
     finally:
@@ -215,5 +216,6 @@ def _published(text: str, topic: str) -> int:
     return 0
 
 
-def _tail(text: str, lines: int = 5) -> str:
+def log_tail(text: str, lines: int = 5) -> str:
+    """The last ``lines`` lines of a log, joined with ' | '."""
     return ' | '.join(text.strip().splitlines()[-lines:]) or '(no output)'

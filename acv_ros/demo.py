@@ -29,7 +29,7 @@ from acv_core.errors import AcvError
 from acv_core.io_utils import colorize_disparity
 from acv_ros.bag_eval import EvalReport, disparity_to_array, evaluate_bag
 from acv_ros.bag_io import BagError, BagReader, TopicNames
-from acv_ros.bag_live import run_live
+from acv_ros.bag_live import log_tail, run_live
 from acv_ros.bag_sample import GT_TOPIC, parse_size, write_sample
 from acv_ros.conversions import image_to_array, stamp_to_ns
 
@@ -146,11 +146,6 @@ def _frames(sample: Path, live: Path) -> dict[int, dict[str, np.ndarray]]:
     return {stamp: f for stamp, f in frames.items() if len(f) == 3}
 
 
-def _last_line(text: str) -> str:
-    lines = text.strip().splitlines()
-    return lines[-1] if lines else '(no output)'
-
-
 def _labelled(tile: np.ndarray, text: str) -> np.ndarray:
     """``tile`` under a black band with ``text``, shrunk to fit the tile's width."""
     band = np.zeros((_LABEL_HEIGHT, tile.shape[1], 3), np.uint8)
@@ -233,7 +228,7 @@ def run(args: argparse.Namespace) -> int:
     _say(f'3/4 {len(frames)} of {args.pairs} pairs came back from the node; recorded in {live}')
     if len(frames) < args.pairs:
         for name in ('play', 'node', 'record'):
-            _say(f'  {name}: {_last_line(result.logs[name])}')
+            _say(f'  {name}: {log_tail(result.logs[name], 1)}')
     if not frames:
         raise BagError(f'no disparity came back from the node; see the logs in {out / "logs"}')
     report: EvalReport = evaluate_bag(live, gt_path=sample)
