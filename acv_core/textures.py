@@ -35,6 +35,7 @@ __all__ = [
     'pattern_texture',
     'render_texture',
     'stripe_texture',
+    'without_png_colour_profile',
 ]
 
 Texture = NDArray[np.float32]

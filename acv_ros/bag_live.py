@@ -32,6 +32,8 @@ __all__ = [
 
 #: How long the node may take to start (imports, weights) and the tools to discover it.
 START_TIMEOUT_S = 120.0
+#: The wait for the last outputs lasts at least this many pair intervals.
+SETTLE_INTERVALS = 4
 #: Bag tools as child processes of the current interpreter.
 BAG_COMMAND = (sys.executable, '-m', 'acv_ros.bag_cli')
 
@@ -152,9 +154,9 @@ def run_live(
     The recorder starts first and subscribes once the node's publishers exist; the player
     waits for the node's subscriptions. Each recorded topic carries one message per pair,
     so the recorder stops by itself once it has one for every left image of ``sample``;
-    ``settle_s`` is the longest wait for that after the last message was played (it is
-    reached only when the node dropped a pair). Every process still running is then stopped
-    with SIGINT (and killed if it hangs).
+    the longest wait for that after the last message was played is ``settle_s``, or four
+    pair intervals at ``rate`` if longer (it is reached only when the node dropped a pair).
+    Every process still running is then stopped with SIGINT (and killed if it hangs).
 
     ``reliable_inputs`` subscribes the node reliably (``qos_overrides``): a best-effort
     reader drops what arrives before it has matched the player, so the first pair could be
@@ -163,6 +165,9 @@ def run_live(
     topics = topics or TopicNames()
     with BagReader(sample) as bag:
         pairs = bag.message_counts.get(topics.left, 0)
+        span_s = (bag.end_time_ns - bag.start_time_ns) / 1e9
+    pair_interval_s = span_s / (pairs - 1) / rate if pairs > 1 else 0.0
+    settle_s = max(settle_s, SETTLE_INTERVALS * pair_interval_s)
     environment = dict(env) if env is not None else dds_environment()
     log_dir.mkdir(parents=True, exist_ok=True)
     logs = {name: log_dir / f'{name}.log' for name in ('node', 'record', 'play')}

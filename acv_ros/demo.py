@@ -38,9 +38,6 @@ __all__ = ['main']
 VARIANT = 'acvnet_fast'
 #: The player leaves this many measured inference times between two pairs.
 PERIOD_PER_INFERENCE = 2.5
-#: Longest wait (s) for the last outputs once the player is done (normally much shorter:
-#: the recorder stops as soon as it has every pair).
-SETTLE_S = 10.0
 #: Errors at and above this many pixels are shown saturated in the strip.
 ERROR_SCALE_PX = 4.0
 EXIT_ERROR = 2
@@ -219,7 +216,7 @@ def run(args: argparse.Namespace) -> int:
     parameters = {'weights': str(weights), 'model': VARIANT, 'max_disparity': args.max_disparity,
                   'device': args.device, 'precision': args.precision, 'threads': args.threads}
     result = run_live(sample, live, node_parameters=parameters, rate=rate,
-                      log_dir=out / 'logs', settle_s=max(SETTLE_S, 4 * period_s),
+                      log_dir=out / 'logs',
                       record_topics=('/disparity', '/depth', '/confidence'), overwrite=True)
     if result.node_exit != 0:
         raise BagError(f'stereo_node exited with {result.node_exit}; see {out / "logs"}')

@@ -15,7 +15,6 @@ one arrives is dropped and counted. Parameters are listed in :mod:`acv_ros.param
 
 from __future__ import annotations
 
-import copy
 import os
 import signal
 import sys
@@ -119,19 +118,14 @@ class StereoNode(Node):
         self._pairing_mark = (0, 0, 0)
 
         overriding = qos.overriding_options()
-        # rclpy writes the overrides into the profile it is given: each endpoint gets a copy,
-        # or one topic's override would leak into the next endpoints (and other nodes).
         self.disparity_pub = self.create_publisher(
-            DisparityImage, 'disparity', copy.copy(qos.OUTPUT_QOS),
-            qos_overriding_options=overriding,
+            DisparityImage, 'disparity', qos.output_qos(), qos_overriding_options=overriding
         )
         self.depth_pub = self.create_publisher(
-            Image, 'depth', copy.copy(qos.OUTPUT_QOS),
-            qos_overriding_options=overriding,
+            Image, 'depth', qos.output_qos(), qos_overriding_options=overriding
         )
         self.confidence_pub = self.create_publisher(
-            Image, 'confidence', copy.copy(qos.OUTPUT_QOS),
-            qos_overriding_options=overriding,
+            Image, 'confidence', qos.output_qos(), qos_overriding_options=overriding
         )
         self.diagnostics_pub = self.create_publisher(
             DiagnosticArray, '/diagnostics', qos.DIAGNOSTICS_QOS
@@ -144,7 +138,8 @@ class StereoNode(Node):
         )
         self._worker.start()
 
-        input_qos = qos.input_qos(use_system_default=values['use_system_default_qos'])
+        system_default = values['use_system_default_qos']
+        input_qos = qos.input_qos(use_system_default=system_default)
         overridden: list[str] = []
         for kind, topic, callback in (
             (Image, 'left/image_rect', self._on_left),
@@ -153,7 +148,8 @@ class StereoNode(Node):
             (CameraInfo, 'right/camera_info', self._on_right_info),
         ):
             subscription = self.create_subscription(
-                kind, topic, callback, copy.copy(input_qos), qos_overriding_options=overriding
+                kind, topic, callback, qos.input_qos(use_system_default=system_default),
+                qos_overriding_options=overriding,
             )
             if subscription.qos_profile != input_qos:
                 overridden.append(f'{subscription.topic_name} {_describe_qos(subscription)}')

@@ -13,6 +13,8 @@ result and a slow one does not make the node queue old frames.
 
 from __future__ import annotations
 
+import copy
+
 from rclpy.qos import (
     HistoryPolicy,
     QoSProfile,
@@ -24,14 +26,10 @@ from rclpy.qos_overriding_options import QoSOverridingOptions
 
 __all__ = [
     'DIAGNOSTICS_QOS',
-    'OUTPUT_QOS',
     'input_qos',
+    'output_qos',
     'overriding_options',
 ]
-
-OUTPUT_QOS = QoSProfile(
-    history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE
-)
 
 # diagnostic_aggregator and rqt_robot_monitor subscribe reliably.
 DIAGNOSTICS_QOS = QoSProfile(
@@ -39,9 +37,21 @@ DIAGNOSTICS_QOS = QoSProfile(
 )
 
 
+# rclpy writes qos_overrides into the profile object it is given: every endpoint that accepts
+# overrides needs a fresh one, or one topic's override would leak into the endpoints created
+# after it (and into rclpy's shared profiles).
 def input_qos(*, use_system_default: bool = False) -> QoSProfile:
-    """The profile of the four input subscriptions."""
-    return qos_profile_system_default if use_system_default else qos_profile_sensor_data
+    """A fresh copy of the profile of the four input subscriptions."""
+    return copy.copy(
+        qos_profile_system_default if use_system_default else qos_profile_sensor_data
+    )
+
+
+def output_qos() -> QoSProfile:
+    """A fresh profile for each output publisher: reliable, keep last 1."""
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE
+    )
 
 
 def overriding_options() -> QoSOverridingOptions:

@@ -46,7 +46,7 @@ def test_live_round_trip_equals_offline_processing(tmp_path):
 
     live = tmp_path / 'live'
     run = run_live(sample, live, node_parameters={**NETWORK, 'weights': str(weights)},
-                   rate=rate, log_dir=tmp_path, settle_s=max(10.0, 4 * period_s),
+                   rate=rate, log_dir=tmp_path,
                    env=dds_environment(random_domain_id()))
     node_log = run.logs['node']
     assert (run.node_exit, run.recorder_exit, run.player_exit) == (0, 0, 0), run.logs
