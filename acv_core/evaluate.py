@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
+import itertools
 import json
 import math
 import time
@@ -50,12 +51,15 @@ __all__ = [
     'METRIC_KEYS',
     'EvalPair',
     'MethodScore',
+    'RangeScore',
     'comparison_picture',
     'configure_parser',
     'evaluate',
     'fill_row_holes',
+    'format_range_table',
     'format_table',
     'load_dataset',
+    'parse_ranges',
     'parse_size',
     'run',
     'sgbm_disparity',
@@ -104,13 +108,25 @@ class EvalPair:
 
 
 @dataclass(frozen=True)
+class RangeScore:
+    """Metrics of one method on the pixels whose ground truth lies in ``(low, high]`` px."""
+
+    low: float
+    high: float
+    pixels: int
+    metrics: dict[str, float]
+
+
+@dataclass(frozen=True)
 class MethodScore:
-    """Metrics of one method over a dataset (rates in %), and its mean time per pair."""
+    """Metrics of one method over a dataset (rates in %), its mean time per pair, and the
+    same metrics by ground-truth disparity range where ranges were asked for."""
 
     method: str
     metrics: dict[str, float]
     ms_per_pair: float
     pixels: int
+    ranges: tuple[RangeScore, ...] = ()
 
 
 # --------------------------------------------------------------------------------------
@@ -274,10 +290,16 @@ def load_dataset(name_or_dir: str | Path, *, pairs: int = 16, size: tuple[int, i
 Method = Callable[[EvalPair], npt.NDArray[np.float32]]
 
 
-def evaluate(pairs: Sequence[EvalPair], methods: dict[str, Method]) -> list[MethodScore]:
-    """Score every method on the valid ground-truth pixels of all pairs together."""
+def evaluate(pairs: Sequence[EvalPair], methods: dict[str, Method], *,
+             range_edges: Sequence[float] = ()) -> list[MethodScore]:
+    """Score every method on the valid ground-truth pixels of all pairs together.
+
+    ``range_edges`` (increasing, px) also scores each method on the pixels whose ground
+    truth lies in ``(0, e1]``, ``(e1, e2]``, ... and ``(en, inf)``.
+    """
     if not pairs:
         raise InputError('no pairs to evaluate')
+    edges = [0.0, *(float(e) for e in range_edges), math.inf] if range_edges else []
     gt = np.concatenate([p.disparity.ravel() for p in pairs])
     scores = []
     for name, method in methods.items():
@@ -290,9 +312,17 @@ def evaluate(pairs: Sequence[EvalPair], methods: dict[str, Method]) -> list[Meth
                                  f'match its ground truth {pair.disparity.shape}')
             preds.append(pred.ravel())
         elapsed_ms = (time.perf_counter() - start) * 1000.0 / len(pairs)
-        metrics = disparity_metrics(np.concatenate(preds), gt)
+        pred_all = np.concatenate(preds)
+        metrics = disparity_metrics(pred_all, gt)
         valid = int((np.isfinite(gt) & (gt > 0)).sum())
-        scores.append(MethodScore(name, {k: metrics[k] for k in METRIC_KEYS}, elapsed_ms, valid))
+        ranges = []
+        for low, high in itertools.pairwise(edges):
+            inside = np.isfinite(gt) & (gt > low) & (gt <= high)
+            part = disparity_metrics(pred_all, gt, inside)
+            ranges.append(RangeScore(low, high, int(inside.sum()),
+                                     {k: part[k] for k in METRIC_KEYS}))
+        scores.append(MethodScore(name, {k: metrics[k] for k in METRIC_KEYS}, elapsed_ms, valid,
+                                  tuple(ranges)))
     return scores
 
 
@@ -305,6 +335,27 @@ def format_table(scores: Sequence[MethodScore], *, title: str) -> str:
         m = s.metrics
         lines.append(f'| {s.method} | {m["epe"]:.3f} | {m["d1"]:.2f} | {m["bad1"]:.2f} | '
                      f'{m["bad2"]:.2f} | {m["bad3"]:.2f} | {s.ms_per_pair:.0f} |')
+    return '\n'.join(lines)
+
+
+def _range_label(low: float, high: float) -> str:
+    return f'> {low:g} px' if math.isinf(high) else f'{low:g}-{high:g} px'
+
+
+def format_range_table(scores: Sequence[MethodScore]) -> str:
+    """A Markdown table of EPE / bad-3 by ground-truth disparity range (``evaluate`` with
+    ``range_edges``), with each range's share of the scored pixels; empty ranges show -."""
+    ranges = scores[0].ranges
+    total = max(1, sum(r.pixels for r in ranges))
+    lines = ['EPE (px) / bad-3 (%) by ground-truth disparity', '',
+             '| method | ' + ' | '.join(_range_label(r.low, r.high) for r in ranges) + ' |',
+             '|---|' + '---:|' * len(ranges),
+             '| share of pixels | ' + ' | '.join(f'{100.0 * r.pixels / total:.1f} %'
+                                                for r in ranges) + ' |']
+    for s in scores:
+        cells = [f'{r.metrics["epe"]:.2f} / {r.metrics["bad3"]:.1f}' if r.pixels else '-'
+                 for r in s.ranges]
+        lines.append(f'| {s.method} | ' + ' | '.join(cells) + ' |')
     return '\n'.join(lines)
 
 
@@ -354,6 +405,19 @@ def parse_size(text: str) -> tuple[int, int]:
     return int(h), int(w)
 
 
+def parse_ranges(text: str) -> tuple[float, ...]:
+    """``'24,48,96'`` -> (24.0, 48.0, 96.0): increasing positive disparities (px)."""
+    try:
+        edges = tuple(float(part) for part in text.split(','))
+    except ValueError:
+        edges = ()
+    if (not edges or any(not math.isfinite(e) or e <= 0 for e in edges)
+            or any(b <= a for a, b in itertools.pairwise(edges))):
+        raise argparse.ArgumentTypeError(
+            f'expected increasing positive disparities in px, e.g. 24,48,96, got {text!r}')
+    return edges
+
+
 def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.formatter_class = argparse.RawDescriptionHelpFormatter
     parser.epilog = FOLDER_LAYOUTS
@@ -376,10 +440,25 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
                         help='synthetic-val: image size HxW (default: 256x512)')
     parser.add_argument('--methods', default='network,sgbm',
                         help='comma-separated: network, sgbm (default: both)')
+    parser.add_argument('--ranges', type=parse_ranges, default=(), metavar='PX,PX,...',
+                        help='also score each method by ground-truth disparity range, split '
+                             'at these values (e.g. 24,48,96: 0-24, 24-48, 48-96, > 96 px)')
     parser.add_argument('--json', type=Path, default=None, help='also write the scores as JSON')
     parser.add_argument('--picture', type=Path, default=None, metavar='PNG',
                         help='also write the first pair: left image, each method and the '
                              'ground truth, coloured on one scale')
+
+
+def _score_json(score: MethodScore) -> dict[str, Any]:
+    out: dict[str, Any] = {'method': score.method, **score.metrics,
+                           'ms_per_pair': score.ms_per_pair}
+    if score.ranges:
+        # JSON has no NaN or infinity: an empty range's metrics and the open end are null.
+        out['ranges'] = [{'low_px': r.low, 'high_px': None if math.isinf(r.high) else r.high,
+                          'pixels': r.pixels,
+                          **{k: (v if math.isfinite(v) else None) for k, v in r.metrics.items()}}
+                         for r in score.ranges]
+    return out
 
 
 def run(args: argparse.Namespace) -> int:
@@ -421,7 +500,8 @@ def run(args: argparse.Namespace) -> int:
             return out
         return call
 
-    scores = evaluate(pairs, {name: remembered(name, m) for name, m in methods.items()})
+    scores = evaluate(pairs, {name: remembered(name, m) for name, m in methods.items()},
+                      range_edges=args.ranges)
     if args.picture is not None:
         picture = comparison_picture(pairs[0], {name.split(' (')[0]: first[name]
                                                 for name in methods})
@@ -433,9 +513,12 @@ def run(args: argparse.Namespace) -> int:
              f'first {h}x{w}), max disparity {args.max_disparity} px, '
              f'{scores[0].pixels} scored pixels')
     print(format_table(scores, title=title))
+    if args.ranges:
+        print()
+        print(format_range_table(scores))
     if args.json is not None:
         args.json.write_text(json.dumps({
             'dataset': str(args.dataset), 'pairs': len(pairs),
-            'scores': [{'method': s.method, **s.metrics, 'ms_per_pair': s.ms_per_pair}
+            'scores': [_score_json(s)
                        for s in scores]}, indent=2) + '\n')
     return 0

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 from dataclasses import replace
 from pathlib import Path
@@ -17,8 +18,10 @@ from acv_core.evaluate import (
     comparison_picture,
     evaluate,
     fill_row_holes,
+    format_range_table,
     format_table,
     load_dataset,
+    parse_ranges,
     sgbm_disparity,
 )
 from acv_core.io_utils import write_disparity, write_pfm
@@ -151,6 +154,36 @@ def test_evaluate_scores_both_methods_on_the_same_pixels() -> None:
     assert '| exact | 0.000 |' in table and '| off | 4.000 |' in table
 
 
+def test_evaluate_by_ground_truth_range() -> None:
+    gt = np.array([[5.0, 10.0, 30.0, 0.0, 100.0, np.inf]], np.float32)
+    pair = EvalPair('x', np.zeros((1, 6, 3), np.uint8), np.zeros((1, 6, 3), np.uint8), gt)
+    # Errors 1, 2, 4 and 8 px on the four known pixels.
+    errors = np.array([[1.0, 2.0, 4.0, 0.0, 8.0, 0.0]], np.float32)
+    scores = evaluate([pair], {'m': lambda p: p.disparity + errors},
+                      range_edges=(10.0, 50.0, 80.0))
+    ranges = scores[0].ranges
+    assert [(r.low, r.high, r.pixels) for r in ranges] == [
+        (0.0, 10.0, 2), (10.0, 50.0, 1), (50.0, 80.0, 0), (80.0, float('inf'), 1)]
+    assert ranges[0].metrics['epe'] == pytest.approx(1.5) and ranges[0].metrics['bad3'] == 0.0
+    assert ranges[1].metrics['epe'] == pytest.approx(4.0) and ranges[1].metrics['bad3'] == 100.0
+    assert ranges[3].metrics['epe'] == pytest.approx(8.0)
+    assert sum(r.pixels for r in ranges) == scores[0].pixels == 4
+    table = format_range_table(scores)
+    assert '| method | 0-10 px | 10-50 px | 50-80 px | > 80 px |' in table
+    assert '| share of pixels | 50.0 % | 25.0 % | 0.0 % | 25.0 % |' in table
+    assert '| m | 1.50 / 0.0 | 4.00 / 100.0 | - | 8.00 / 100.0 |' in table
+    # Without edges, no ranges.
+    assert evaluate([pair], {'m': lambda p: p.disparity})[0].ranges == ()
+
+
+def test_parse_ranges() -> None:
+    assert parse_ranges('24,48,96') == (24.0, 48.0, 96.0)
+    assert parse_ranges('12.5') == (12.5,)
+    for bad in ('', '48,24', '24,24', '0,10', '-5', 'a,b', 'inf', '10,nan'):
+        with pytest.raises(argparse.ArgumentTypeError, match='increasing positive'):
+            parse_ranges(bad)
+
+
 def test_eval_cli_prints_network_and_sgbm_rows(tmp_path: Path,
                                                capsys: pytest.CaptureFixture[str]) -> None:
     weights = tmp_path / 'w.safetensors'
@@ -160,7 +193,7 @@ def test_eval_cli_prints_network_and_sgbm_rows(tmp_path: Path,
     code = cli_main(['eval', '--dataset', 'synthetic-val', '--pairs', '2', '--size', '64x128',
                      '--max-disparity', '64', '--weights', str(weights), '--device', 'cpu',
                      '--precision', 'fp32', '--threads', '1', '--json', str(out_json),
-                     '--picture', str(tmp_path / 'pic' / 'first.png')])
+                     '--ranges', '8,24', '--picture', str(tmp_path / 'pic' / 'first.png')])
     assert code == 0
     # left | network, SGBM | ground truth, each 64x128 (no shrinking below 1000 px a row).
     picture = cv2.imread(str(tmp_path / 'pic' / 'first.png'))
@@ -168,7 +201,13 @@ def test_eval_cli_prints_network_and_sgbm_rows(tmp_path: Path,
     text = capsys.readouterr().out
     assert '| acvnet_fast (test-random) |' in text
     assert '| OpenCV SGBM (3-way, filled) |' in text
+    assert '| method | 0-8 px | 8-24 px | > 24 px |' in text
     scores = json.loads(out_json.read_text())['scores']
+    for score in scores:
+        ranges = score['ranges']
+        assert [(r['low_px'], r['high_px']) for r in ranges] == [(0, 8), (8, 24), (24, None)]
+        pixels = [r['pixels'] for r in ranges]
+        assert sum(pixels) == int(text.split(' scored pixels')[0].split()[-1]) and min(pixels) > 0
     assert [s['method'] for s in scores] == ['acvnet_fast (test-random)',
                                              'OpenCV SGBM (3-way, filled)']
     sgbm = scores[1]
@@ -178,6 +217,10 @@ def test_eval_cli_prints_network_and_sgbm_rows(tmp_path: Path,
 
 
 def test_eval_cli_errors(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exit_info:
+        cli_main(['eval', '--ranges', '48,24', '--methods', 'sgbm'])
+    assert exit_info.value.code == 2
+    assert 'increasing positive disparities' in capsys.readouterr().err
     assert cli_main(['eval', '--methods', 'sgbm,magic']) == 2
     assert 'expected network and/or sgbm' in capsys.readouterr().err
     assert cli_main(['eval', '--dataset', str(tmp_path / 'nowhere'), '--methods', 'sgbm']) == 2
