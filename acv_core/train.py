@@ -24,7 +24,10 @@ the compute at hand:
 * Periodic validation on the fixed held-out set (:func:`acv_core.synthetic.validation_set`)
   that logs EPE/D1/bad-N of d and the EPE of d_att, so the refinement's contribution is
   visible; the best model is written as ``best.safetensors`` with the recipe and the
-  validation figures in its metadata. A CSV log (``log.csv``) and a tqdm progress bar.
+  validation figures in its metadata. A run started from ``--init-weights`` counts the
+  steps and samples behind those weights too (``total_iterations``, ``total_samples``; the
+  version ``synthetic-step<N>`` names the total), so fine-tunes never look younger than
+  what they started from. A CSV log (``log.csv``) and a tqdm progress bar.
 * ``torchrun --nproc-per-node N -m acv_core.cli train ...`` runs the same command with
   DistributedDataParallel (gloo on CPU, nccl on CUDA). CUDA uses bf16 autocast where
   supported. On CPU, bf16 autocast is used only where it is fast (AMX / AVX512-BF16) and
@@ -80,11 +83,13 @@ from acv_core.synthetic import (
 __all__ = [
     'CHECKPOINT_NAME',
     'STAGE_KINDS',
+    'Lineage',
     'Stage',
     'SyntheticStereoDataset',
     'TrainConfig',
     'bf16_volume_is_safe',
     'configure_parser',
+    'init_lineage',
     'learning_rate',
     'parse_stages',
     'probe_bf16_backward',
@@ -657,8 +662,38 @@ class TrainResult:
     last_validation: dict[str, float]
 
 
+class Lineage(NamedTuple):
+    """What the weights a run started from had behind them (zeros without init weights)."""
+
+    iterations: int = 0
+    samples: int = 0
+    version: str | None = None
+
+
+def init_lineage(path: str | os.PathLike[str]) -> Lineage:
+    """The lineage of an ``--init-weights`` file from its metadata: its ``total_iterations``
+    / ``total_samples`` where written, else its own ``iterations`` / ``samples``."""
+    from acv_core.weights import load_weights
+
+    _state, metadata = load_weights(path, variant=_read_variant(Path(path)))
+    if metadata is None:
+        return Lineage()
+    extra = metadata.extra
+
+    def count(*keys: str) -> int:
+        for key in keys:
+            value = extra.get(key, '')
+            if value.isdigit():
+                return int(value)
+        return 0
+
+    return Lineage(count('total_iterations', 'iterations'), count('total_samples', 'samples'),
+                   metadata.version)
+
+
 def _metadata(cfg: TrainConfig, *, step: int, samples: int, stage: str,
-              figures: Mapping[str, float], precision: str) -> Any:
+              figures: Mapping[str, float], precision: str,
+              lineage: Lineage) -> Any:
     from acv_core.weights import WeightsMetadata
 
     recipe = {
@@ -677,17 +712,21 @@ def _metadata(cfg: TrainConfig, *, step: int, samples: int, stage: str,
         'recipe': json.dumps(recipe),
         'iterations': str(step),
         'samples': str(samples),
+        'total_iterations': str(lineage.iterations + step),
+        'total_samples': str(lineage.samples + samples),
         'stage': stage,
         'validation_set': (f'acv_core.synthetic.validation_set({cfg.val_pairs}, '
                            f'height={cfg.val_size[0]}, width={cfg.val_size[1]}, '
                            f'max_disparity_px={cfg.max_disparity_px})'),
         'acv_core_version': __version__,
     }
+    if lineage.version is not None:
+        extra['init_version'] = lineage.version
     extra.update({k: f'{v:.4f}' for k, v in figures.items()})
     return WeightsMetadata(
         variant=cfg.variant, max_disparity_px=cfg.max_disparity_px,
         training_data='synthetic layered 2.5D scenes (acv_core.synthetic, SceneConfig.training)',
-        version=f'synthetic-step{step}', extra=extra)
+        version=f'synthetic-step{lineage.iterations + step}', extra=extra)
 
 
 def _now() -> str:
@@ -728,11 +767,13 @@ def train(cfg: TrainConfig, *, model: nn.Module | None = None) -> TrainResult:
         torch.manual_seed(cfg.seed)  # the same initial weights for the same seed
         model = build_model(cfg.variant, max_disparity_px=cfg.max_disparity_px)
     ckpt_path = run_dir / CHECKPOINT_NAME
+    lineage = Lineage()
     if cfg.init_weights is not None and not ckpt_path.exists():
         from acv_core.weights import load_state_dict_strict, load_weights
 
         init_state, _meta = load_weights(cfg.init_weights, variant=cfg.variant)
         load_state_dict_strict(model, init_state, source=cfg.init_weights)
+        lineage = init_lineage(cfg.init_weights)
     model.to(device)
     step = samples = 0
     optimizer_stage = -1
@@ -750,6 +791,10 @@ def train(cfg: TrainConfig, *, model: nn.Module | None = None) -> TrainResult:
         optimizer_stage, optimizer_state = int(state['optimizer_stage']), state['optimizer']
         best = dict(state['best'])
         _set_rng_state(state['rng'])
+        if 'lineage' in state:
+            lineage = Lineage(*state['lineage'])
+        elif cfg.init_weights is not None and Path(cfg.init_weights).is_file():
+            lineage = init_lineage(cfg.init_weights)  # a checkpoint from before lineages
     logger = _Logger(run_dir / LOG_NAME, resume_step=step if resumed else None) if main else None
     def autocast() -> contextlib.AbstractContextManager[Any]:
         if precision == 'bf16':
@@ -784,7 +829,7 @@ def train(cfg: TrainConfig, *, model: nn.Module | None = None) -> TrainResult:
             'format': CHECKPOINT_FORMAT, 'config': cfg.identity(), 'step': step,
             'samples': samples, 'optimizer_stage': current_stage,
             'model': _unwrap(net).state_dict(), 'optimizer': optimizer.state_dict(),
-            'best': best, 'rng': _rng_state(),
+            'best': best, 'rng': _rng_state(), 'lineage': list(lineage),
         }, ckpt_path)
 
     def run_validation(kind: str) -> None:
@@ -804,7 +849,7 @@ def train(cfg: TrainConfig, *, model: nn.Module | None = None) -> TrainResult:
 
             save_weights(run_dir / BEST_WEIGHTS_NAME, _unwrap(net),
                          _metadata(cfg, step=step, samples=samples, stage=kind,
-                                   figures=figures, precision=precision))
+                                   figures=figures, precision=precision, lineage=lineage))
         if progress is not None:
             progress.write(f'step {step} [{kind}] validation: ' + ', '.join(
                 f'{k}={v:.3f}' for k, v in figures.items()))

@@ -22,6 +22,7 @@ from acv_core.train import (
     SyntheticStereoDataset,
     TrainConfig,
     bf16_volume_is_safe,
+    init_lineage,
     learning_rate,
     load_checkpoint,
     parse_stages,
@@ -281,6 +282,43 @@ def test_init_weights_start_a_new_run_from_a_file(tmp_path: Path) -> None:
     save_weights(other, start.state_dict(), meta('acvnet'))
     with pytest.raises(WeightsError, match=r'other\.safetensors'):
         train(_cfg(tmp_path / 'bad', val_pairs=0, init_weights=str(other)), model=ToyStereo())
+
+
+@pytest.mark.parametrize('old_checkpoint', [False, True])
+def test_fine_tunes_count_the_steps_behind_their_init_weights(tmp_path: Path,
+                                                               old_checkpoint: bool) -> None:
+    from acv_core.weights import WeightsMetadata, save_weights
+
+    init = tmp_path / 'init.safetensors'
+    save_weights(init, ToyStereo(), WeightsMetadata(
+        'acvnet_fast', 64, 'test', 'synthetic-step40',
+        {'iterations': '10', 'samples': '40', 'total_iterations': '40', 'total_samples': '160'}))
+    run = tmp_path / 'run'
+    cfg = _cfg(run, init_weights=str(init))
+    train(dataclasses.replace(cfg, stop_at_step=1), model=ToyStereo())  # before any validation
+    ckpt = load_checkpoint(run / 'last.pt')
+    assert ckpt['lineage'] == [40, 160, 'synthetic-step40']
+    if old_checkpoint:  # written before lineages: read again from the init file
+        del ckpt['lineage']
+        torch.save(ckpt, run / 'last.pt')
+    else:  # the checkpoint carries the lineage: the init file is not needed to resume
+        init.unlink()
+    result = train(cfg, model=ToyStereo())
+    step = result.best['step']
+    _weights, metadata = load_weights(run / 'best.safetensors', variant='acvnet_fast')
+    assert metadata is not None and step > 1
+    assert metadata.version == f'synthetic-step{40 + step}'
+    assert metadata.extra['iterations'] == str(step)
+    assert metadata.extra['total_iterations'] == str(40 + step)
+    assert metadata.extra['total_samples'] == str(160 + 2 * step)  # 1 x 2 samples a step
+    assert metadata.extra['init_version'] == 'synthetic-step40'
+    # The next fine-tune counts from these totals; a file without them, from its own.
+    assert init_lineage(run / 'best.safetensors') == (40 + step, 160 + 2 * step,
+                                                      metadata.version)
+    plain = tmp_path / 'plain.safetensors'
+    save_weights(plain, ToyStereo(), WeightsMetadata('acvnet_fast', 64, 'test', 'v',
+                                                     {'iterations': '7', 'samples': '28'}))
+    assert init_lineage(plain) == (7, 28, 'v')
 
 
 def test_resume_refuses_other_settings(tmp_path: Path) -> None:
