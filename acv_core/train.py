@@ -23,8 +23,9 @@ the compute at hand:
   ``torch.load(weights_only=True)``.
 * Periodic validation on the fixed held-out set (:func:`acv_core.synthetic.validation_set`)
   that logs EPE/D1/bad-N of d and the EPE of d_att, so the refinement's contribution is
-  visible; the best model is written as ``best.safetensors`` with the recipe and the
-  validation figures in its metadata. A run started from ``--init-weights`` counts the
+  visible; the best model (lowest EPE of d, or the figure ``--best-metric`` names) is
+  written as ``best.safetensors`` with the recipe and the validation figures in its
+  metadata. A run started from ``--init-weights`` counts the
   steps and samples behind those weights too (``total_iterations``, ``total_samples``; the
   version ``synthetic-step<N>`` names the total), so fine-tunes never look younger than
   what they started from. A CSV log (``log.csv``) and a tqdm progress bar.
@@ -113,6 +114,8 @@ LR_DECAY = 0.5
 ADAM_BETAS = (0.9, 0.999)
 CHECKPOINT_NAME = 'last.pt'
 BEST_WEIGHTS_NAME = 'best.safetensors'
+#: Validation figures that can pick the best weights (lower is better for each).
+BEST_METRICS = ('epe', 'd1', 'bad1', 'bad2', 'bad3')
 LOG_NAME = 'log.csv'
 CHECKPOINT_FORMAT = 1
 #: Largest per-sample 1/2-resolution volume (hypotheses x H/2 x W/2) whose bf16 backward
@@ -186,6 +189,7 @@ class TrainConfig:
     validate_every: int = 100
     val_pairs: int = 16
     val_size: tuple[int, int] = (256, 512)
+    best_metric: str = 'epe'
     log_every: int = 10
     stop_at_step: int | None = None
     time_limit_minutes: float | None = None
@@ -222,6 +226,9 @@ class TrainConfig:
             raise InputError(f'decay stages: unknown kind(s) {unknown}; expected {STAGE_KINDS}')
         if self.val_pairs < 0 or self.validate_every < 1:
             raise InputError('val-pairs must be >= 0 and validate-every >= 1')
+        if self.best_metric not in BEST_METRICS:
+            raise InputError(f'best metric: expected one of {", ".join(BEST_METRICS)}, '
+                             f'got {self.best_metric!r}')
 
 
 # --------------------------------------------------------------------------------------
@@ -778,7 +785,7 @@ def train(cfg: TrainConfig, *, model: nn.Module | None = None) -> TrainResult:
     step = samples = 0
     optimizer_stage = -1
     optimizer_state: Any = None
-    best: dict[str, Any] = {'val_epe': math.inf, 'step': -1}
+    best: dict[str, Any] = {'step': -1}
     resumed = ckpt_path.exists()
     if resumed:
         state = load_checkpoint(ckpt_path)
@@ -841,10 +848,12 @@ def train(cfg: TrainConfig, *, model: nn.Module | None = None) -> TrainResult:
         last_val = figures
         assert logger is not None
         logger.write({'time': _now(), 'step': step, 'stage': kind, **figures})
-        epe = figures.get('val_epe')
-        if kind != 'attention' and epe is not None and epe < best['val_epe']:
-            best = {'val_epe': float(epe), 'step': step,
-                    **{k: float(v) for k, v in figures.items()}}
+        # The criterion may change when a run resumes: compare on the figure it names,
+        # which every best entry holds.
+        key = f'val_{cfg.best_metric}'
+        value = figures.get(key)
+        if kind != 'attention' and value is not None and value < best.get(key, math.inf):
+            best = {'step': step, **{k: float(v) for k, v in figures.items()}}
             from acv_core.weights import save_weights
 
             save_weights(run_dir / BEST_WEIGHTS_NAME, _unwrap(net),
@@ -988,6 +997,9 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
                         help='checkpoint interval (default: %(default)s)')
     parser.add_argument('--validate-every', type=int, default=d.validate_every,
                         help='steps between validations (default: %(default)s)')
+    parser.add_argument('--best-metric', choices=BEST_METRICS, default=d.best_metric,
+                        help='validation figure of d that picks best.safetensors, lower is '
+                             'better; may change when a run resumes (default: %(default)s)')
     parser.add_argument('--val-pairs', type=int, default=d.val_pairs,
                         help='held-out synthetic validation pairs (default: %(default)s)')
     parser.add_argument('--val-size', type=parse_size, default='x'.join(map(str, d.val_size)),
@@ -1018,7 +1030,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         device=args.device, precision=args.precision,
         threads=args.threads, checkpoint_minutes=args.checkpoint_minutes,
         validate_every=args.validate_every, val_pairs=args.val_pairs, val_size=val_size,
-        log_every=args.log_every, stop_at_step=args.stop_at_step,
+        best_metric=args.best_metric, log_every=args.log_every, stop_at_step=args.stop_at_step,
         time_limit_minutes=args.time_limit, progress=not args.no_progress)
 
 
@@ -1050,13 +1062,15 @@ def run(args: argparse.Namespace) -> int:
     if args.export_best is not None:
         extra = export_best(Path(args.run_dir), Path(args.export_best))
         print(f'wrote {args.export_best} (step {extra.get("iterations", "?")}, val EPE '
-              f'{extra.get("val_epe", "?")}, val EPE d_att {extra.get("val_epe_att", "?")})')
+              f'{extra.get("val_epe", "?")}, bad-3 {extra.get("val_bad3", "?")} %, val EPE '
+              f'd_att {extra.get("val_epe_att", "?")})')
         return 0
     cfg = config_from_args(args)
     result = train(cfg)
     if _distributed()[0] == 0:
         state = 'finished' if result.finished else 'stopped (resume with the same command)'
         print(f'{state} at step {result.step}/{cfg.total_steps()} ({result.samples} samples, '
-              f'{result.precision}); best val EPE {result.best.get("val_epe")} at step '
-              f'{result.best.get("step")}; run dir {cfg.run_dir}')
+              f'{result.precision}); best val {cfg.best_metric} '
+              f'{result.best.get("val_" + cfg.best_metric)} at step {result.best.get("step")}'
+              f'; run dir {cfg.run_dir}')
     return 0

@@ -321,6 +321,36 @@ def test_fine_tunes_count_the_steps_behind_their_init_weights(tmp_path: Path,
     assert init_lineage(plain) == (7, 28, 'v')
 
 
+def test_best_metric_picks_the_best_weights_and_may_change_on_resume(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    calls: list[tuple[int, str]] = []
+    # EPE falls while bad-3 rises after the second validation of d.
+    script = [(9.0, 60.0), (8.0, 40.0), (7.0, 50.0), (6.0, 55.0), (5.0, 45.0)]
+
+    def scripted(_net: nn.Module, _pairs: object, *, stage: str,
+                 **_kw: object) -> dict[str, float]:
+        calls.append((stage, len(calls)))
+        epe, bad3 = script[min(len(calls) - 1, len(script) - 1)]
+        return {'val_epe': epe, 'val_d1': bad3, 'val_bad1': bad3, 'val_bad2': bad3,
+                'val_bad3': bad3, 'val_epe_att': epe}
+
+    monkeypatch.setattr(train_mod, 'validate', scripted)
+    cfg = _cfg(tmp_path, best_metric='bad3', validate_every=1)
+    first = train(dataclasses.replace(cfg, stop_at_step=4), model=ToyStereo())
+    d_figures = [script[i] for stage, i in calls if stage != 'attention']
+    assert len(d_figures) >= 2, calls  # steps 3 and 4 validate d
+    assert first.best['val_bad3'] == min(b for _e, b in d_figures)
+    # Resumed under EPE: the stored best is compared on its EPE, later lower EPEs win.
+    final = train(dataclasses.replace(cfg, best_metric='epe'), model=ToyStereo())
+    d_figures = [script[min(i, len(script) - 1)] for stage, i in calls if stage != 'attention']
+    assert final.best['val_epe'] == min(e for e, _b in d_figures) == 5.0
+    _weights, metadata = load_weights(tmp_path / 'best.safetensors', variant='acvnet_fast')
+    assert metadata is not None and float(metadata.extra['val_epe']) == 5.0
+    assert metadata.extra['iterations'] == str(final.best['step'])
+    with pytest.raises(InputError, match='best metric'):
+        train(dataclasses.replace(cfg, best_metric='speed'), model=ToyStereo())
+
+
 def test_resume_refuses_other_settings(tmp_path: Path) -> None:
     train(_cfg(tmp_path, stop_at_step=1, val_pairs=0), model=ToyStereo())
     with pytest.raises(InputError, match='differs in batch_size'):
