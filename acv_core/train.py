@@ -25,7 +25,8 @@ the compute at hand:
   that logs EPE/D1/bad-N of d and the EPE of d_att, so the refinement's contribution is
   visible; the best model (lowest EPE of d, or the figure ``--best-metric`` names) is
   written as ``best.safetensors`` with the recipe and the validation figures in its
-  metadata. A run started from ``--init-weights`` counts the
+  metadata. With ``--ema DECAY`` an exponential moving average of the weights is what is
+  validated and kept. A run started from ``--init-weights`` counts the
   steps and samples behind those weights too (``total_iterations``, ``total_samples``; the
   version ``synthetic-step<N>`` names the total), so fine-tunes never look younger than
   what they started from. A CSV log (``log.csv``) and a tqdm progress bar.
@@ -66,6 +67,7 @@ import torch.distributed as dist
 import torch.nn.functional as F
 from numpy.typing import NDArray
 from torch import Tensor, nn
+from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
 from acv_core import __version__
 from acv_core.blocks import StereoNetwork
@@ -190,6 +192,7 @@ class TrainConfig:
     val_pairs: int = 16
     val_size: tuple[int, int] = (256, 512)
     best_metric: str = 'epe'
+    ema_decay: float = 0.0
     log_every: int = 10
     stop_at_step: int | None = None
     time_limit_minutes: float | None = None
@@ -226,6 +229,8 @@ class TrainConfig:
             raise InputError(f'decay stages: unknown kind(s) {unknown}; expected {STAGE_KINDS}')
         if self.val_pairs < 0 or self.validate_every < 1:
             raise InputError('val-pairs must be >= 0 and validate-every >= 1')
+        if not 0.0 <= self.ema_decay < 1.0:
+            raise InputError(f'ema decay must be in [0, 1), got {self.ema_decay}')
         if self.best_metric not in BEST_METRICS:
             raise InputError(f'best metric: expected one of {", ".join(BEST_METRICS)}, '
                              f'got {self.best_metric!r}')
@@ -782,6 +787,14 @@ def train(cfg: TrainConfig, *, model: nn.Module | None = None) -> TrainResult:
         load_state_dict_strict(model, init_state, source=cfg.init_weights)
         lineage = init_lineage(cfg.init_weights)
     model.to(device)
+    # An exponential moving average of the weights (parameters and BatchNorm statistics)
+    # smooths the step-to-step noise of small batches; when on, it is what validation scores
+    # and best.safetensors holds. It never feeds back into training, so it may be switched
+    # on or off when a run resumes (it then starts from the weights of that moment).
+    ema = None
+    if cfg.ema_decay > 0 and main:
+        average = get_ema_multi_avg_fn(cfg.ema_decay)  # type: ignore[no-untyped-call]
+        ema = AveragedModel(model, multi_avg_fn=average, use_buffers=True)
     step = samples = 0
     optimizer_stage = -1
     optimizer_state: Any = None
@@ -798,6 +811,8 @@ def train(cfg: TrainConfig, *, model: nn.Module | None = None) -> TrainResult:
         optimizer_stage, optimizer_state = int(state['optimizer_stage']), state['optimizer']
         best = dict(state['best'])
         _set_rng_state(state['rng'])
+        if ema is not None and state.get('ema') is not None:
+            ema.load_state_dict(state['ema'])
         if 'lineage' in state:
             lineage = Lineage(*state['lineage'])
         elif cfg.init_weights is not None and Path(cfg.init_weights).is_file():
@@ -837,13 +852,15 @@ def train(cfg: TrainConfig, *, model: nn.Module | None = None) -> TrainResult:
             'samples': samples, 'optimizer_stage': current_stage,
             'model': _unwrap(net).state_dict(), 'optimizer': optimizer.state_dict(),
             'best': best, 'rng': _rng_state(), 'lineage': list(lineage),
+            'ema': None if ema is None else ema.state_dict(),
         }, ckpt_path)
 
     def run_validation(kind: str) -> None:
         nonlocal best, last_val
         if not main or not val_pairs:
             return
-        figures = validate(net, val_pairs, device=device, autocast=autocast, stage=kind,
+        scored = _unwrap(net) if ema is None else ema.module
+        figures = validate(scored, val_pairs, device=device, autocast=autocast, stage=kind,
                            max_disparity_px=cfg.max_disparity_px)
         last_val = figures
         assert logger is not None
@@ -856,7 +873,7 @@ def train(cfg: TrainConfig, *, model: nn.Module | None = None) -> TrainResult:
             best = {'step': step, **{k: float(v) for k, v in figures.items()}}
             from acv_core.weights import save_weights
 
-            save_weights(run_dir / BEST_WEIGHTS_NAME, _unwrap(net),
+            save_weights(run_dir / BEST_WEIGHTS_NAME, scored,
                          _metadata(cfg, step=step, samples=samples, stage=kind,
                                    figures=figures, precision=precision, lineage=lineage))
         if progress is not None:
@@ -903,6 +920,8 @@ def train(cfg: TrainConfig, *, model: nn.Module | None = None) -> TrainResult:
                 for key, value in parts.items():
                     parts_sum[key] = parts_sum.get(key, 0.0) + value / cfg.accumulate
             optimizer.step()
+            if ema is not None:
+                ema.update_parameters(_unwrap(net))
             step += 1
             samples += per_step
             window.append({'loss': loss_sum, **parts_sum})
@@ -1000,6 +1019,10 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--best-metric', choices=BEST_METRICS, default=d.best_metric,
                         help='validation figure of d that picks best.safetensors, lower is '
                              'better; may change when a run resumes (default: %(default)s)')
+    parser.add_argument('--ema', type=float, default=d.ema_decay, metavar='DECAY',
+                        help='validate and keep as best an exponential moving average of the '
+                             'weights with this decay per step, e.g. 0.99; 0 = off; may change '
+                             'when a run resumes (default: %(default)s)')
     parser.add_argument('--val-pairs', type=int, default=d.val_pairs,
                         help='held-out synthetic validation pairs (default: %(default)s)')
     parser.add_argument('--val-size', type=parse_size, default='x'.join(map(str, d.val_size)),
@@ -1030,7 +1053,8 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         device=args.device, precision=args.precision,
         threads=args.threads, checkpoint_minutes=args.checkpoint_minutes,
         validate_every=args.validate_every, val_pairs=args.val_pairs, val_size=val_size,
-        best_metric=args.best_metric, log_every=args.log_every, stop_at_step=args.stop_at_step,
+        best_metric=args.best_metric, ema_decay=args.ema, log_every=args.log_every,
+        stop_at_step=args.stop_at_step,
         time_limit_minutes=args.time_limit, progress=not args.no_progress)
 
 

@@ -351,6 +351,43 @@ def test_best_metric_picks_the_best_weights_and_may_change_on_resume(
         train(dataclasses.replace(cfg, best_metric='speed'), model=ToyStereo())
 
 
+def test_ema_averages_the_trajectory_without_changing_it(tmp_path: Path) -> None:
+    decay = 0.6
+    # The raw weights after each step, from a run without EMA resumed step by step.
+    raw: list[dict[str, Tensor]] = []
+    for k in range(1, 7):
+        torch.manual_seed(1)  # the initial weights (resumes load theirs from the checkpoint)
+        train(_cfg(tmp_path / 'raw', val_pairs=0, stop_at_step=k), model=ToyStereo())
+        raw.append(load_checkpoint(tmp_path / 'raw' / 'last.pt')['model'])
+    # EMA switched on when the run resumes after step 2: it starts from step 3's weights.
+    cfg = _cfg(tmp_path / 'ema', validate_every=6)
+    torch.manual_seed(1)
+    train(dataclasses.replace(cfg, stop_at_step=2), model=ToyStereo())
+    result = train(dataclasses.replace(cfg, ema_decay=decay), model=ToyStereo())
+    ckpt = load_checkpoint(tmp_path / 'ema' / 'last.pt')
+    assert result.finished and int(ckpt['ema']['n_averaged']) == 4
+    expected = {k: v.clone() for k, v in raw[2].items()}
+    for weights in raw[3:]:
+        for key, value in weights.items():
+            if value.is_floating_point():
+                expected[key] = decay * expected[key] + (1 - decay) * value
+    for key, value in ckpt['model'].items():  # training itself is unchanged
+        torch.testing.assert_close(value, raw[-1][key], rtol=0, atol=0, msg=key)
+    moved = 0
+    for key, value in expected.items():
+        if value.is_floating_point():
+            torch.testing.assert_close(ckpt['ema']['module.' + key], value, msg=key)
+            moved += not torch.allclose(value, raw[-1][key])
+    assert moved > 0
+    # The one validation of d (step 6) scored the average, and best.safetensors holds it.
+    best, _meta = load_weights(tmp_path / 'ema' / 'best.safetensors', variant='acvnet_fast')
+    for key, value in expected.items():
+        if value.is_floating_point():
+            torch.testing.assert_close(best[key], value, msg=key)
+    with pytest.raises(InputError, match='ema decay'):
+        train(dataclasses.replace(cfg, ema_decay=1.0), model=ToyStereo())
+
+
 def test_resume_refuses_other_settings(tmp_path: Path) -> None:
     train(_cfg(tmp_path, stop_at_step=1, val_pairs=0), model=ToyStereo())
     with pytest.raises(InputError, match='differs in batch_size'):
