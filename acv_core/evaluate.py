@@ -345,6 +345,8 @@ def _range_label(low: float, high: float) -> str:
 def format_range_table(scores: Sequence[MethodScore]) -> str:
     """A Markdown table of EPE / bad-3 by ground-truth disparity range (``evaluate`` with
     ``range_edges``), with each range's share of the scored pixels; empty ranges show -."""
+    if not scores or not scores[0].ranges:
+        raise InputError('no scores by range: evaluate with range_edges')
     ranges = scores[0].ranges
     total = max(1, sum(r.pixels for r in ranges))
     lines = ['EPE (px) / bad-3 (%) by ground-truth disparity', '',

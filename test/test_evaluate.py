@@ -172,8 +172,11 @@ def test_evaluate_by_ground_truth_range() -> None:
     assert '| method | 0-10 px | 10-50 px | 50-80 px | > 80 px |' in table
     assert '| share of pixels | 50.0 % | 25.0 % | 0.0 % | 25.0 % |' in table
     assert '| m | 1.50 / 0.0 | 4.00 / 100.0 | - | 8.00 / 100.0 |' in table
-    # Without edges, no ranges.
-    assert evaluate([pair], {'m': lambda p: p.disparity})[0].ranges == ()
+    # Without edges, no ranges (and no table of them).
+    plain = evaluate([pair], {'m': lambda p: p.disparity})
+    assert plain[0].ranges == ()
+    with pytest.raises(InputError, match='range_edges'):
+        format_range_table(plain)
 
 
 def test_parse_ranges() -> None:
