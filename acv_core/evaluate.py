@@ -301,6 +301,9 @@ def evaluate(pairs: Sequence[EvalPair], methods: dict[str, Method], *,
         raise InputError('no pairs to evaluate')
     edges = [0.0, *(float(e) for e in range_edges), math.inf] if range_edges else []
     gt = np.concatenate([p.disparity.ravel() for p in pairs])
+    valid = int((np.isfinite(gt) & (gt > 0)).sum())
+    inside = [(low, high, np.isfinite(gt) & (gt > low) & (gt <= high))
+              for low, high in itertools.pairwise(edges)]
     scores = []
     for name, method in methods.items():
         preds = []
@@ -314,12 +317,10 @@ def evaluate(pairs: Sequence[EvalPair], methods: dict[str, Method], *,
         elapsed_ms = (time.perf_counter() - start) * 1000.0 / len(pairs)
         pred_all = np.concatenate(preds)
         metrics = disparity_metrics(pred_all, gt)
-        valid = int((np.isfinite(gt) & (gt > 0)).sum())
         ranges = []
-        for low, high in itertools.pairwise(edges):
-            inside = np.isfinite(gt) & (gt > low) & (gt <= high)
-            part = disparity_metrics(pred_all, gt, inside)
-            ranges.append(RangeScore(low, high, int(inside.sum()),
+        for low, high, mask in inside:
+            part = disparity_metrics(pred_all, gt, mask)
+            ranges.append(RangeScore(low, high, int(mask.sum()),
                                      {k: part[k] for k in METRIC_KEYS}))
         scores.append(MethodScore(name, {k: metrics[k] for k in METRIC_KEYS}, elapsed_ms, valid,
                                   tuple(ranges)))

@@ -92,8 +92,8 @@ __all__ = [
     'TrainConfig',
     'bf16_volume_is_safe',
     'configure_parser',
-    'init_lineage',
     'learning_rate',
+    'lineage_of',
     'parse_stages',
     'probe_bf16_backward',
     'resolve_training_precision',
@@ -682,12 +682,10 @@ class Lineage(NamedTuple):
     version: str | None = None
 
 
-def init_lineage(path: str | os.PathLike[str]) -> Lineage:
-    """The lineage of an ``--init-weights`` file from its metadata: its ``total_iterations``
-    / ``total_samples`` where written, else its own ``iterations`` / ``samples``."""
-    from acv_core.weights import load_weights
-
-    _state, metadata = load_weights(path, variant=_read_variant(Path(path)))
+def lineage_of(metadata: Any) -> Lineage:
+    """The lineage of ``--init-weights`` from their :class:`~acv_core.weights.WeightsMetadata`
+    (or None): its ``total_iterations`` / ``total_samples`` where written, else its own
+    ``iterations`` / ``samples``."""
     if metadata is None:
         return Lineage()
     extra = metadata.extra
@@ -783,9 +781,9 @@ def train(cfg: TrainConfig, *, model: nn.Module | None = None) -> TrainResult:
     if cfg.init_weights is not None and not ckpt_path.exists():
         from acv_core.weights import load_state_dict_strict, load_weights
 
-        init_state, _meta = load_weights(cfg.init_weights, variant=cfg.variant)
+        init_state, init_meta = load_weights(cfg.init_weights, variant=cfg.variant)
         load_state_dict_strict(model, init_state, source=cfg.init_weights)
-        lineage = init_lineage(cfg.init_weights)
+        lineage = lineage_of(init_meta)
     model.to(device)
     # An exponential moving average of the weights (parameters and BatchNorm statistics)
     # smooths the step-to-step noise of small batches; when on, it is what validation scores
@@ -816,7 +814,9 @@ def train(cfg: TrainConfig, *, model: nn.Module | None = None) -> TrainResult:
         if 'lineage' in state:
             lineage = Lineage(*state['lineage'])
         elif cfg.init_weights is not None and Path(cfg.init_weights).is_file():
-            lineage = init_lineage(cfg.init_weights)  # a checkpoint from before lineages
+            from acv_core.weights import load_weights  # a checkpoint from before lineages
+
+            lineage = lineage_of(load_weights(cfg.init_weights, variant=cfg.variant)[1])
     logger = _Logger(run_dir / LOG_NAME, resume_step=step if resumed else None) if main else None
     def autocast() -> contextlib.AbstractContextManager[Any]:
         if precision == 'bf16':

@@ -22,8 +22,8 @@ from acv_core.train import (
     SyntheticStereoDataset,
     TrainConfig,
     bf16_volume_is_safe,
-    init_lineage,
     learning_rate,
+    lineage_of,
     load_checkpoint,
     parse_stages,
     probe_bf16_backward,
@@ -313,12 +313,12 @@ def test_fine_tunes_count_the_steps_behind_their_init_weights(tmp_path: Path,
     assert metadata.extra['total_samples'] == str(160 + 2 * step)  # 1 x 2 samples a step
     assert metadata.extra['init_version'] == 'synthetic-step40'
     # The next fine-tune counts from these totals; a file without them, from its own.
-    assert init_lineage(run / 'best.safetensors') == (40 + step, 160 + 2 * step,
-                                                      metadata.version)
+    assert lineage_of(metadata) == (40 + step, 160 + 2 * step, metadata.version)
     plain = tmp_path / 'plain.safetensors'
     save_weights(plain, ToyStereo(), WeightsMetadata('acvnet_fast', 64, 'test', 'v',
                                                      {'iterations': '7', 'samples': '28'}))
-    assert init_lineage(plain) == (7, 28, 'v')
+    assert lineage_of(load_weights(plain, variant='acvnet_fast')[1]) == (7, 28, 'v')
+    assert lineage_of(None) == (0, 0, None)
 
 
 def test_best_metric_picks_the_best_weights_and_may_change_on_resume(
