@@ -44,7 +44,7 @@ import numpy.typing as npt
 
 from acv_core.errors import InputError
 from acv_core.io_utils import colorize_disparity, read_disparity, read_image
-from acv_core.metrics import disparity_metrics
+from acv_core.metrics import disparity_metrics, valid_mask
 
 __all__ = [
     'DATASET_NAMES',
@@ -301,8 +301,8 @@ def evaluate(pairs: Sequence[EvalPair], methods: dict[str, Method], *,
         raise InputError('no pairs to evaluate')
     edges = [0.0, *(float(e) for e in range_edges), math.inf] if range_edges else []
     gt = np.concatenate([p.disparity.ravel() for p in pairs])
-    valid = int((np.isfinite(gt) & (gt > 0)).sum())
-    inside = [(low, high, np.isfinite(gt) & (gt > low) & (gt <= high))
+    valid = int(valid_mask(gt).sum())
+    inside = [(low, high, valid_mask(gt, (gt > low) & (gt <= high)))
               for low, high in itertools.pairwise(edges)]
     scores = []
     for name, method in methods.items():
@@ -522,6 +522,5 @@ def run(args: argparse.Namespace) -> int:
     if args.json is not None:
         args.json.write_text(json.dumps({
             'dataset': str(args.dataset), 'pairs': len(pairs),
-            'scores': [_score_json(s)
-                       for s in scores]}, indent=2) + '\n')
+            'scores': [_score_json(s) for s in scores]}, indent=2) + '\n')
     return 0

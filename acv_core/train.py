@@ -716,6 +716,7 @@ def _metadata(cfg: TrainConfig, *, step: int, samples: int, stage: str,
             {k: stage_loss_weights(cfg.variant, k) for k in STAGE_KINDS}),
         'precision': precision, 'seed': cfg.seed,
         'scene_max_disparity_px': cfg.scene_max_disparity_px,
+        'best_metric': cfg.best_metric, 'ema_decay': cfg.ema_decay,
         'init_weights': None if cfg.init_weights is None else Path(cfg.init_weights).name,
     }
     extra = {

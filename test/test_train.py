@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import signal
 from pathlib import Path
 
@@ -346,6 +347,7 @@ def test_best_metric_picks_the_best_weights_and_may_change_on_resume(
     assert final.best['val_epe'] == min(e for e, _b in d_figures) == 5.0
     _weights, metadata = load_weights(tmp_path / 'best.safetensors', variant='acvnet_fast')
     assert metadata is not None and float(metadata.extra['val_epe']) == 5.0
+    assert json.loads(metadata.extra['recipe'])['best_metric'] == 'epe'
     assert metadata.extra['iterations'] == str(final.best['step'])
     with pytest.raises(InputError, match='best metric'):
         train(dataclasses.replace(cfg, best_metric='speed'), model=ToyStereo())
@@ -384,6 +386,7 @@ def test_ema_averages_the_trajectory_without_changing_it(tmp_path: Path) -> None
     for key, value in expected.items():
         if value.is_floating_point():
             torch.testing.assert_close(best[key], value, msg=key)
+    assert _meta is not None and json.loads(_meta.extra['recipe'])['ema_decay'] == decay
     with pytest.raises(InputError, match='ema decay'):
         train(dataclasses.replace(cfg, ema_decay=1.0), model=ToyStereo())
 
