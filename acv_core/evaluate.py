@@ -61,6 +61,9 @@ __all__ = [
     'load_dataset',
     'parse_ranges',
     'parse_size',
+    'range_bounds',
+    'range_label',
+    'ranges_json',
     'run',
     'sgbm_disparity',
 ]
@@ -299,11 +302,10 @@ def evaluate(pairs: Sequence[EvalPair], methods: dict[str, Method], *,
     """
     if not pairs:
         raise InputError('no pairs to evaluate')
-    edges = [0.0, *(float(e) for e in range_edges), math.inf] if range_edges else []
     gt = np.concatenate([p.disparity.ravel() for p in pairs])
     valid = int(valid_mask(gt).sum())
     inside = [(low, high, valid_mask(gt, (gt > low) & (gt <= high)))
-              for low, high in itertools.pairwise(edges)]
+              for low, high in range_bounds(range_edges)]
     scores = []
     for name, method in methods.items():
         preds = []
@@ -339,8 +341,26 @@ def format_table(scores: Sequence[MethodScore], *, title: str) -> str:
     return '\n'.join(lines)
 
 
-def _range_label(low: float, high: float) -> str:
+def range_bounds(range_edges: Sequence[float]) -> list[tuple[float, float]]:
+    """``(low, high]`` ground-truth ranges split at ``range_edges``: (0, e1], ..., (en, inf);
+    none for no edges."""
+    if not range_edges:
+        return []
+    return list(itertools.pairwise([0.0, *(float(e) for e in range_edges), math.inf]))
+
+
+def range_label(low: float, high: float) -> str:
+    """``'24-48 px'``, or ``'> 96 px'`` for the open end."""
     return f'> {low:g} px' if math.isinf(high) else f'{low:g}-{high:g} px'
+
+
+def ranges_json(ranges: Sequence[RangeScore]) -> list[dict[str, Any]]:
+    """Range scores for JSON, which has no NaN or infinity: an empty range's metrics and
+    the open end are null."""
+    return [{'low_px': r.low, 'high_px': None if math.isinf(r.high) else r.high,
+             'pixels': r.pixels,
+             **{k: (v if math.isfinite(v) else None) for k, v in r.metrics.items()}}
+            for r in ranges]
 
 
 def format_range_table(scores: Sequence[MethodScore]) -> str:
@@ -351,7 +371,7 @@ def format_range_table(scores: Sequence[MethodScore]) -> str:
     ranges = scores[0].ranges
     total = max(1, sum(r.pixels for r in ranges))
     lines = ['EPE (px) / bad-3 (%) by ground-truth disparity', '',
-             '| method | ' + ' | '.join(_range_label(r.low, r.high) for r in ranges) + ' |',
+             '| method | ' + ' | '.join(range_label(r.low, r.high) for r in ranges) + ' |',
              '|---|' + '---:|' * len(ranges),
              '| share of pixels | ' + ' | '.join(f'{100.0 * r.pixels / total:.1f} %'
                                                 for r in ranges) + ' |']
@@ -456,11 +476,7 @@ def _score_json(score: MethodScore) -> dict[str, Any]:
     out: dict[str, Any] = {'method': score.method, **score.metrics,
                            'ms_per_pair': score.ms_per_pair}
     if score.ranges:
-        # JSON has no NaN or infinity: an empty range's metrics and the open end are null.
-        out['ranges'] = [{'low_px': r.low, 'high_px': None if math.isinf(r.high) else r.high,
-                          'pixels': r.pixels,
-                          **{k: (v if math.isfinite(v) else None) for k, v in r.metrics.items()}}
-                         for r in score.ranges]
+        out['ranges'] = ranges_json(score.ranges)
     return out
 
 

@@ -22,6 +22,7 @@ from acv_core.errors import InputError
 __all__ = [
     'D1_ABSOLUTE_PX',
     'D1_RELATIVE',
+    'MetricSums',
     'bad_pixel_rate',
     'd1',
     'disparity_metrics',
@@ -112,3 +113,39 @@ def disparity_metrics(
         'bad2': bad_pixel_rate(pred, gt, 2.0, mask),
         'bad3': bad_pixel_rate(pred, gt, 3.0, mask),
     }
+
+
+class MetricSums:
+    """:func:`disparity_metrics` pooled over pixels that arrive in parts (frames of a bag).
+
+    Keeps counts only, so any number of frames can be added; ``metrics()`` equals
+    ``disparity_metrics`` of all the added parts concatenated.
+    """
+
+    def __init__(self) -> None:
+        self.pixels = 0
+        self._finite = 0
+        self._error_sum = 0.0
+        self._over = {'bad1': 0, 'bad2': 0, 'bad3': 0}
+        self._d1 = 0
+
+    def add(self, pred: ArrayLike, gt: ArrayLike, mask: ArrayLike | None = None) -> None:
+        err, true = _errors(pred, gt, mask)
+        finite = np.isfinite(err)
+        self.pixels += int(err.size)
+        self._finite += int(finite.sum())
+        self._error_sum += float(err[finite].sum())
+        for key, threshold in (('bad1', 1.0), ('bad2', 2.0), ('bad3', 3.0)):
+            self._over[key] += int((err > threshold).sum())
+        self._d1 += int(((err > D1_ABSOLUTE_PX) & (err > D1_RELATIVE * true)).sum())
+
+    def metrics(self) -> dict[str, float]:
+        """The keys of :func:`disparity_metrics`; ``nan`` while no valid pixel was added."""
+        if not self.pixels:
+            return dict.fromkeys(('epe', 'd1', 'bad1', 'bad2', 'bad3'), math.nan)
+        rate = 100.0 / self.pixels
+        return {
+            'epe': self._error_sum / self._finite if self._finite else math.nan,
+            'd1': self._d1 * rate,
+            **{key: count * rate for key, count in self._over.items()},
+        }

@@ -4,7 +4,9 @@ Frames are paired by header stamp. Pixels of the prediction that are marked inva
 (below the message's ``min_disparity``) count as missing: they are outliers in the rate
 metrics, excluded from the EPE, and reported as the density. Metrics come from
 :func:`acv_core.metrics.disparity_metrics` per frame and are averaged over frames; where
-the bag has ``/gt/non_occluded`` the same is reported over non-occluded pixels.
+the bag has ``/gt/non_occluded`` the same is reported over non-occluded pixels. With
+``range_edges`` the metrics are also given by ground-truth disparity range, pooled over the
+pixels of every frame (a frame may hold none of a range).
 """
 
 from __future__ import annotations
@@ -21,7 +23,8 @@ from typing import Any
 
 import numpy as np
 
-from acv_core.metrics import disparity_metrics, valid_mask
+from acv_core.evaluate import RangeScore, parse_ranges, range_bounds, range_label, ranges_json
+from acv_core.metrics import MetricSums, disparity_metrics, valid_mask
 from acv_ros.bag_io import BagError, BagReader
 from acv_ros.conversions import image_to_array, stamp_to_ns
 
@@ -73,15 +76,20 @@ class EvalReport:
     metrics_noc: dict[str, float] = field(default_factory=dict)
     density: float = math.nan
     per_frame: list[dict[str, float]] = field(default_factory=list)
+    #: By ground-truth disparity range, pooled over all frames' pixels (``range_edges``).
+    ranges: tuple[RangeScore, ...] = ()
 
     def as_dict(self) -> dict[str, Any]:
-        return {
+        data: dict[str, Any] = {
             'frames': self.frames,
             'frames_without_gt': self.missing_gt,
             'density': self.density,
             'all': self.metrics,
             'noc': self.metrics_noc,
         }
+        if self.ranges:
+            data['ranges'] = ranges_json(self.ranges)
+        return data
 
     def format(self) -> str:
         def row(name: str, values: dict[str, float]) -> str:
@@ -95,6 +103,14 @@ class EvalReport:
         lines.append(row('all', self.metrics))
         if self.metrics_noc:
             lines.append(row('noc', self.metrics_noc))
+        if self.ranges:
+            total = max(1, sum(r.pixels for r in self.ranges))
+            lines.append('by ground-truth disparity, pixels of all frames together:')
+            for r in self.ranges:
+                share = f'{range_label(r.low, r.high):>12} {100.0 * r.pixels / total:5.1f} %'
+                lines.append(f'  {share}  ' + (
+                    f'EPE {r.metrics["epe"]:.3f} px  bad3 {r.metrics["bad3"]:.2f} %'
+                    if r.pixels else 'no pixels'))
         return '\n'.join(lines)
 
 
@@ -109,8 +125,9 @@ def _mean(rows: list[dict[str, float]]) -> dict[str, float]:
 class _Scorer:
     """Scores frames as soon as their prediction, truth (and mask, if any) are all read."""
 
-    def __init__(self, has_noc: bool) -> None:
+    def __init__(self, has_noc: bool, range_edges: tuple[float, ...] = ()) -> None:
         self.has_noc = has_noc
+        self.by_range = [(low, high, MetricSums()) for low, high in range_bounds(range_edges)]
         self.pending: dict[int, dict[str, np.ndarray]] = {}
         self.rows: list[dict[str, float]] = []
         self.rows_noc: list[dict[str, float]] = []
@@ -132,6 +149,8 @@ class _Scorer:
             )
         row = disparity_metrics(pred, gt)
         self.rows.append(row)
+        for low, high, sums in self.by_range:
+            sums.add(pred, gt, (gt > low) & (gt <= high))
         valid = valid_mask(gt)
         if valid.any():
             self.densities.append(100.0 * float(np.isfinite(pred[valid]).mean()))
@@ -171,11 +190,14 @@ def evaluate_bag(
     disparity_topic: str = '/disparity',
     gt_topic: str = '/gt/disparity',
     noc_topic: str = '/gt/non_occluded',
+    range_edges: tuple[float, ...] = (),
 ) -> EvalReport:
     """Score every ``disparity_topic`` frame that has a ground-truth frame of the same stamp.
 
     The ground truth is read from ``gt_path`` when given (e.g. the sample bag that was
     processed), else from the same bag. Frames are scored as soon as both halves are read.
+    ``range_edges`` (increasing, px) adds the metrics by ground-truth range (0, e1], ...,
+    (en, inf), pooled over all frames.
     """
     truth_kinds = {gt_topic: 'gt', noc_topic: 'noc'}
     with ExitStack() as stack:
@@ -189,7 +211,7 @@ def evaluate_bag(
             truth = stack.enter_context(BagReader(gt_path))
             truth.require_topics([gt_topic])
             streams = [_stream(bag, {disparity_topic: 'pred'}), _stream(truth, truth_kinds)]
-        scorer = _Scorer(noc_topic in truth.topics)
+        scorer = _Scorer(noc_topic in truth.topics, range_edges)
         # Both bags hold the frames in the same order: merging by stamp keeps few waiting.
         for stamp, kind, values in heapq.merge(*streams, key=lambda item: item[0]):
             scorer.add(stamp, kind, values)
@@ -200,6 +222,8 @@ def evaluate_bag(
     report.metrics = _mean(scorer.rows)
     report.metrics_noc = _mean(scorer.rows_noc) if scorer.rows_noc else {}
     report.density = float(np.mean(scorer.densities)) if scorer.densities else math.nan
+    report.ranges = tuple(RangeScore(low, high, sums.pixels, sums.metrics())
+                          for low, high, sums in scorer.by_range)
     return report
 
 
@@ -210,13 +234,17 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--disparity-topic', default='/disparity', metavar='TOPIC')
     parser.add_argument('--gt-topic', default='/gt/disparity', metavar='TOPIC')
     parser.add_argument('--noc-topic', default='/gt/non_occluded', metavar='TOPIC')
+    parser.add_argument('--ranges', type=parse_ranges, default=(), metavar='PX,PX,...',
+                        help='also score by ground-truth disparity range, split at these '
+                             'values (e.g. 24,48,96: 0-24, 24-48, 48-96, > 96 px)')
     parser.add_argument('--json', action='store_true', help='print the report as JSON')
     parser.add_argument('--per-frame', action='store_true', help='also list every frame')
 
 
 def run(args: argparse.Namespace) -> int:
     report = evaluate_bag(args.bag, gt_path=args.gt_bag, disparity_topic=args.disparity_topic,
-                          gt_topic=args.gt_topic, noc_topic=args.noc_topic)
+                          gt_topic=args.gt_topic, noc_topic=args.noc_topic,
+                          range_edges=args.ranges)
     if args.json:
         data = report.as_dict()
         if args.per_frame:

@@ -136,3 +136,33 @@ def test_float_image_decoding(tmp_path):
     msg.image.encoding = 'mono8'
     with pytest.raises(BagError, match='32FC1'):
         float_image_to_array(msg.image)
+
+
+def test_ranges_pool_pixels_of_all_frames(tmp_path, capsys):
+    near = _gt()  # 20 px everywhere
+    far = np.full_like(near, 50.0)
+    far[:, :20] = 100.0
+    # Frame 1: every 20 px pixel off by 4; frame 2: 50 px exact, 100 px off by 1.
+    frames = [(NS, near + 4.0, near), (2 * NS, np.where(far > 60, far + 1.0, far), far)]
+    report = evaluate_bag(_write(tmp_path / 'bag', frames), range_edges=(24.0, 64.0))
+    assert [(r.low, r.high, r.pixels) for r in report.ranges] == [
+        (0.0, 24.0, 1280), (24.0, 64.0, 640), (64.0, math.inf, 640)]
+    low, middle, high = (r.metrics for r in report.ranges)
+    assert low['epe'] == pytest.approx(4.0) and low['bad3'] == pytest.approx(100.0)
+    assert middle['epe'] == pytest.approx(0.0) and middle['bad1'] == pytest.approx(0.0)
+    assert high['epe'] == pytest.approx(1.0) and high['bad1'] == pytest.approx(0.0)
+    # Frame-averaged overall EPE: (4 + 0.5) / 2.
+    assert report.metrics['epe'] == pytest.approx(2.25)
+    bag = tmp_path / 'bag'
+    assert main(['eval', str(bag), '--ranges', '24,64,200', '--json']) == 0
+    data = json.loads(capsys.readouterr().out)
+    assert [r['high_px'] for r in data['ranges']] == [24.0, 64.0, 200.0, None]
+    assert data['ranges'][3]['pixels'] == 0 and data['ranges'][3]['epe'] is None
+    assert data['ranges'][2]['epe'] == pytest.approx(1.0)
+    assert main(['eval', str(bag), '--ranges', '24,64']) == 0
+    out = capsys.readouterr().out
+    assert '0-24 px  50.0 %  EPE 4.000 px  bad3 100.00 %' in out
+    assert '> 64 px  25.0 %  EPE 1.000 px' in out
+    with pytest.raises(SystemExit):
+        main(['eval', str(bag), '--ranges', '64,24'])
+    assert 'increasing positive disparities' in capsys.readouterr().err

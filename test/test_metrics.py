@@ -8,7 +8,14 @@ import numpy as np
 import pytest
 
 from acv_core.errors import InputError
-from acv_core.metrics import bad_pixel_rate, d1, disparity_metrics, epe, valid_mask
+from acv_core.metrics import (
+    MetricSums,
+    bad_pixel_rate,
+    d1,
+    disparity_metrics,
+    epe,
+    valid_mask,
+)
 
 # Ground truth with two invalid pixels (0 = no measurement, nan) and six valid ones.
 GT = np.array(
@@ -100,3 +107,26 @@ def test_shape_mismatch_raises() -> None:
 def test_negative_threshold_raises() -> None:
     with pytest.raises(InputError, match='threshold_px'):
         bad_pixel_rate(PRED, GT, -1.0)
+
+
+def test_metric_sums_pool_parts_like_one_array() -> None:
+    rng = np.random.default_rng(3)
+    preds, gts, masks = [], [], []
+    sums = MetricSums()
+    assert all(math.isnan(v) for v in sums.metrics().values())
+    for size in (50, 1, 200):
+        gt = rng.uniform(0.0, 80.0, size)
+        gt[rng.random(size) < 0.2] = np.nan  # unknown truth
+        pred = gt + rng.normal(0.0, 3.0, size)
+        pred[rng.random(size) < 0.1] = np.inf  # missing predictions: outliers, not in EPE
+        mask = rng.random(size) < 0.8
+        sums.add(pred, gt, mask)
+        preds.append(pred)
+        gts.append(gt)
+        masks.append(mask)
+    expected = disparity_metrics(np.concatenate(preds), np.concatenate(gts),
+                                 np.concatenate(masks))
+    assert sums.pixels == int(valid_mask(np.concatenate(gts), np.concatenate(masks)).sum())
+    assert list(sums.metrics()) == list(expected)
+    for key, value in expected.items():
+        assert sums.metrics()[key] == pytest.approx(value, rel=1e-12), key
