@@ -17,7 +17,7 @@ from __future__ import annotations
 import os
 import re
 from pathlib import Path
-from typing import cast
+from typing import Any, cast
 
 import cv2
 import numpy as np
@@ -32,6 +32,7 @@ __all__ = [
     'read_disparity',
     'read_image',
     'read_pfm',
+    'without_png_colour_profile',
     'write_color',
     'write_disparity',
     'write_pfm',
@@ -55,12 +56,52 @@ def _suffix(path: Path, allowed: tuple[str, ...], what: str) -> str:
     return suffix
 
 
+_PNG_SIGNATURE = b'\x89PNG\r\n\x1a\n'
+
+
+def without_png_colour_profile(data: bytes) -> bytes:
+    """``data`` without its iCCP chunks if it is a PNG (else unchanged).
+
+    Nothing here applies colour profiles (OpenCV ignores them too), and OpenCV's libpng
+    prints a warning for each malformed one (scikit-image's ``page.png``, many phone and
+    editor exports): dropping the chunk keeps the pixels and silences it.
+    """
+    if not data.startswith(_PNG_SIGNATURE):
+        return data
+    kept = [_PNG_SIGNATURE]
+    pos = len(_PNG_SIGNATURE)
+    while pos + 8 <= len(data):
+        length = int.from_bytes(data[pos:pos + 4], 'big')
+        end = pos + 12 + length  # length, type, data, CRC
+        if data[pos + 4:pos + 8] != b'iCCP':
+            kept.append(data[pos:end])
+        pos = end
+    kept.append(data[pos:])
+    return b''.join(kept)
+
+
+DecodedImage = npt.NDArray[np.integer[Any] | np.floating[Any]]
+
+
+def _decode(file: Path) -> DecodedImage | None:
+    """``cv2.imread(file, IMREAD_UNCHANGED)`` without libpng's colour-profile warnings."""
+    try:
+        data = without_png_colour_profile(file.read_bytes())
+    except OSError as exc:
+        raise InputError(f'{file}: cannot read ({exc.strerror or exc})') from None
+    if not data:
+        return None
+    image: DecodedImage | None = cv2.imdecode(np.frombuffer(data, np.uint8),
+                                              cv2.IMREAD_UNCHANGED)
+    return image
+
+
 def read_image(path: str | os.PathLike[str]) -> Image:
     """Read an 8- or 16-bit image file as RGB ``H x W x 3`` or single-channel ``H x W``."""
     file = Path(path)
     if not file.is_file():
         raise InputError(f'image {file} not found' if not file.exists() else f'{file}: not a file')
-    image = cv2.imread(str(file), cv2.IMREAD_UNCHANGED)
+    image = _decode(file)
     if image is None:
         raise InputError(f'{file}: not a readable image')
     if image.dtype not in (np.uint8, np.uint16):
@@ -167,7 +208,7 @@ def read_disparity(path: str | os.PathLike[str]) -> FloatImage:
     if suffix == '.pfm':
         pfm = read_pfm(file)
         return pfm if pfm.ndim == 2 else np.ascontiguousarray(pfm[:, :, 0])
-    encoded = cv2.imread(str(file), cv2.IMREAD_UNCHANGED)
+    encoded = _decode(file)
     if encoded is None or encoded.dtype != np.uint16 or encoded.ndim != 2:
         raise InputError(f'{file}: not a 16-bit single-channel KITTI disparity PNG')
     return (encoded.astype(np.float32) / np.float32(KITTI_DISPARITY_SCALE)).astype(np.float32)

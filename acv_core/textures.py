@@ -22,6 +22,8 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from acv_core.io_utils import without_png_colour_profile
+
 __all__ = [
     'TEXTURE_KINDS',
     'TRAINING_PHOTOS',
@@ -35,7 +37,6 @@ __all__ = [
     'pattern_texture',
     'render_texture',
     'stripe_texture',
-    'without_png_colour_profile',
 ]
 
 Texture = NDArray[np.float32]
@@ -62,29 +63,6 @@ def _package_photo_dir() -> Path | None:
         return None
     folder = Path(spec.origin).parent / 'data'
     return folder if folder.is_dir() else None
-
-
-_PNG_SIGNATURE = b'\x89PNG\r\n\x1a\n'
-
-
-def without_png_colour_profile(data: bytes) -> bytes:
-    """``data`` without its iCCP chunks if it is a PNG (else unchanged).
-
-    Textures ignore colour profiles, and OpenCV's libpng prints a warning for each malformed
-    one (scikit-image's ``page.png`` has one) in every training and evaluation process.
-    """
-    if not data.startswith(_PNG_SIGNATURE):
-        return data
-    kept = [_PNG_SIGNATURE]
-    pos = len(_PNG_SIGNATURE)
-    while pos + 8 <= len(data):
-        length = int.from_bytes(data[pos:pos + 4], 'big')
-        end = pos + 12 + length  # length, type, data, CRC
-        if data[pos + 4:pos + 8] != b'iCCP':
-            kept.append(data[pos:end])
-        pos = end
-    kept.append(data[pos:])
-    return b''.join(kept)
 
 
 def _read_photo(path: Path) -> Texture | None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import zlib
 from pathlib import Path
 
 import cv2
@@ -135,3 +136,25 @@ def test_colorize_marks_invalid_black(tmp_path: Path) -> None:
     assert cv2.imread(str(path)).shape == (2, 3, 3)
     with pytest.raises(InputError, match='max_disparity_px'):
         colorize_disparity(DISP, max_disparity_px=0)
+
+
+def _with_bad_colour_profile(png: bytes) -> bytes:
+    """``png`` with an iCCP chunk whose profile is not one (libpng warns about it)."""
+    body = b'iCCP' + b'broken\x00\x00' + zlib.compress(b'not an ICC profile' * 8)
+    chunk = (len(body) - 4).to_bytes(4, 'big') + body + zlib.crc32(body).to_bytes(4, 'big')
+    after_header = 8 + 25  # signature, then IHDR: length, type, 13 bytes, CRC
+    return png[:after_header] + chunk + png[after_header:]
+
+
+def test_read_image_ignores_a_malformed_colour_profile_silently(
+        tmp_path: Path, capfd: pytest.CaptureFixture[str]) -> None:
+    bgr = np.random.default_rng(0).integers(0, 256, (6, 7, 3), dtype=np.uint8)
+    ok, encoded = cv2.imencode('.png', bgr)
+    assert ok
+    path = tmp_path / 'profiled.png'
+    path.write_bytes(_with_bad_colour_profile(encoded.tobytes()))
+    capfd.readouterr()
+    assert cv2.imread(str(path), cv2.IMREAD_UNCHANGED) is not None
+    assert 'iCCP' in capfd.readouterr().err  # OpenCV's own reader complains ...
+    np.testing.assert_array_equal(read_image(path), bgr[..., ::-1])
+    assert capfd.readouterr().err == ''  # ... read_image does not

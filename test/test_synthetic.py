@@ -142,7 +142,8 @@ def test_generation_speed_is_reported() -> None:
 
 
 def test_photographs_decode_without_libpng_warnings(capfd: pytest.CaptureFixture[str]) -> None:
-    from acv_core.textures import _package_photo_dir, _read_photo, without_png_colour_profile
+    from acv_core.io_utils import without_png_colour_profile
+    from acv_core.textures import _package_photo_dir, _read_photo
 
     folder = _package_photo_dir()
     assert folder is not None, 'scikit-image (a declared dependency) is not installed'
