@@ -48,7 +48,6 @@ from acv_core.metrics import disparity_metrics, valid_mask
 
 __all__ = [
     'DATASET_NAMES',
-    'METRIC_KEYS',
     'EvalPair',
     'MethodScore',
     'RangeScore',
@@ -69,7 +68,6 @@ __all__ = [
 ]
 
 DATASET_NAMES = ('synthetic-val', 'motorcycle')
-METRIC_KEYS = ('epe', 'd1', 'bad1', 'bad2', 'bad3')
 IMAGE_SUFFIXES = ('.png', '.jpg', '.jpeg', '.ppm', '.pgm', '.bmp', '.tif', '.tiff')
 GT_SUFFIXES = ('.pfm', '.png', '.npy')
 LEFT_NAMES = ('left', 'im0')
@@ -321,11 +319,9 @@ def evaluate(pairs: Sequence[EvalPair], methods: dict[str, Method], *,
         metrics = disparity_metrics(pred_all, gt)
         ranges = []
         for low, high, mask in inside:
-            part = disparity_metrics(pred_all, gt, mask)
             ranges.append(RangeScore(low, high, int(mask.sum()),
-                                     {k: part[k] for k in METRIC_KEYS}))
-        scores.append(MethodScore(name, {k: metrics[k] for k in METRIC_KEYS}, elapsed_ms, valid,
-                                  tuple(ranges)))
+                                     disparity_metrics(pred_all, gt, mask)))
+        scores.append(MethodScore(name, metrics, elapsed_ms, valid, tuple(ranges)))
     return scores
 
 

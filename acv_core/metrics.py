@@ -22,6 +22,7 @@ from acv_core.errors import InputError
 __all__ = [
     'D1_ABSOLUTE_PX',
     'D1_RELATIVE',
+    'METRIC_KEYS',
     'MetricSums',
     'bad_pixel_rate',
     'd1',
@@ -34,6 +35,10 @@ __all__ = [
 D1_ABSOLUTE_PX = 3.0
 #: ... and above 5 % of the true disparity.
 D1_RELATIVE = 0.05
+#: The keys of :func:`disparity_metrics`, in order.
+METRIC_KEYS = ('epe', 'd1', 'bad1', 'bad2', 'bad3')
+#: The bad-N rates and their thresholds (px; an error strictly above counts).
+_BAD_THRESHOLDS_PX = {'bad1': 1.0, 'bad2': 2.0, 'bad3': 3.0}
 
 ArrayLike = npt.ArrayLike
 BoolArray = npt.NDArray[np.bool_]
@@ -76,6 +81,11 @@ def _errors(
     return err, gt_a[valid]
 
 
+def _d1_outliers(err: FloatArray, true: FloatArray) -> BoolArray:
+    outlier: BoolArray = (err > D1_ABSOLUTE_PX) & (err > D1_RELATIVE * true)
+    return outlier
+
+
 def epe(pred: ArrayLike, gt: ArrayLike, mask: ArrayLike | None = None) -> float:
     """Mean absolute disparity error in pixels over valid pixels with a finite prediction."""
     err, _ = _errors(pred, gt, mask)
@@ -98,35 +108,30 @@ def d1(pred: ArrayLike, gt: ArrayLike, mask: ArrayLike | None = None) -> float:
     err, true = _errors(pred, gt, mask)
     if not err.size:
         return math.nan
-    outlier = (err > D1_ABSOLUTE_PX) & (err > D1_RELATIVE * true)
-    return float(100.0 * np.mean(outlier))
+    return float(100.0 * np.mean(_d1_outliers(err, true)))
 
 
 def disparity_metrics(
     pred: ArrayLike, gt: ArrayLike, mask: ArrayLike | None = None
 ) -> dict[str, float]:
-    """All metrics at once: keys ``epe`` (px), ``d1``, ``bad1``, ``bad2``, ``bad3`` (%)."""
-    return {
-        'epe': epe(pred, gt, mask),
-        'd1': d1(pred, gt, mask),
-        'bad1': bad_pixel_rate(pred, gt, 1.0, mask),
-        'bad2': bad_pixel_rate(pred, gt, 2.0, mask),
-        'bad3': bad_pixel_rate(pred, gt, 3.0, mask),
-    }
+    """All metrics at once: keys :data:`METRIC_KEYS`, ``epe`` in px, the rates in %."""
+    sums = MetricSums()
+    sums.add(pred, gt, mask)
+    return sums.metrics()
 
 
 class MetricSums:
-    """:func:`disparity_metrics` pooled over pixels that arrive in parts (frames of a bag).
+    """The metrics pooled over pixels that arrive in parts (frames of a bag).
 
-    Keeps counts only, so any number of frames can be added; ``metrics()`` equals
-    ``disparity_metrics`` of all the added parts concatenated.
+    Keeps counts only, so any number of frames can be added; ``metrics()`` is
+    :func:`disparity_metrics` of all the added parts concatenated.
     """
 
     def __init__(self) -> None:
         self.pixels = 0
         self._finite = 0
         self._error_sum = 0.0
-        self._over = {'bad1': 0, 'bad2': 0, 'bad3': 0}
+        self._over = dict.fromkeys(_BAD_THRESHOLDS_PX, 0)
         self._d1 = 0
 
     def add(self, pred: ArrayLike, gt: ArrayLike, mask: ArrayLike | None = None) -> None:
@@ -135,14 +140,14 @@ class MetricSums:
         self.pixels += int(err.size)
         self._finite += int(finite.sum())
         self._error_sum += float(err[finite].sum())
-        for key, threshold in (('bad1', 1.0), ('bad2', 2.0), ('bad3', 3.0)):
+        for key, threshold in _BAD_THRESHOLDS_PX.items():
             self._over[key] += int((err > threshold).sum())
-        self._d1 += int(((err > D1_ABSOLUTE_PX) & (err > D1_RELATIVE * true)).sum())
+        self._d1 += int(_d1_outliers(err, true).sum())
 
     def metrics(self) -> dict[str, float]:
         """The keys of :func:`disparity_metrics`; ``nan`` while no valid pixel was added."""
         if not self.pixels:
-            return dict.fromkeys(('epe', 'd1', 'bad1', 'bad2', 'bad3'), math.nan)
+            return dict.fromkeys(METRIC_KEYS, math.nan)
         rate = 100.0 / self.pixels
         return {
             'epe': self._error_sum / self._finite if self._finite else math.nan,

@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from acv_core.evaluate import RangeScore, parse_ranges, range_bounds, range_label, ranges_json
-from acv_core.metrics import MetricSums, disparity_metrics, valid_mask
+from acv_core.metrics import METRIC_KEYS, MetricSums, disparity_metrics, valid_mask
 from acv_ros.bag_io import BagError, BagReader
 from acv_ros.conversions import image_to_array, stamp_to_ns
 
@@ -35,9 +35,6 @@ __all__ = [
     'evaluate_bag',
     'run',
 ]
-
-METRIC_KEYS = ('epe', 'd1', 'bad1', 'bad2', 'bad3')
-
 
 def float_image_to_array(image: Any) -> np.ndarray:
     """An ``(H, W)`` float32 array from a ``32FC1`` image message (rclpy or rosbags)."""

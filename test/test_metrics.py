@@ -124,9 +124,11 @@ def test_metric_sums_pool_parts_like_one_array() -> None:
         preds.append(pred)
         gts.append(gt)
         masks.append(mask)
-    expected = disparity_metrics(np.concatenate(preds), np.concatenate(gts),
-                                 np.concatenate(masks))
-    assert sums.pixels == int(valid_mask(np.concatenate(gts), np.concatenate(masks)).sum())
+    pred_all, gt_all, mask_all = (np.concatenate(x) for x in (preds, gts, masks))
+    expected = {'epe': epe(pred_all, gt_all, mask_all), 'd1': d1(pred_all, gt_all, mask_all),
+                **{f'bad{n}': bad_pixel_rate(pred_all, gt_all, float(n), mask_all)
+                   for n in (1, 2, 3)}}
+    assert sums.pixels == int(valid_mask(gt_all, mask_all).sum())
     assert list(sums.metrics()) == list(expected)
     for key, value in expected.items():
         assert sums.metrics()[key] == pytest.approx(value, rel=1e-12), key
