@@ -17,12 +17,14 @@ import functools
 import importlib.util
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from acv_core.io_utils import without_png_colour_profile
+from acv_core.errors import InputError
+from acv_core.io_utils import read_image
 
 __all__ = [
     'TEXTURE_KINDS',
@@ -67,25 +69,18 @@ def _package_photo_dir() -> Path | None:
 
 def _read_photo(path: Path) -> Texture | None:
     try:
-        data = path.read_bytes()
-    except OSError:
+        image = read_image(path)  # RGB or grey, 8 or 16 bit; colour profiles dropped
+    except InputError:
         return None
-    encoded = np.frombuffer(without_png_colour_profile(data), np.uint8)
-    image = cv2.imdecode(encoded, cv2.IMREAD_UNCHANGED) if encoded.size else None
-    if image is None or image.ndim not in (2, 3) or min(image.shape[:2]) < 64:
+    if min(image.shape[:2]) < 64:
         return None
-    if image.dtype == np.uint16:
-        image = (image // 257).astype(np.uint8)
-    if image.ndim == 2:
-        image = cv2.cvtColor(image, cv2.COLOR_GRAY2RGB)
-    elif image.shape[2] == 4:
-        image = cv2.cvtColor(image, cv2.COLOR_BGRA2RGB)
-    else:
-        image = cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
-    scale = _MAX_PHOTO_SIDE_PX / max(image.shape[:2])
+    rgb: NDArray[Any] = (image // 257).astype(np.uint8) if image.dtype == np.uint16 else image
+    if rgb.ndim == 2:
+        rgb = cv2.cvtColor(rgb, cv2.COLOR_GRAY2RGB)
+    scale = _MAX_PHOTO_SIDE_PX / max(rgb.shape[:2])
     if scale < 1.0:
-        image = cv2.resize(image, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
-    return (image.astype(np.float32) / 255.0).astype(np.float32)
+        rgb = cv2.resize(rgb, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+    return (rgb.astype(np.float32) / 255.0).astype(np.float32)
 
 
 @functools.cache
