@@ -22,7 +22,7 @@ the compute at hand:
   a resumed run continues exactly as if never stopped. Loaded with
   ``torch.load(weights_only=True)``.
 * Periodic validation on the fixed held-out set (:func:`acv_core.synthetic.validation_set`)
-  that logs EPE/D1/bad-N of d and the EPE of d_att, so the refinement's contribution is
+  that logs EPE/D1/bad-N of d and of d_att, so the refinement's contribution is
   visible; the best model (lowest EPE of d, or the figure ``--best-metric`` names) is
   written as ``best.safetensors`` with the recipe and the validation figures in its
   metadata. With ``--ema DECAY`` an exponential moving average of the weights is what is
@@ -134,7 +134,7 @@ CROP_MARGIN = 0.25
 LOG_COLUMNS = (
     'time', 'step', 'stage', 'lr', 'loss', 'loss_d_att', 'loss_d', 'train_epe_att',
     'train_epe', 'sec_per_step', 'val_epe', 'val_d1', 'val_bad1', 'val_bad2', 'val_bad3',
-    'val_epe_att', 'val_d1_att',
+    'val_epe_att', 'val_d1_att', 'val_bad1_att', 'val_bad2_att', 'val_bad3_att',
 )
 #: Config fields that must match to resume a run.
 _IDENTITY_FIELDS = (
@@ -611,9 +611,8 @@ def validate(model: nn.Module, pairs: Sequence[Any], *, device: torch.device,
         for key, value in disparity_metrics(np.stack(preds['d']), gt).items():
             figures[f'val_{key}'] = value
     if preds['d_att']:
-        att = disparity_metrics(np.stack(preds['d_att']), gt)
-        figures['val_epe_att'] = att['epe']
-        figures['val_d1_att'] = att['d1']
+        for key, value in disparity_metrics(np.stack(preds['d_att']), gt).items():
+            figures[f'val_{key}_att'] = value
     return figures
 
 

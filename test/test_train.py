@@ -17,8 +17,10 @@ from acv_core.acvnet_fast import FastTrainOutput
 from acv_core.blocks import DisparityPrediction, StereoNetwork
 from acv_core.cli import main as cli_main
 from acv_core.errors import InputError, WeightsError
+from acv_core.metrics import METRIC_KEYS, disparity_metrics
 from acv_core.models import build_model
 from acv_core.train import (
+    LOG_COLUMNS,
     Stage,
     SyntheticStereoDataset,
     TrainConfig,
@@ -26,6 +28,7 @@ from acv_core.train import (
     learning_rate,
     lineage_of,
     load_checkpoint,
+    normalise_image,
     parse_stages,
     probe_bf16_backward,
     resolve_training_precision,
@@ -419,6 +422,30 @@ def test_validation_uses_running_statistics_and_exports_best(tmp_path: Path) -> 
     target = tmp_path / 'shipped' / 'acvnet_fast.safetensors'
     assert cli_main(['train', '--run-dir', str(tmp_path), '--export-best', str(target)]) == 0
     assert target.read_bytes() == (tmp_path / 'best.safetensors').read_bytes()
+
+
+def test_validation_scores_d_att_with_every_metric_in_each_stage() -> None:
+    model = ToyStereo().eval()
+    pairs = train_mod.validation_set(2, height=32, width=64, max_disparity_px=64.0)
+    gt = np.stack([pair.disparity for pair in pairs])
+    model.training = True  # as validate runs it: eval-mode BN, training outputs
+    with torch.no_grad():
+        d_att = np.stack([model(normalise_image(p.left)[None], normalise_image(p.right)[None])
+                          .d_att[0].numpy() for p in pairs])
+    expected = disparity_metrics(d_att, gt)
+    model.train()
+    for stage in ('attention', 'joint'):
+        figures = train_mod.validate(model, pairs, device=CPU,
+                                     autocast=train_mod.contextlib.nullcontext,
+                                     stage=stage, max_disparity_px=64)
+        att = {key[len('val_'):-len('_att')]: value for key, value in figures.items()
+               if key.endswith('_att')}
+        assert att.keys() == set(METRIC_KEYS)
+        for key, value in expected.items():
+            assert att[key] == pytest.approx(value, abs=1e-4), (stage, key)
+        # d is scored only where the refinement runs; its figures are not d_att's.
+        assert ('val_bad3' in figures) == (stage == 'joint')
+    assert set(LOG_COLUMNS) >= {f'val_{key}_att' for key in METRIC_KEYS}
 
 
 def test_stop_signal_checkpoints_at_a_step_boundary(tmp_path: Path) -> None:
