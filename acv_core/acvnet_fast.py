@@ -92,7 +92,14 @@ Further details:
   :func:`acv_core.models.run_network` pads images and rounds the disparity range.
 * Precision: correlation, sampling, upsampling and regression run in float32 even under
   bf16 autocast (sub-pixel positions do not survive bf16).
-* Initialisation as ACVNet (:func:`acv_core.blocks.init_weights`).
+* Initialisation as ACVNet (:func:`acv_core.blocks.init_weights`), except the refinement's
+  last classifier convolution (``classif.2``), which starts at zero. ACVNet's fan-out rule
+  gives that 32 -> 1 convolution a weight spread of sqrt(2/27) over 864 inputs: logits
+  spread by several units and a 6-way softmax saturated before training (mean largest
+  probability 0.75), where its gradients vanish; after 3,900 training steps it was still
+  saturated (0.97) and d no better than d_att. Zeroed, the softmax starts uniform, so d
+  starts exactly at d_att (the mean of hypotheses symmetric about it) and every
+  hypothesis gets a gradient. Its first step only moves ``classif.2``; the rest follows.
 """
 
 from __future__ import annotations
@@ -204,6 +211,7 @@ class ACVNetFast(StereoNetwork):
         )
         self.classif = classifier_head(width)
         init_weights(self)
+        nn.init.zeros_(self.classif[2].weight)  # d starts at d_att (module docstring)
 
     def forward(
         self, left: Tensor, right: Tensor, *, max_disparity_px: int | None = None

@@ -15,6 +15,13 @@ def _few_threads() -> None:
     torch.set_num_threads(2)
 
 
+def trained_head(model: ACVNetFast) -> ACVNetFast:
+    """Give the zero-initialised refinement head the non-zero weights training gives it."""
+    torch.nn.init.normal_(model.classif[2].weight, 0.0, 0.05,
+                          generator=torch.Generator().manual_seed(99))
+    return model
+
+
 def small_pair(seed: int = 0, height: int = 32, width: int = 64):
     generator = torch.Generator().manual_seed(seed)
     return (
@@ -49,7 +56,7 @@ def test_parameter_shapes_do_not_depend_on_the_max_disparity() -> None:
 
 
 def test_gradients_reach_every_parameter() -> None:
-    model = acvnet_fast(max_disparity_px=64).train()
+    model = trained_head(acvnet_fast(max_disparity_px=64)).train()
     left, right = small_pair()
     out = model(left, right)
     assert isinstance(out, FastTrainOutput)
@@ -60,8 +67,25 @@ def test_gradients_reach_every_parameter() -> None:
     assert missing == []
 
 
-def test_final_loss_alone_trains_the_attention_branch_through_the_sampled_logits() -> None:
+def test_untrained_refinement_starts_uniform_at_d_att() -> None:
     model = acvnet_fast(max_disparity_px=64).train()
+    assert not model.classif[2].weight.any() and model.classif_att[2].weight.any()
+    left, right = small_pair(6)
+    out = model(left, right)
+    assert isinstance(out, FastTrainOutput) and out.d is not None and out.d_att is not None
+    # Uniform over 6 hypotheses symmetric about d_att: d = d_att wherever none is clamped
+    # (the hypotheses span d_att +- 2.5 half-resolution px, i.e. +- 5 px here).
+    inside = (out.d_att > 6.0) & (out.d_att < 62.0 - 6.0)
+    assert inside.float().mean() > 0.5
+    torch.testing.assert_close(out.d[inside], out.d_att[inside], rtol=0, atol=1e-4)
+    # Every hypothesis gets a gradient at the head: the softmax is not saturated.
+    out.d.mean().backward()
+    grad = model.classif[2].weight.grad
+    assert grad is not None and grad.abs().sum() > 0
+
+
+def test_final_loss_alone_trains_the_attention_branch_through_the_sampled_logits() -> None:
+    model = trained_head(acvnet_fast(max_disparity_px=64)).train()
     left, right = small_pair(1)
     out = model(left, right)
     assert out.d is not None
@@ -89,7 +113,7 @@ def test_attention_only_stage() -> None:
 
 
 def test_freeze_attention_stage() -> None:
-    model = acvnet_fast(max_disparity_px=64, freeze_attention=True).train()
+    model = trained_head(acvnet_fast(max_disparity_px=64, freeze_attention=True)).train()
     left, right = small_pair(3)
     out = model(left, right)
     assert isinstance(out, FastTrainOutput)
