@@ -196,7 +196,8 @@ def test_dataset_samples_are_deterministic_normalised_crops() -> None:
 def test_staging_freezes_what_it_should(tmp_path: Path) -> None:
     torch.manual_seed(0)
     model = build_model('acvnet_fast', max_disparity_px=64)
-    cfg = _cfg(tmp_path / 'a', stages=(Stage('attention', 1), Stage('refine', 1)),
+    # Two refinement steps: the head starts at zero, so its first step moves only classif.2.
+    cfg = _cfg(tmp_path / 'a', stages=(Stage('attention', 1), Stage('refine', 2)),
                crop=(64, 64), accumulate=1, val_pairs=0, warmup_steps=0)
     before = _state(model)
     train(dataclasses.replace(cfg, stop_at_step=1), model=model)
