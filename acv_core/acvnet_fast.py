@@ -211,7 +211,9 @@ class ACVNetFast(StereoNetwork):
         )
         self.classif = classifier_head(width)
         init_weights(self)
-        nn.init.zeros_(self.classif[2].weight)  # d starts at d_att (module docstring)
+        head = self.classif[2]
+        assert isinstance(head, nn.Conv3d)
+        nn.init.zeros_(head.weight)  # d starts at d_att (module docstring)
 
     def forward(
         self, left: Tensor, right: Tensor, *, max_disparity_px: int | None = None
