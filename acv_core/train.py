@@ -25,8 +25,10 @@ the compute at hand:
   that logs EPE/D1/bad-N of d and of d_att, so the refinement's contribution is
   visible; the best model (lowest EPE of d, or the figure ``--best-metric`` names) is
   written as ``best.safetensors`` with the recipe and the validation figures in its
-  metadata. With ``--ema DECAY`` an exponential moving average of the weights is what is
-  validated and kept. A run started from ``--init-weights`` counts the
+  metadata. An attention-only stage, whose refinement is not trained, instead keeps its
+  best d_att (the same figure, of d_att) as ``best_attention.safetensors``: the starting
+  point of a refinement stage. With ``--ema DECAY`` an exponential moving average of the
+  weights is what is validated and kept. A run started from ``--init-weights`` counts the
   steps and samples behind those weights too (``total_iterations``, ``total_samples``; the
   version ``synthetic-step<N>`` names the total), so fine-tunes never look younger than
   what they started from. A CSV log (``log.csv``) and a tqdm progress bar.
@@ -55,7 +57,7 @@ import sys
 import time
 import warnings
 from collections.abc import Callable, Iterator, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from types import FrameType
 from typing import Any, NamedTuple, cast
@@ -116,6 +118,8 @@ LR_DECAY = 0.5
 ADAM_BETAS = (0.9, 0.999)
 CHECKPOINT_NAME = 'last.pt'
 BEST_WEIGHTS_NAME = 'best.safetensors'
+#: The best weights of attention-only stages, scored on d_att.
+BEST_ATTENTION_WEIGHTS_NAME = 'best_attention.safetensors'
 #: Validation figures that can pick the best weights (lower is better for each).
 BEST_METRICS = ('epe', 'd1', 'bad1', 'bad2', 'bad3')
 LOG_NAME = 'log.csv'
@@ -671,6 +675,7 @@ class TrainResult:
     best: dict[str, Any]
     precision: str
     last_validation: dict[str, float]
+    best_attention: dict[str, Any] = field(default_factory=lambda: {'step': -1})
 
 
 class Lineage(NamedTuple):
@@ -797,6 +802,7 @@ def train(cfg: TrainConfig, *, model: nn.Module | None = None) -> TrainResult:
     optimizer_stage = -1
     optimizer_state: Any = None
     best: dict[str, Any] = {'step': -1}
+    best_attention: dict[str, Any] = {'step': -1}
     resumed = ckpt_path.exists()
     if resumed:
         state = load_checkpoint(ckpt_path)
@@ -808,6 +814,7 @@ def train(cfg: TrainConfig, *, model: nn.Module | None = None) -> TrainResult:
         step, samples = int(state['step']), int(state['samples'])
         optimizer_stage, optimizer_state = int(state['optimizer_stage']), state['optimizer']
         best = dict(state['best'])
+        best_attention = dict(state.get('best_attention', best_attention))  # older: none
         _set_rng_state(state['rng'])
         if ema is not None and state.get('ema') is not None:
             ema.load_state_dict(state['ema'])
@@ -851,12 +858,13 @@ def train(cfg: TrainConfig, *, model: nn.Module | None = None) -> TrainResult:
             'format': CHECKPOINT_FORMAT, 'config': cfg.identity(), 'step': step,
             'samples': samples, 'optimizer_stage': current_stage,
             'model': _unwrap(net).state_dict(), 'optimizer': optimizer.state_dict(),
-            'best': best, 'rng': _rng_state(), 'lineage': list(lineage),
+            'best': best, 'best_attention': best_attention, 'rng': _rng_state(),
+            'lineage': list(lineage),
             'ema': None if ema is None else ema.state_dict(),
         }, ckpt_path)
 
     def run_validation(kind: str) -> None:
-        nonlocal best, last_val
+        nonlocal best, best_attention, last_val
         if not main or not val_pairs:
             return
         scored = _unwrap(net) if ema is None else ema.module
@@ -866,14 +874,22 @@ def train(cfg: TrainConfig, *, model: nn.Module | None = None) -> TrainResult:
         assert logger is not None
         logger.write({'time': _now(), 'step': step, 'stage': kind, **figures})
         # The criterion may change when a run resumes: compare on the figure it names,
-        # which every best entry holds.
-        key = f'val_{cfg.best_metric}'
+        # which every best entry holds. An attention stage trains d_att alone and is judged
+        # on it, into its own file.
+        attention = kind == 'attention'
+        key = f'val_{cfg.best_metric}' + ('_att' if attention else '')
         value = figures.get(key)
-        if kind != 'attention' and value is not None and value < best.get(key, math.inf):
-            best = {'step': step, **{k: float(v) for k, v in figures.items()}}
+        previous = best_attention if attention else best
+        if value is not None and value < previous.get(key, math.inf):
+            entry = {'step': step, **{k: float(v) for k, v in figures.items()}}
+            if attention:
+                best_attention = entry
+            else:
+                best = entry
             from acv_core.weights import save_weights
 
-            save_weights(run_dir / BEST_WEIGHTS_NAME, scored,
+            name = BEST_ATTENTION_WEIGHTS_NAME if attention else BEST_WEIGHTS_NAME
+            save_weights(run_dir / name, scored,
                          _metadata(cfg, step=step, samples=samples, stage=kind,
                                    figures=figures, precision=precision, lineage=lineage))
         if progress is not None:
@@ -968,7 +984,8 @@ def train(cfg: TrainConfig, *, model: nn.Module | None = None) -> TrainResult:
         dist.barrier()
     del data
     return TrainResult(step=step, samples=samples, finished=not stopped and step >= total,
-                       best=best, precision=precision, last_validation=last_val)
+                       best=best, precision=precision, last_validation=last_val,
+                       best_attention=best_attention)
 
 
 # --------------------------------------------------------------------------------------
@@ -1036,6 +1053,9 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--no-progress', action='store_true', help='no progress bar')
     parser.add_argument('--export-best', type=Path, default=None, metavar='PATH',
                         help="do not train: copy the run's best weights (with metadata) to PATH")
+    parser.add_argument('--attention', action='store_true',
+                        help='with --export-best: the best d_att of the attention-only stages '
+                             f'({BEST_ATTENTION_WEIGHTS_NAME}) instead')
 
 
 def config_from_args(args: argparse.Namespace) -> TrainConfig:
@@ -1058,14 +1078,16 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         time_limit_minutes=args.time_limit, progress=not args.no_progress)
 
 
-def export_best(run_dir: Path, target: Path) -> dict[str, str]:
-    """Copy the run's ``best.safetensors`` to ``target``; returns its metadata extras."""
+def export_best(run_dir: Path, target: Path, *, attention: bool = False) -> dict[str, str]:
+    """Copy the run's ``best.safetensors`` (``best_attention.safetensors`` with
+    ``attention``) to ``target``; returns its metadata extras."""
     from acv_core.weights import load_weights
 
-    source = run_dir / BEST_WEIGHTS_NAME
+    source = run_dir / (BEST_ATTENTION_WEIGHTS_NAME if attention else BEST_WEIGHTS_NAME)
     if not source.is_file():
+        stage = 'an attention' if attention else 'a refine or joint'
         raise InputError(f'{source}: no best weights yet (they appear after the first '
-                         'validation of a refine or joint stage)')
+                         f'validation of {stage} stage)')
     _state, metadata = load_weights(source, variant=_read_variant(source))
     target.parent.mkdir(parents=True, exist_ok=True)
     tmp = target.with_name(target.name + '.tmp')
@@ -1084,11 +1106,15 @@ def _read_variant(path: Path) -> str:
 
 def run(args: argparse.Namespace) -> int:
     if args.export_best is not None:
-        extra = export_best(Path(args.run_dir), Path(args.export_best))
+        extra = export_best(Path(args.run_dir), Path(args.export_best),
+                            attention=args.attention)
         print(f'wrote {args.export_best} (step {extra.get("iterations", "?")}, val EPE '
-              f'{extra.get("val_epe", "?")}, bad-3 {extra.get("val_bad3", "?")} %, val EPE '
-              f'd_att {extra.get("val_epe_att", "?")})')
+              f'{extra.get("val_epe", "-")}, bad-3 {extra.get("val_bad3", "-")} %, val EPE '
+              f'd_att {extra.get("val_epe_att", "?")}, bad-3 d_att '
+              f'{extra.get("val_bad3_att", "?")} %)')
         return 0
+    if args.attention:
+        raise InputError('--attention goes with --export-best')
     cfg = config_from_args(args)
     result = train(cfg)
     if _distributed()[0] == 0:
@@ -1096,5 +1122,9 @@ def run(args: argparse.Namespace) -> int:
         print(f'{state} at step {result.step}/{cfg.total_steps()} ({result.samples} samples, '
               f'{result.precision}); best val {cfg.best_metric} '
               f'{result.best.get("val_" + cfg.best_metric)} at step {result.best.get("step")}'
-              f'; run dir {cfg.run_dir}')
+              + (f'; best d_att {cfg.best_metric} '
+                 f'{result.best_attention.get("val_" + cfg.best_metric + "_att")} at step '
+                 f'{result.best_attention["step"]}' if result.best_attention['step'] >= 0
+                 else '')
+              + f'; run dir {cfg.run_dir}')
     return 0

@@ -357,6 +357,44 @@ def test_best_metric_picks_the_best_weights_and_may_change_on_resume(
         train(dataclasses.replace(cfg, best_metric='speed'), model=ToyStereo())
 
 
+def test_attention_stages_keep_their_best_d_att_apart(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str],
+        ) -> None:
+    # Four attention steps, then two refine: d_att bad-3 of each validation, in order.
+    att_bad3 = [50.0, 42.0, 47.0, 44.0]
+
+    def scripted(_net: nn.Module, _pairs: object, *, stage: str,
+                 **_kw: object) -> dict[str, float]:
+        if stage == 'attention':
+            bad3 = att_bad3.pop(0)
+            return {'val_epe_att': bad3 / 10, 'val_bad3_att': bad3}
+        return {'val_epe': 3.0, 'val_bad3': 30.0, 'val_epe_att': 4.0, 'val_bad3_att': 40.0}
+
+    monkeypatch.setattr(train_mod, 'validate', scripted)
+    cfg = _cfg(tmp_path, stages=(Stage('attention', 4), Stage('refine', 2)), validate_every=1,
+               best_metric='bad3')
+    first = train(dataclasses.replace(cfg, stop_at_step=3), model=ToyStereo())
+    assert first.best_attention['step'] == 2 and first.best_attention['val_bad3_att'] == 42.0
+    assert first.best == {'step': -1} and not (tmp_path / 'best.safetensors').exists()
+    assert cli_main(['train', '--run-dir', str(tmp_path), '--export-best',
+                     str(tmp_path / 'out.safetensors')]) == 2
+    assert 'after the first validation of a refine or joint stage' in capsys.readouterr().err
+    # Resumed: step 4 (44) does not beat the stored 42; the refine stage starts best.safetensors.
+    final = train(cfg, model=ToyStereo())
+    assert final.finished and final.best_attention['step'] == 2 and final.best['step'] == 5
+    _w, meta = load_weights(tmp_path / 'best_attention.safetensors', variant='acvnet_fast')
+    assert meta is not None and meta.extra['stage'] == 'attention'
+    assert meta.extra['iterations'] == '2' and float(meta.extra['val_bad3_att']) == 42.0
+    assert 'val_bad3' not in meta.extra
+    target = tmp_path / 'att.safetensors'
+    assert cli_main(['train', '--run-dir', str(tmp_path), '--export-best', str(target),
+                     '--attention']) == 0
+    assert target.read_bytes() == (tmp_path / 'best_attention.safetensors').read_bytes()
+    assert 'bad-3 d_att 42.0000 %' in capsys.readouterr().out
+    assert cli_main(['train', '--run-dir', str(tmp_path), '--attention']) == 2
+    assert '--attention goes with --export-best' in capsys.readouterr().err
+
+
 def test_ema_averages_the_trajectory_without_changing_it(tmp_path: Path) -> None:
     decay = 0.6
     # The raw weights after each step, from a run without EMA resumed step by step.
