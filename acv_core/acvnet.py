@@ -87,6 +87,8 @@ class ACVNet(StereoNetwork):
 
     variant = 'acvnet'
     stride = 16
+    frozen_modules = ('feature_extraction', 'patch', 'patch_l1', 'patch_l2', 'patch_l3',
+                      'dres1_att_', 'dres2_att_', 'classif_att_')
     disparity_step = 64
 
     def __init__(

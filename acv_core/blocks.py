@@ -19,7 +19,7 @@ from __future__ import annotations
 import math
 import operator
 from collections.abc import Sequence
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, Self
 
 import torch
 import torch.nn.functional as F
@@ -737,13 +737,18 @@ class StereoNetwork(nn.Module):
         disparity_step: maximum disparities must be multiples of this.
         attention_only: train / evaluate only the attention branch (training stage 1).
         freeze_attention: run the trunk and the attention branch without gradients
-            (training stage 2).
+            (training stage 2). They are then also kept in eval mode by :meth:`train`, so
+            their BatchNorms use and keep their running statistics: the rest trains on the
+            features it will see in inference, and d_att does not drift. (The official
+            ACVNet training leaves them in train mode.) Set the flag before ``train()``.
+        frozen_modules: the submodules ``freeze_attention`` covers.
     """
 
     variant: str = ''
     stride: int = 1
     disparity_step: int = 64
     batch_sides_in_eval: bool = False
+    frozen_modules: tuple[str, ...] = ()
     feature_extraction: FeatureTrunk
     patch: nn.Conv3d
     patch_l1: nn.Conv3d
@@ -757,6 +762,14 @@ class StereoNetwork(nn.Module):
         self.max_disparity_px = self.check_max_disparity(max_disparity_px)
         self.attention_only = attention_only
         self.freeze_attention = freeze_attention
+
+    def train(self, mode: bool = True) -> Self:
+        """``nn.Module.train``; with ``freeze_attention``, the frozen part stays in eval."""
+        super().train(mode)
+        if mode and self.freeze_attention:
+            for name in self.frozen_modules:
+                getattr(self, name).eval()
+        return self
 
     def check_max_disparity(self, max_disparity_px: int) -> int:
         step = self.disparity_step

@@ -607,8 +607,8 @@ def validate(model: nn.Module, pairs: Sequence[Any], *, device: torch.device,
                     collected.append(value[0].float().cpu().numpy())
             gts.append(pair.disparity)
     finally:
+        _set_stage_flags(net, flags)  # first: train() keeps a frozen part in eval mode
         net.train(was_training)
-        _set_stage_flags(net, flags)
     gt = np.stack(gts)
     figures: dict[str, float] = {}
     if preds['d']:

@@ -134,6 +134,10 @@ def test_freeze_attention_stage() -> None:
             assert param.grad is None, name
     assert model.concatconv[0][0].weight.grad is not None
     assert model.classif2[2].weight.grad is not None
+    for name, module in model.named_modules():  # the frozen part keeps running statistics
+        if name:
+            assert module.training != name.startswith(model.frozen_modules), name
+    assert set(model.frozen_modules) >= set(frozen)
 
 
 def test_both_stage_flags_are_refused_in_training() -> None:

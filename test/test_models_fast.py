@@ -125,6 +125,28 @@ def test_freeze_attention_stage() -> None:
         assert trainable != name.startswith(frozen), name
 
 
+def test_frozen_part_keeps_its_batchnorm_statistics() -> None:
+    model = acvnet_fast(max_disparity_px=64, freeze_attention=True).train()
+    frozen = model.frozen_modules
+    assert {n.split('.')[0] for n, p in model.named_parameters() if n.startswith(frozen)} == {
+        'feature_extraction', 'patch', 'patch_l1', 'patch_l2', 'patch_l3', 'dres1_att',
+        'dres2_att', 'classif_att'}
+    for name, module in model.named_modules():
+        if name:
+            assert module.training != name.startswith(frozen), name
+    before = {k: v.clone() for k, v in model.state_dict().items() if 'running' in k}
+    left, right = small_pair(4)
+    out = model(left, right)
+    assert isinstance(out, FastTrainOutput) and out.d is not None
+    after = model.state_dict()
+    for key, value in before.items():
+        moved = not torch.equal(after[key], value)
+        assert moved != key.startswith(frozen), key  # the rest (concatconv, dres0...) moves
+    model.freeze_attention = False
+    model.train()
+    assert all(m.training for m in model.modules())
+
+
 def test_both_stage_flags_are_refused_in_training() -> None:
     model = acvnet_fast(max_disparity_px=64, attention_only=True, freeze_attention=True)
     left, right = small_pair()

@@ -47,6 +47,7 @@ class ToyStereo(StereoNetwork):
     variant = 'acvnet_fast'
     stride = 32
     disparity_step = 64
+    frozen_modules = ('feature_extraction', 'classif_att')
 
     def __init__(self) -> None:
         super().__init__(max_disparity_px=64, attention_only=False, freeze_attention=False)
@@ -393,6 +394,19 @@ def test_attention_stages_keep_their_best_d_att_apart(
     assert 'bad-3 d_att 42.0000 %' in capsys.readouterr().out
     assert cli_main(['train', '--run-dir', str(tmp_path), '--attention']) == 2
     assert '--attention goes with --export-best' in capsys.readouterr().err
+
+
+def test_refine_stage_keeps_the_frozen_batchnorm_statistics(tmp_path: Path) -> None:
+    cfg = _cfg(tmp_path, stages=(Stage('attention', 1), Stage('refine', 3)), validate_every=1)
+    train(dataclasses.replace(cfg, stop_at_step=1), model=ToyStereo())
+    after_attention = load_checkpoint(tmp_path / 'last.pt')['model']
+    train(cfg, model=ToyStereo())  # validations between the refine steps too
+    final = load_checkpoint(tmp_path / 'last.pt')['model']
+    stats = [k for k in final if k.startswith('feature_extraction') and 'running' in k]
+    assert stats
+    for key in stats:
+        torch.testing.assert_close(final[key], after_attention[key], rtol=0, atol=0, msg=key)
+    assert not torch.equal(final['concatconv.weight'], after_attention['concatconv.weight'])
 
 
 def test_ema_averages_the_trajectory_without_changing_it(tmp_path: Path) -> None:
