@@ -68,7 +68,9 @@ Choices made where the paper is silent (rows of the specification's ACVNet-Fast 
                                       half-resolution disparity, multiplied by 2; d_att is
                                       brought to full resolution the same way.
  13   outputs, training stages        train: :class:`FastTrainOutput` (d_att, d), weights
-                                      0.5 / 1.0; eval: d and its confidence. The ACVNet
+                                      0.5 / 1.0, with the attention logits for the
+                                      optional distribution loss (``acv_core.train``);
+                                      eval: d and its confidence. The ACVNet
                                       stages are available: ``attention_only`` (only the
                                       attention branch; train output (d_att, None), weight
                                       1.0), ``freeze_attention`` (trunk and attention
@@ -149,10 +151,16 @@ CONFIDENCE_RADIUS_PX = 3.0
 
 
 class FastTrainOutput(NamedTuple):
-    """Train-mode predictions, (B, H, W) input pixels; None for what a stage skips."""
+    """Train-mode predictions, (B, H, W) input pixels; None for what a stage skips.
+
+    ``attention_logits`` are the attention branch's (B, D/2, H/2, W/2) logits over the
+    half-resolution disparity bins 0..D/2-1 that d_att regresses, for a distribution loss;
+    given whenever d_att is.
+    """
 
     d_att: Tensor | None
     d: Tensor | None
+    attention_logits: Tensor | None = None
 
 
 class ACVNetFast(StereoNetwork):
@@ -239,7 +247,7 @@ class ACVNetFast(StereoNetwork):
         if self.attention_only:
             d_att = upsample_disparity(d_att_half, (height, width))
             if self.training:
-                return FastTrainOutput(d_att=d_att, d=None)
+                return FastTrainOutput(d_att=d_att, d=None, attention_logits=attention_logits)
             confidence = binned_confidence(
                 att_prob, d_att_half, CONFIDENCE_RADIUS_PX / CONCAT_SCALE
             )
@@ -266,7 +274,8 @@ class ACVNetFast(StereoNetwork):
             if self.training:
                 if self.freeze_attention:
                     return FastTrainOutput(d_att=None, d=d)
-                return FastTrainOutput(d_att=upsample_disparity(d_att_half, (height, width)), d=d)
+                return FastTrainOutput(d_att=upsample_disparity(d_att_half, (height, width)), d=d,
+                                       attention_logits=attention_logits)
             confidence = hypothesis_confidence(
                 prob, hypotheses, d_half, CONFIDENCE_RADIUS_PX / CONCAT_SCALE
             )

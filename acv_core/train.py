@@ -136,7 +136,8 @@ ASYMMETRIC_JITTER_SPREAD = (0.15, 0.15, 0.2, 0.08)
 #: Generated scenes are this much larger than the crop (random crop position).
 CROP_MARGIN = 0.25
 LOG_COLUMNS = (
-    'time', 'step', 'stage', 'lr', 'loss', 'loss_d_att', 'loss_d', 'train_epe_att',
+    'time', 'step', 'stage', 'lr', 'loss', 'loss_d_att', 'loss_d', 'loss_attention_ce',
+    'train_epe_att',
     'train_epe', 'sec_per_step', 'val_epe', 'val_d1', 'val_bad1', 'val_bad2', 'val_bad3',
     'val_epe_att', 'val_d1_att', 'val_bad1_att', 'val_bad2_att', 'val_bad3_att',
 )
@@ -197,6 +198,7 @@ class TrainConfig:
     val_size: tuple[int, int] = (256, 512)
     best_metric: str = 'epe'
     ema_decay: float = 0.0
+    attention_ce: float = 0.0
     log_every: int = 10
     stop_at_step: int | None = None
     time_limit_minutes: float | None = None
@@ -235,6 +237,11 @@ class TrainConfig:
             raise InputError('val-pairs must be >= 0 and validate-every >= 1')
         if not 0.0 <= self.ema_decay < 1.0:
             raise InputError(f'ema decay must be in [0, 1), got {self.ema_decay}')
+        if not (math.isfinite(self.attention_ce) and self.attention_ce >= 0.0):
+            raise InputError(f'attention CE weight must be >= 0, got {self.attention_ce}')
+        if self.attention_ce > 0 and self.variant != 'acvnet_fast':
+            raise InputError('--attention-ce needs acvnet_fast (its train output has the '
+                             'attention logits)')
         if self.best_metric not in BEST_METRICS:
             raise InputError(f'best metric: expected one of {", ".join(BEST_METRICS)}, '
                              f'got {self.best_metric!r}')
@@ -281,18 +288,51 @@ def learning_rate(stages: Sequence[Stage], step: int, base_lr: float, warmup_ste
     return lr
 
 
-def stage_loss_weights(variant: str, kind: str) -> dict[str, float]:
-    """Loss weight of each training output in a stage (paper and official schedule)."""
+def stage_loss_weights(variant: str, kind: str, attention_ce: float = 0.0) -> dict[str, float]:
+    """Loss weight of each training output in a stage (paper and official schedule).
+
+    ``attention_ce`` > 0 adds :func:`attention_cross_entropy` (key ``attention_logits``)
+    with that weight in the stages that train the attention branch.
+    """
     from acv_core.models import ATTENTION_ONLY_LOSS_WEIGHTS, LOSS_WEIGHTS
 
     if kind not in STAGE_FLAGS:
         raise InputError(f'unknown stage {kind!r}; expected one of {STAGE_KINDS}')
     if kind == 'attention':
-        return dict(ATTENTION_ONLY_LOSS_WEIGHTS)
-    full = dict(LOSS_WEIGHTS[variant])
+        full = dict(ATTENTION_ONLY_LOSS_WEIGHTS)
+    else:
+        full = dict(LOSS_WEIGHTS[variant])
     if kind == 'refine':
         full.pop('d_att')
+    elif attention_ce > 0:
+        full['attention_logits'] = attention_ce
     return full
+
+
+def attention_cross_entropy(logits: Tensor, gt: Tensor, max_disparity_px: float) -> Tensor:
+    """Cross-entropy of the attention distribution against a two-hot target.
+
+    ``logits`` (B, D', H', W') over the disparity bins 0..D'-1 of a 1/s-resolution grid
+    (s = H / H'); ``gt`` (B, H, W) in input pixels. Each grid cell takes the ground truth of
+    its top-left input pixel, divided by s; its target puts 1 - f on bin floor(g) and f on
+    the next (g = floor(g) + f), a distribution whose expectation is g, so it sharpens what
+    soft-argmin regresses without biasing it. Mean over the cells with
+    ``0 < gt < max_disparity_px`` and g < D' - 1; 0 (with a gradient path) when none is.
+    """
+    scale = gt.shape[-2] // logits.shape[-2]
+    cells = gt[:, ::scale, ::scale][:, :logits.shape[-2], :logits.shape[-1]]
+    target = cells / scale
+    mask = (cells > 0) & (cells < max_disparity_px) & (target < logits.shape[1] - 1)
+    log_prob = F.log_softmax(logits.float(), dim=1)
+    if not bool(mask.any()):
+        return 0.0 * log_prob.sum()
+    low = target.floor().clamp(min=0).long()
+    frac = (target - low).unsqueeze(1)
+    picked = torch.cat([log_prob.gather(1, low.unsqueeze(1)),
+                        log_prob.gather(1, (low + 1).clamp(max=logits.shape[1] - 1).unsqueeze(1))],
+                       dim=1)  # (B, 2, H', W')
+    nll = -((1 - frac) * picked[:, :1] + frac * picked[:, 1:]).squeeze(1)
+    return nll[mask].mean()
 
 
 def stereo_loss(output: Any, gt: Tensor, weights: Mapping[str, float], max_disparity_px: float,
@@ -305,9 +345,14 @@ def stereo_loss(output: Any, gt: Tensor, weights: Mapping[str, float], max_dispa
     total = gt.new_zeros(())
     parts: dict[str, float] = {}
     for name, weight in weights.items():
-        pred = getattr(output, name)
+        pred = getattr(output, name, None)
         if pred is None:
             raise InputError(f'the network gave no {name!r} in this stage')
+        if name == 'attention_logits':
+            ce = attention_cross_entropy(pred, gt, max_disparity_px)
+            total = total + weight * ce
+            parts['loss_attention_ce'] = float(ce.detach())
+            continue
         pred = pred.float()
         if not bool(mask.any()):
             total = total + 0.0 * pred.sum()
@@ -717,7 +762,7 @@ def _metadata(cfg: TrainConfig, *, step: int, samples: int, stage: str,
         'lr_decay_stages': list(cfg.decay_stages),
         'lr_halvings_at_stage_fraction': [round(m, 4) for m in LR_MILESTONES],
         'loss': 'SmoothL1, weights ' + json.dumps(
-            {k: stage_loss_weights(cfg.variant, k) for k in STAGE_KINDS}),
+            {k: stage_loss_weights(cfg.variant, k, cfg.attention_ce) for k in STAGE_KINDS}),
         'precision': precision, 'seed': cfg.seed,
         'scene_max_disparity_px': cfg.scene_max_disparity_px,
         'best_metric': cfg.best_metric, 'ema_decay': cfg.ema_decay,
@@ -915,7 +960,7 @@ def train(cfg: TrainConfig, *, model: nn.Module | None = None) -> TrainResult:
                     optimizer.load_state_dict(optimizer_state)
                 optimizer_state = None
                 current_stage = stage_index
-                weights = stage_loss_weights(cfg.variant, kind)
+                weights = stage_loss_weights(cfg.variant, kind, cfg.attention_ce)
             assert optimizer is not None
             lr = learning_rate(cfg.stages, step, cfg.lr, cfg.warmup_steps, cfg.decay_stages)
             for group in optimizer.param_groups:
@@ -953,7 +998,9 @@ def train(cfg: TrainConfig, *, model: nn.Module | None = None) -> TrainResult:
                 logger.write({
                     'time': _now(), 'step': step, 'stage': kind, 'lr': lr,
                     'loss': mean['loss'], 'loss_d_att': mean.get('loss_d_att', ''),
-                    'loss_d': mean.get('loss_d', ''), 'train_epe_att': mean.get('epe_d_att', ''),
+                    'loss_d': mean.get('loss_d', ''),
+                    'loss_attention_ce': mean.get('loss_attention_ce', ''),
+                    'train_epe_att': mean.get('epe_d_att', ''),
                     'train_epe': mean.get('epe_d', ''),
                     'sec_per_step': (now - window_start) / len(window),
                 })
@@ -1040,6 +1087,11 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
                         help='validate and keep as best an exponential moving average of the '
                              'weights with this decay per step, e.g. 0.99; 0 = off; may change '
                              'when a run resumes (default: %(default)s)')
+    parser.add_argument('--attention-ce', type=float, default=d.attention_ce, metavar='WEIGHT',
+                        help='add a two-hot cross-entropy on the attention distribution with '
+                             'this weight in the stages that train it (acvnet_fast; not in the '
+                             'paper; 0 = off; may change when a run resumes) '
+                             '(default: %(default)s)')
     parser.add_argument('--val-pairs', type=int, default=d.val_pairs,
                         help='held-out synthetic validation pairs (default: %(default)s)')
     parser.add_argument('--val-size', type=parse_size, default='x'.join(map(str, d.val_size)),
@@ -1073,7 +1125,8 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         device=args.device, precision=args.precision,
         threads=args.threads, checkpoint_minutes=args.checkpoint_minutes,
         validate_every=args.validate_every, val_pairs=args.val_pairs, val_size=val_size,
-        best_metric=args.best_metric, ema_decay=args.ema, log_every=args.log_every,
+        best_metric=args.best_metric, ema_decay=args.ema, attention_ce=args.attention_ce,
+        log_every=args.log_every,
         stop_at_step=args.stop_at_step,
         time_limit_minutes=args.time_limit, progress=not args.no_progress)
 
@@ -1104,6 +1157,21 @@ def _read_variant(path: Path) -> str:
     return str(meta.get('acv.variant', 'acvnet_fast'))
 
 
+def _summary(cfg: TrainConfig, result: TrainResult) -> str:
+    """The line a training command ends with."""
+    state = 'finished' if result.finished else 'stopped (resume with the same command)'
+    parts = [f'{state} at step {result.step}/{cfg.total_steps()} ({result.samples} samples, '
+             f'{result.precision})']
+    for label, best, suffix in (('best val', result.best, ''),
+                                ('best d_att', result.best_attention, '_att')):
+        value = best.get(f'val_{cfg.best_metric}{suffix}')
+        if best['step'] >= 0 and value is not None:
+            parts.append(f'{label} {cfg.best_metric} {value:.3f} at step {best["step"]}')
+    if result.best['step'] < 0:
+        parts.append('no best d yet')
+    return '; '.join([*parts, f'run dir {cfg.run_dir}'])
+
+
 def run(args: argparse.Namespace) -> int:
     if args.export_best is not None:
         extra = export_best(Path(args.run_dir), Path(args.export_best),
@@ -1118,13 +1186,5 @@ def run(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
     result = train(cfg)
     if _distributed()[0] == 0:
-        state = 'finished' if result.finished else 'stopped (resume with the same command)'
-        print(f'{state} at step {result.step}/{cfg.total_steps()} ({result.samples} samples, '
-              f'{result.precision}); best val {cfg.best_metric} '
-              f'{result.best.get("val_" + cfg.best_metric)} at step {result.best.get("step")}'
-              + (f'; best d_att {cfg.best_metric} '
-                 f'{result.best_attention.get("val_" + cfg.best_metric + "_att")} at step '
-                 f'{result.best_attention["step"]}' if result.best_attention['step'] >= 0
-                 else '')
-              + f'; run dir {cfg.run_dir}')
+        print(_summary(cfg, result))
     return 0

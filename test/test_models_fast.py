@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from acv_core.acvnet_fast import ACVNetFast, FastTrainOutput, acvnet_fast
-from acv_core.blocks import DisparityPrediction
+from acv_core.blocks import DisparityPrediction, regress_disparity, upsample_disparity
 from acv_core.errors import InputError
 
 
@@ -100,6 +100,11 @@ def test_attention_only_stage() -> None:
     out = model(left, right)
     assert isinstance(out, FastTrainOutput)
     assert out.d is None and out.d_att is not None
+    # The logits d_att regresses, over the half-resolution bins, for a distribution loss.
+    assert out.attention_logits is not None
+    assert out.attention_logits.shape == (1, 32, 16, 32)
+    half = regress_disparity(out.attention_logits)[0]
+    torch.testing.assert_close(upsample_disparity(half, (32, 64)), out.d_att)
     out.d_att.mean().backward()
     assert model.concatconv[2].weight.grad is None
     assert model.classif[2].weight.grad is None

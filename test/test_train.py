@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import dataclasses
 import json
 import signal
@@ -14,7 +15,7 @@ from torch import Tensor, nn
 
 from acv_core import train as train_mod
 from acv_core.acvnet_fast import FastTrainOutput
-from acv_core.blocks import DisparityPrediction, StereoNetwork
+from acv_core.blocks import DisparityPrediction, StereoNetwork, regress_disparity
 from acv_core.cli import main as cli_main
 from acv_core.errors import InputError, WeightsError
 from acv_core.metrics import METRIC_KEYS, disparity_metrics
@@ -104,6 +105,46 @@ def test_loss_weights_follow_the_paper_per_stage() -> None:
                                                      'd2': 1.0}
     with pytest.raises(InputError, match='unknown stage'):
         stage_loss_weights('acvnet_fast', 'warmup')
+    # The optional attention distribution loss joins where the attention branch trains.
+    assert stage_loss_weights('acvnet_fast', 'attention', 0.3) == {'d_att': 1.0,
+                                                                   'attention_logits': 0.3}
+    assert stage_loss_weights('acvnet_fast', 'refine', 0.3) == {'d': 1.0}
+    assert stage_loss_weights('acvnet_fast', 'joint', 0.3) == {'d_att': 0.5, 'd': 1.0,
+                                                               'attention_logits': 0.3}
+
+
+def test_attention_cross_entropy_two_hot_golden_values_and_mask() -> None:
+    torch.manual_seed(0)
+    logits = torch.randn(1, 4, 1, 3, requires_grad=True)  # 4 bins, 1x3 cells at scale 2
+    # Cells take the top-left input pixel: 3.0 -> 1.5 (bins 1, 2 half each), 2.5 -> 1.25,
+    # 7.0 -> 3.5 (no next bin: excluded). The other pixels must not matter.
+    gt = torch.tensor([[[3.0, 99.0, 2.5, 99.0, 7.0, 99.0],
+                        [99.0, 99.0, 99.0, 99.0, 99.0, 99.0]]])
+    log_p = torch.log_softmax(logits.detach(), dim=1)[0, :, 0]
+    expected = -(0.5 * log_p[1, 0] + 0.5 * log_p[2, 0] + 0.75 * log_p[1, 1]
+                 + 0.25 * log_p[2, 1]) / 2
+    ce = train_mod.attention_cross_entropy(logits, gt, 64)
+    assert float(ce.detach()) == pytest.approx(float(expected), rel=1e-6)
+    ce.backward()
+    assert logits.grad is not None and not bool(logits.grad[..., 2].any())
+    # Its minimum is the two-hot distribution itself, whose soft-argmin is the truth.
+    two_hot = torch.full((1, 4, 1, 1), 1e-6)
+    two_hot[0, 1], two_hot[0, 2] = 0.75, 0.25
+    near = train_mod.attention_cross_entropy(two_hot.log(), gt[..., :2, :2] * 0 + 2.5, 64)
+    far = train_mod.attention_cross_entropy(two_hot.flip(1).log(), gt[..., :2, :2] * 0 + 2.5,
+                                            64)
+    assert float(near) < float(far)
+    assert float(regress_disparity(two_hot.log())[0]) == pytest.approx(1.25, abs=1e-4)
+    # No valid cell (no ground truth, or beyond the max disparity): 0 with a gradient path.
+    none = train_mod.attention_cross_entropy(logits, torch.zeros(1, 2, 6), 64)
+    assert float(none.detach()) == 0.0 and none.requires_grad
+    beyond = train_mod.attention_cross_entropy(logits, torch.full((1, 2, 6), 2.5), 2.0)
+    assert float(beyond.detach()) == 0.0
+    # In stereo_loss, under its own name.
+    out = FastTrainOutput(d_att=gt, d=None, attention_logits=logits.detach())
+    loss, parts = stereo_loss(out, gt, {'attention_logits': 0.5}, 64)
+    assert parts['loss_attention_ce'] == pytest.approx(float(expected), rel=1e-6)
+    assert float(loss) == pytest.approx(0.5 * float(expected), rel=1e-6)
 
 
 def test_stereo_loss_golden_values_and_mask() -> None:
@@ -145,6 +186,10 @@ def test_parse_stages_and_config_validation(tmp_path: Path) -> None:
         _cfg(tmp_path, stages=(Stage('joint', 0),)).validate()
     with pytest.raises(InputError, match='decay stages'):
         _cfg(tmp_path, decay_stages=('final',)).validate()
+    with pytest.raises(InputError, match='attention CE weight must be >= 0'):
+        _cfg(tmp_path, attention_ce=-0.1).validate()
+    with pytest.raises(InputError, match='needs acvnet_fast'):
+        _cfg(tmp_path, variant='acvnet', attention_ce=0.5).validate()
 
 
 # -- bf16 guard --------------------------------------------------------------------------
@@ -242,7 +287,8 @@ def test_exact_resume_gives_identical_parameters(tmp_path: Path) -> None:
 @pytest.mark.slow
 def test_exact_resume_of_the_real_network(tmp_path: Path) -> None:
     cfg = _cfg(tmp_path / 'x', stages=(Stage('attention', 1), Stage('refine', 1),
-                                       Stage('joint', 2)), crop=(64, 64), val_pairs=0)
+                                       Stage('joint', 2)), crop=(64, 64), val_pairs=0,
+               attention_ce=0.5)
     torch.manual_seed(0)
     straight = build_model('acvnet_fast', max_disparity_px=64)
     torch.manual_seed(0)
@@ -254,6 +300,18 @@ def test_exact_resume_of_the_real_network(tmp_path: Path) -> None:
     train(cfg_b, model=fresh)
     for key, value in straight.state_dict().items():
         torch.testing.assert_close(fresh.state_dict()[key], value, rtol=0, atol=0, msg=key)
+    # The attention distribution loss is logged where the attention branch trains.
+    with (tmp_path / 'x' / 'log.csv').open(newline='') as fh:
+        rows = list(csv.DictReader(fh))
+    assert [r['stage'] for r in rows] == ['attention', 'refine', 'joint', 'joint']
+    for row in rows:
+        assert (row['loss_attention_ce'] != '') == (row['stage'] != 'refine'), row
+        if row['stage'] != 'refine':
+            ce, total = float(row['loss_attention_ce']), float(row['loss'])
+            weighted = {'attention': 1.0, 'joint': 0.5}[row['stage']] * float(row['loss_d_att'])
+            if row['stage'] == 'joint':
+                weighted += float(row['loss_d'])
+            assert ce > 0 and total == pytest.approx(weighted + 0.5 * ce, rel=1e-4)
 
 
 def test_init_weights_start_a_new_run_from_a_file(tmp_path: Path) -> None:
@@ -377,12 +435,17 @@ def test_attention_stages_keep_their_best_d_att_apart(
     first = train(dataclasses.replace(cfg, stop_at_step=3), model=ToyStereo())
     assert first.best_attention['step'] == 2 and first.best_attention['val_bad3_att'] == 42.0
     assert first.best == {'step': -1} and not (tmp_path / 'best.safetensors').exists()
+    summary = train_mod._summary(dataclasses.replace(cfg, stop_at_step=3), first)
+    assert summary.startswith('stopped (resume with the same command) at step 3/6')
+    assert 'best d_att bad3 42.000 at step 2; no best d yet' in summary
     assert cli_main(['train', '--run-dir', str(tmp_path), '--export-best',
                      str(tmp_path / 'out.safetensors')]) == 2
     assert 'after the first validation of a refine or joint stage' in capsys.readouterr().err
     # Resumed: step 4 (44) does not beat the stored 42; the refine stage starts best.safetensors.
     final = train(cfg, model=ToyStereo())
     assert final.finished and final.best_attention['step'] == 2 and final.best['step'] == 5
+    assert ('best val bad3 30.000 at step 5; best d_att bad3 42.000 at step 2'
+            in train_mod._summary(cfg, final))
     _w, meta = load_weights(tmp_path / 'best_attention.safetensors', variant='acvnet_fast')
     assert meta is not None and meta.extra['stage'] == 'attention'
     assert meta.extra['iterations'] == '2' and float(meta.extra['val_bad3_att']) == 42.0
