@@ -5,6 +5,8 @@ the compute at hand:
 
 * Smooth-L1 losses over pixels with ``0 < gt < max_disparity``, weighted as in the paper
   (ACVNet-Fast: 0.5 on d_att, 1.0 on d; :data:`acv_core.models.LOSS_WEIGHTS`).
+  Optionally (``--attention-ce``, not in the paper) a two-hot cross-entropy on the
+  attention distribution, :func:`attention_cross_entropy`, where the attention trains.
 * Adam with betas (0.9, 0.999), no weight decay.
 * Three stages, as the official schedule: ``attention`` (only the attention branch, loss
   1.0 on d_att), ``refine`` (trunk and attention branch frozen, the rest trains) and
