@@ -50,11 +50,13 @@ __all__ = [
     'DATASET_NAMES',
     'EvalPair',
     'MethodScore',
+    'PairScore',
     'RangeScore',
     'comparison_picture',
     'configure_parser',
     'evaluate',
     'fill_row_holes',
+    'format_pair_table',
     'format_range_table',
     'format_table',
     'load_dataset',
@@ -119,15 +121,25 @@ class RangeScore:
 
 
 @dataclass(frozen=True)
+class PairScore:
+    """Metrics of one method on one pair's valid ground-truth pixels (NaN where none)."""
+
+    name: str
+    pixels: int
+    metrics: dict[str, float]
+
+
+@dataclass(frozen=True)
 class MethodScore:
-    """Metrics of one method over a dataset (rates in %), its mean time per pair, and the
-    same metrics by ground-truth disparity range where ranges were asked for."""
+    """Metrics of one method over a dataset (rates in %), its mean time per pair, the same
+    metrics by ground-truth disparity range where ranges were asked for, and per pair."""
 
     method: str
     metrics: dict[str, float]
     ms_per_pair: float
     pixels: int
     ranges: tuple[RangeScore, ...] = ()
+    pairs: tuple[PairScore, ...] = ()
 
 
 # --------------------------------------------------------------------------------------
@@ -293,7 +305,8 @@ Method = Callable[[EvalPair], npt.NDArray[np.float32]]
 
 def evaluate(pairs: Sequence[EvalPair], methods: dict[str, Method], *,
              range_edges: Sequence[float] = ()) -> list[MethodScore]:
-    """Score every method on the valid ground-truth pixels of all pairs together.
+    """Score every method on the valid ground-truth pixels of all pairs together, and on
+    each pair alone (:attr:`MethodScore.pairs`).
 
     ``range_edges`` (increasing, px) also scores each method on the pixels whose ground
     truth lies in ``(0, e1]``, ``(e1, e2]``, ... and ``(en, inf)``.
@@ -307,21 +320,27 @@ def evaluate(pairs: Sequence[EvalPair], methods: dict[str, Method], *,
     scores = []
     for name, method in methods.items():
         preds = []
-        start = time.perf_counter()
+        elapsed = 0.0
         for pair in pairs:
+            start = time.perf_counter()
             pred = np.asarray(method(pair), dtype=np.float32)
+            elapsed += time.perf_counter() - start
             if pred.shape != pair.disparity.shape:
                 raise InputError(f'{name}: prediction {pred.shape} for {pair.name} does not '
                                  f'match its ground truth {pair.disparity.shape}')
             preds.append(pred.ravel())
-        elapsed_ms = (time.perf_counter() - start) * 1000.0 / len(pairs)
+        elapsed_ms = elapsed * 1000.0 / len(pairs)
+        per_pair = tuple(
+            PairScore(pair.name, int(valid_mask(pair.disparity).sum()),
+                      disparity_metrics(pred, pair.disparity.ravel()))
+            for pair, pred in zip(pairs, preds, strict=True))
         pred_all = np.concatenate(preds)
         metrics = disparity_metrics(pred_all, gt)
         ranges = []
         for low, high, mask in inside:
             ranges.append(RangeScore(low, high, int(mask.sum()),
                                      disparity_metrics(pred_all, gt, mask)))
-        scores.append(MethodScore(name, metrics, elapsed_ms, valid, tuple(ranges)))
+        scores.append(MethodScore(name, metrics, elapsed_ms, valid, tuple(ranges), per_pair))
     return scores
 
 
@@ -355,7 +374,7 @@ def ranges_json(ranges: Sequence[RangeScore]) -> list[dict[str, Any]]:
     the open end are null."""
     return [{'low_px': r.low, 'high_px': None if math.isinf(r.high) else r.high,
              'pixels': r.pixels,
-             **{k: (v if math.isfinite(v) else None) for k, v in r.metrics.items()}}
+             **_finite(r.metrics)}
             for r in ranges]
 
 
@@ -437,6 +456,21 @@ def parse_ranges(text: str) -> tuple[float, ...]:
     return edges
 
 
+def format_pair_table(scores: Sequence[MethodScore]) -> str:
+    """A Markdown table of EPE / bad-3 of each method on each pair, with its scored pixels;
+    pairs without valid ground truth show -."""
+    if not scores:
+        raise InputError('no scores to show')
+    lines = ['EPE (px) / bad-3 (%) per pair', '',
+             '| pair | scored pixels | ' + ' | '.join(s.method for s in scores) + ' |',
+             '|---|---:|' + '---:|' * len(scores)]
+    for row in zip(*(s.pairs for s in scores), strict=True):
+        cells = [f'{p.metrics["epe"]:.2f} / {p.metrics["bad3"]:.1f}' if p.pixels else '-'
+                 for p in row]
+        lines.append(f'| {row[0].name} | {row[0].pixels} | ' + ' | '.join(cells) + ' |')
+    return '\n'.join(lines)
+
+
 def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.formatter_class = argparse.RawDescriptionHelpFormatter
     parser.epilog = FOLDER_LAYOUTS
@@ -462,17 +496,27 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--ranges', type=parse_ranges, default=(), metavar='PX,PX,...',
                         help='also score each method by ground-truth disparity range, split '
                              'at these values (e.g. 24,48,96: 0-24, 24-48, 48-96, > 96 px)')
+    parser.add_argument('--per-pair', action='store_true',
+                        help="also show (and write to --json) each pair's EPE and bad-3")
     parser.add_argument('--json', type=Path, default=None, help='also write the scores as JSON')
     parser.add_argument('--picture', type=Path, default=None, metavar='PNG',
                         help='also write the first pair: left image, each method and the '
                              'ground truth, coloured on one scale')
 
 
-def _score_json(score: MethodScore) -> dict[str, Any]:
+def _finite(metrics: dict[str, float]) -> dict[str, float | None]:
+    """Metrics for JSON, which has no NaN: undefined ones are null."""
+    return {k: (v if math.isfinite(v) else None) for k, v in metrics.items()}
+
+
+def _score_json(score: MethodScore, *, per_pair: bool = False) -> dict[str, Any]:
     out: dict[str, Any] = {'method': score.method, **score.metrics,
                            'ms_per_pair': score.ms_per_pair}
     if score.ranges:
         out['ranges'] = ranges_json(score.ranges)
+    if per_pair:
+        out['pairs'] = [{'name': p.name, 'pixels': p.pixels, **_finite(p.metrics)}
+                        for p in score.pairs]
     return out
 
 
@@ -531,8 +575,12 @@ def run(args: argparse.Namespace) -> int:
     if args.ranges:
         print()
         print(format_range_table(scores))
+    if args.per_pair:
+        print()
+        print(format_pair_table(scores))
     if args.json is not None:
         args.json.write_text(json.dumps({
             'dataset': str(args.dataset), 'pairs': len(pairs),
-            'scores': [_score_json(s) for s in scores]}, indent=2) + '\n')
+            'scores': [_score_json(s, per_pair=args.per_pair) for s in scores]},
+            indent=2) + '\n')
     return 0

@@ -18,6 +18,7 @@ from acv_core.evaluate import (
     comparison_picture,
     evaluate,
     fill_row_holes,
+    format_pair_table,
     format_range_table,
     format_table,
     load_dataset,
@@ -179,6 +180,28 @@ def test_evaluate_by_ground_truth_range() -> None:
         format_range_table(plain)
 
 
+def test_evaluate_per_pair() -> None:
+    def pair(name: str, gt: list[float]) -> EvalPair:
+        image = np.zeros((1, len(gt), 3), np.uint8)
+        return EvalPair(name, image, image, np.array([gt], np.float32))
+
+    pairs = [pair('a', [10.0, 20.0, 0.0]), pair('b', [5.0, 5.0, 5.0]), pair('c', [0.0, 0.0, 0.0])]
+    # 'a' off by 1 px, 'b' by 4 px, 'c' has no ground truth.
+    offsets = {'a': 1.0, 'b': 4.0, 'c': 9.0}
+    scores = evaluate(pairs, {'m': lambda p: p.disparity + offsets[p.name]})
+    rows = scores[0].pairs
+    assert [(r.name, r.pixels) for r in rows] == [('a', 2), ('b', 3), ('c', 0)]
+    assert rows[0].metrics['epe'] == pytest.approx(1.0) and rows[0].metrics['bad3'] == 0.0
+    assert rows[1].metrics['epe'] == pytest.approx(4.0) and rows[1].metrics['bad3'] == 100.0
+    assert np.isnan(rows[2].metrics['epe'])
+    # The pooled score weighs pixels, not pairs: (2 * 1 + 3 * 4) / 5.
+    assert scores[0].metrics['epe'] == pytest.approx(14.0 / 5)
+    table = format_pair_table(scores)
+    assert '| pair | scored pixels | m |' in table
+    assert '| a | 2 | 1.00 / 0.0 |' in table and '| b | 3 | 4.00 / 100.0 |' in table
+    assert '| c | 0 | - |' in table
+
+
 def test_parse_ranges() -> None:
     assert parse_ranges('24,48,96') == (24.0, 48.0, 96.0)
     assert parse_ranges('12.5') == (12.5,)
@@ -196,7 +219,8 @@ def test_eval_cli_prints_network_and_sgbm_rows(tmp_path: Path,
     code = cli_main(['eval', '--dataset', 'synthetic-val', '--pairs', '2', '--size', '64x128',
                      '--max-disparity', '64', '--weights', str(weights), '--device', 'cpu',
                      '--precision', 'fp32', '--threads', '1', '--json', str(out_json),
-                     '--ranges', '8,24', '--picture', str(tmp_path / 'pic' / 'first.png')])
+                     '--ranges', '8,24', '--picture', str(tmp_path / 'pic' / 'first.png'),
+                     '--per-pair'])
     assert code == 0
     # left | network, SGBM | ground truth, each 64x128 (no shrinking below 1000 px a row).
     picture = cv2.imread(str(tmp_path / 'pic' / 'first.png'))
@@ -205,6 +229,8 @@ def test_eval_cli_prints_network_and_sgbm_rows(tmp_path: Path,
     assert '| acvnet_fast (test-random) |' in text
     assert '| OpenCV SGBM (3-way, filled) |' in text
     assert '| method | 0-8 px | 8-24 px | > 24 px |' in text
+    assert ('| pair | scored pixels | acvnet_fast (test-random) | OpenCV SGBM (3-way, filled) |'
+            in text)
     scores = json.loads(out_json.read_text())['scores']
     for score in scores:
         ranges = score['ranges']
@@ -213,6 +239,13 @@ def test_eval_cli_prints_network_and_sgbm_rows(tmp_path: Path,
         assert sum(pixels) == int(text.split(' scored pixels')[0].split()[-1]) and min(pixels) > 0
     assert [s['method'] for s in scores] == ['acvnet_fast (test-random)',
                                              'OpenCV SGBM (3-way, filled)']
+    for score in scores:  # the pairs' pixels add up, and their bad-3 average the pooled
+        pairs = score['pairs']
+        assert [p['name'] for p in pairs] == ['synthetic-val-0', 'synthetic-val-1']
+        assert sum(p['pixels'] for p in pairs) == sum(r['pixels'] for r in score['ranges'])
+        pooled = sum(p['bad3'] * p['pixels'] for p in pairs) / sum(p['pixels'] for p in pairs)
+        assert pooled == pytest.approx(score['bad3'], rel=1e-6)
+        assert f"| {pairs[0]['name']} | {pairs[0]['pixels']} |" in text
     sgbm = scores[1]
     # Plausible figures: far better than chance on these scenes, not perfect.
     assert 0.3 < sgbm['epe'] < 15.0 and 1.0 < sgbm['bad3'] < 80.0
