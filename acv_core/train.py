@@ -328,10 +328,11 @@ def attention_cross_entropy(logits: Tensor, gt: Tensor, max_disparity_px: float)
     log_prob = F.log_softmax(logits.float(), dim=1)
     if not bool(mask.any()):
         return 0.0 * log_prob.sum()
-    low = target.floor().clamp(min=0).long()
+    target = torch.where(mask, target, torch.zeros_like(target))  # no NaN / inf indices
+    low = target.floor().long()
     frac = (target - low).unsqueeze(1)
     picked = torch.cat([log_prob.gather(1, low.unsqueeze(1)),
-                        log_prob.gather(1, (low + 1).clamp(max=logits.shape[1] - 1).unsqueeze(1))],
+                        log_prob.gather(1, (low + 1).unsqueeze(1))],
                        dim=1)  # (B, 2, H', W')
     nll = -((1 - frac) * picked[:, :1] + frac * picked[:, 1:]).squeeze(1)
     return nll[mask].mean()

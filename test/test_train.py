@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
+import math
 import signal
 from pathlib import Path
 
@@ -135,8 +136,13 @@ def test_attention_cross_entropy_two_hot_golden_values_and_mask() -> None:
                                             64)
     assert float(near) < float(far)
     assert float(regress_disparity(two_hot.log())[0]) == pytest.approx(1.25, abs=1e-4)
+    # Cells without a finite truth are left out, not indexed.
+    mixed = train_mod.attention_cross_entropy(
+        logits.detach()[..., :2], torch.tensor([[[3.0, 9.0, math.nan, 9.0]] * 2]), 64)
+    assert float(mixed) == pytest.approx(float(-(log_p[1, 0] + log_p[2, 0]) / 2), rel=1e-6)
     # No valid cell (no ground truth, or beyond the max disparity): 0 with a gradient path.
-    none = train_mod.attention_cross_entropy(logits, torch.zeros(1, 2, 6), 64)
+    none = train_mod.attention_cross_entropy(
+        logits, torch.tensor([[[0.0, 0.0, math.inf, 0.0, math.nan, 0.0]] * 2]), 64)
     assert float(none.detach()) == 0.0 and none.requires_grad
     beyond = train_mod.attention_cross_entropy(logits, torch.full((1, 2, 6), 2.5), 2.0)
     assert float(beyond.detach()) == 0.0
