@@ -87,7 +87,7 @@ class ACVNet(StereoNetwork):
 
     variant = 'acvnet'
     stride = 16
-    frozen_modules = ('feature_extraction', 'patch', 'patch_l1', 'patch_l2', 'patch_l3',
+    frozen_modules = ('feature_extraction', *StereoNetwork.patch_modules,
                       'dres1_att_', 'dres2_att_', 'classif_att_')
     disparity_step = 64
 

@@ -175,7 +175,7 @@ class ACVNetFast(StereoNetwork):
     stride = 32
     disparity_step = 64
     batch_sides_in_eval = True
-    frozen_modules = ('feature_extraction', 'patch', 'patch_l1', 'patch_l2', 'patch_l3',
+    frozen_modules = ('feature_extraction', *StereoNetwork.patch_modules,
                       'dres1_att', 'dres2_att', 'classif_att')
 
     def __init__(

@@ -749,6 +749,8 @@ class StereoNetwork(nn.Module):
     disparity_step: int = 64
     batch_sides_in_eval: bool = False
     frozen_modules: tuple[str, ...] = ()
+    #: The submodules :meth:`add_patch_matching` registers.
+    patch_modules = ('patch', 'patch_l1', 'patch_l2', 'patch_l3')
     feature_extraction: FeatureTrunk
     patch: nn.Conv3d
     patch_l1: nn.Conv3d

@@ -764,7 +764,9 @@ def _metadata(cfg: TrainConfig, *, step: int, samples: int, stage: str,
         'lr': cfg.lr, 'warmup_steps': cfg.warmup_steps, 'optimizer': 'Adam(0.9, 0.999)',
         'lr_decay_stages': list(cfg.decay_stages),
         'lr_halvings_at_stage_fraction': [round(m, 4) for m in LR_MILESTONES],
-        'loss': 'SmoothL1, weights ' + json.dumps(
+        'loss': ('SmoothL1 on disparities' + (', two-hot cross-entropy on attention_logits'
+                                              if cfg.attention_ce > 0 else '')
+                 + ', weights ') + json.dumps(
             {k: stage_loss_weights(cfg.variant, k, cfg.attention_ce) for k in STAGE_KINDS}),
         'precision': precision, 'seed': cfg.seed,
         'scene_max_disparity_px': cfg.scene_max_disparity_px,

@@ -456,6 +456,7 @@ def test_attention_stages_keep_their_best_d_att_apart(
     assert meta is not None and meta.extra['stage'] == 'attention'
     assert meta.extra['iterations'] == '2' and float(meta.extra['val_bad3_att']) == 42.0
     assert 'val_bad3' not in meta.extra
+    assert json.loads(meta.extra['recipe'])['loss'].startswith('SmoothL1 on disparities, weights')
     target = tmp_path / 'att.safetensors'
     assert cli_main(['train', '--run-dir', str(tmp_path), '--export-best', str(target),
                      '--attention']) == 0
