@@ -98,6 +98,8 @@ __all__ = [
     'configure_parser',
     'learning_rate',
     'lineage_of',
+    'micro_batch_range',
+    'parse_disparity_ranges',
     'parse_stages',
     'probe_bf16_backward',
     'resolve_training_precision',
@@ -146,7 +148,7 @@ LOG_COLUMNS = (
 #: Config fields that must match to resume a run.
 _IDENTITY_FIELDS = (
     'variant', 'max_disparity_px', 'stages', 'batch_size', 'accumulate', 'crop', 'lr',
-    'warmup_steps', 'decay_stages', 'seed', 'scene_max_disparity_px',
+    'warmup_steps', 'decay_stages', 'seed', 'scene_max_disparity_px', 'disparity_ranges',
 )
 
 _PROBE_CODE = """
@@ -180,6 +182,7 @@ class TrainConfig:
     variant: str = 'acvnet_fast'
     max_disparity_px: int = 192
     scene_max_disparity_px: float = 192.0
+    disparity_ranges: tuple[int, ...] = ()
     stages: tuple[Stage, ...] = (Stage('attention', 400), Stage('refine', 200),
                                  Stage('joint', 40000))
     batch_size: int = 4
@@ -214,6 +217,13 @@ class TrainConfig:
         plain = json.loads(json.dumps(dataclasses.asdict(self)))
         return {name: plain[name] for name in _IDENTITY_FIELDS}
 
+    def differs_from(self, stored: Mapping[str, Any]) -> list[str]:
+        """The identity fields in which a checkpoint's stored identity differs from this
+        run's; a field the checkpoint predates counts as its default."""
+        mine = self.identity()
+        default = TrainConfig(run_dir='').identity()
+        return [k for k in _IDENTITY_FIELDS if stored.get(k, default[k]) != mine[k]]
+
     def validate(self) -> None:
         if not self.stages:
             raise InputError('stages: at least one stage is needed')
@@ -244,6 +254,14 @@ class TrainConfig:
         if self.attention_ce > 0 and self.variant != 'acvnet_fast':
             raise InputError('--attention-ce needs acvnet_fast (its train output has the '
                              'attention logits)')
+        from acv_core.models import round_max_disparity
+
+        for value in self.disparity_ranges:
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1 \
+                    or round_max_disparity(self.variant, value) != value:
+                raise InputError(f'disparity ranges: each must be a maximum disparity the '
+                                 f'{self.variant} network runs at (a positive multiple of '
+                                 f'{round_max_disparity(self.variant, 1)} px), got {value!r}')
         if self.best_metric not in BEST_METRICS:
             raise InputError(f'best metric: expected one of {", ".join(BEST_METRICS)}, '
                              f'got {self.best_metric!r}')
@@ -262,6 +280,17 @@ def parse_stages(text: str) -> tuple[Stage, ...]:
             raise InputError(f'stages: expected KIND=STEPS[,KIND=STEPS...], got {text!r}')
         stages.append(Stage(kind.strip(), int(steps)))
     return tuple(stages)
+
+
+def parse_disparity_ranges(text: str) -> tuple[int, ...]:
+    """``'64,128,192'`` -> (64, 128, 192): distinct positive integers (px), for
+    ``--disparity-ranges``; whether the network runs at each is checked with the config."""
+    parts = [part.strip() for part in text.split(',')]
+    if not parts or not all(part.isdigit() and int(part) > 0 for part in parts) \
+            or len(set(parts)) != len(parts):
+        raise argparse.ArgumentTypeError(
+            f'expected distinct positive disparities in px, e.g. 64,128,192, got {text!r}')
+    return tuple(sorted(int(part) for part in parts))
 
 
 def stage_at(stages: Sequence[Stage], step: int) -> tuple[int, int]:
@@ -492,32 +521,61 @@ def augment_pair(rng: np.random.Generator, left: NDArray[np.uint8], right: NDArr
             np.ascontiguousarray(gt, dtype=np.float32))
 
 
-class SyntheticStereoDataset(torch.utils.data.Dataset[tuple[Tensor, Tensor, Tensor]]):
+def micro_batch_range(seed: int, micro_batch: int, ranges: Sequence[int]) -> int:
+    """The network maximum disparity of global micro-batch ``micro_batch`` of a run that
+    trains at several (``--disparity-ranges``): drawn uniformly, by ``(seed, micro_batch)``."""
+    if not ranges:
+        raise InputError('no disparity ranges to draw from')
+    rng = np.random.default_rng([seed, micro_batch, 2])
+    return int(ranges[int(rng.integers(len(ranges)))])
+
+
+class SyntheticStereoDataset(torch.utils.data.Dataset[tuple[Tensor, Tensor, Tensor, Tensor]]):
     """Training sample ``k``: a scene of seed ``training_seed(seed, k)``, augmented with
-    the same seed; (left, right) normalised (3, H, W) and the disparity (H, W)."""
+    the same seed; (left, right) normalised (3, H, W), the disparity (H, W) and the network
+    maximum disparity the sample is trained at (a 0-d int64 tensor).
+
+    Without ``ranges`` that maximum is ``network_max_disparity_px`` and scenes reach
+    ``max_disparity_px``. With ``ranges``, sample ``k`` belongs to micro-batch
+    ``k // batch_size``, whose maximum :func:`micro_batch_range` draws, and its scene reaches
+    the smaller of that maximum and ``max_disparity_px``: the top of every range gets
+    ground truth, which a single range whose scenes stop short of it never does.
+    """
 
     def __init__(self, *, seed: int, crop: tuple[int, int], max_disparity_px: float,
-                 config: SceneConfig | None = None) -> None:
+                 config: SceneConfig | None = None, network_max_disparity_px: int = 192,
+                 ranges: Sequence[int] = (), batch_size: int = 1) -> None:
         self.seed = seed
         self.crop = crop
         self.max_disparity_px = max_disparity_px
         self.config = SceneConfig.training() if config is None else config
+        self.network_max_disparity_px = network_max_disparity_px
+        self.ranges = tuple(ranges)
+        self.batch_size = batch_size
+
+    def sample_range(self, index: int) -> tuple[int, float]:
+        """(network maximum disparity, scene maximum disparity) of sample ``index``."""
+        if not self.ranges:
+            return self.network_max_disparity_px, self.max_disparity_px
+        network = micro_batch_range(self.seed, index // self.batch_size, self.ranges)
+        return network, min(float(network), self.max_disparity_px)
 
     def __len__(self) -> int:
         return VALIDATION_SEED_BASE  # effectively endless; the sampler picks indices
 
-    def __getitem__(self, index: int) -> tuple[Tensor, Tensor, Tensor]:
+    def __getitem__(self, index: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         seed = training_seed(self.seed, index)
         h = self.crop[0] + round(self.crop[0] * CROP_MARGIN)
         w = self.crop[1] + round(self.crop[1] * CROP_MARGIN)
-        pair = generate_pair(seed, height=h, width=w, max_disparity_px=self.max_disparity_px,
+        network_max, scene_max = self.sample_range(index)
+        pair = generate_pair(seed, height=h, width=w, max_disparity_px=scene_max,
                              config=self.config)
         rng = np.random.default_rng([seed, 1])
         lf, rf, gt = augment_pair(rng, pair.left, pair.right, pair.disparity, self.crop)
         mean, std = _MEAN, _STD
         left = torch.from_numpy(np.ascontiguousarray(((lf - mean) / std).transpose(2, 0, 1)))
         right = torch.from_numpy(np.ascontiguousarray(((rf - mean) / std).transpose(2, 0, 1)))
-        return left, right, torch.from_numpy(gt)
+        return left, right, torch.from_numpy(gt), torch.tensor(network_max, dtype=torch.int64)
 
 
 class _IndexStream(torch.utils.data.Sampler[int]):
@@ -549,9 +607,11 @@ def _worker_init(_worker_id: int) -> None:
 
 
 def _loader(cfg: TrainConfig, *, start: int, rank: int, world: int,
-            pin: bool) -> Iterator[tuple[Tensor, Tensor, Tensor]]:
+            pin: bool) -> Iterator[tuple[Tensor, Tensor, Tensor, Tensor]]:
     dataset = SyntheticStereoDataset(seed=cfg.seed, crop=cfg.crop,
-                                     max_disparity_px=cfg.scene_max_disparity_px)
+                                     max_disparity_px=cfg.scene_max_disparity_px,
+                                     network_max_disparity_px=cfg.max_disparity_px,
+                                     ranges=cfg.disparity_ranges, batch_size=cfg.batch_size)
     sampler = _IndexStream(start=start, rank=rank, world=world, batch=cfg.batch_size)
     loader = torch.utils.data.DataLoader(
         dataset, batch_size=cfg.batch_size, sampler=sampler, num_workers=cfg.workers,
@@ -770,6 +830,7 @@ def _metadata(cfg: TrainConfig, *, step: int, samples: int, stage: str,
             {k: stage_loss_weights(cfg.variant, k, cfg.attention_ce) for k in STAGE_KINDS}),
         'precision': precision, 'seed': cfg.seed,
         'scene_max_disparity_px': cfg.scene_max_disparity_px,
+        'disparity_ranges': list(cfg.disparity_ranges) or [cfg.max_disparity_px],
         'best_metric': cfg.best_metric, 'ema_decay': cfg.ema_decay,
         'init_weights': None if cfg.init_weights is None else Path(cfg.init_weights).name,
     }
@@ -856,8 +917,8 @@ def train(cfg: TrainConfig, *, model: nn.Module | None = None) -> TrainResult:
     resumed = ckpt_path.exists()
     if resumed:
         state = load_checkpoint(ckpt_path)
-        if state['config'] != cfg.identity():
-            diff = [k for k in _IDENTITY_FIELDS if state['config'].get(k) != cfg.identity()[k]]
+        diff = cfg.differs_from(state['config'])
+        if diff:
             raise InputError(f'{ckpt_path}: the run there differs in {", ".join(diff)}; '
                              'use another --run-dir or the same settings')
         model.load_state_dict(state['model'])
@@ -974,13 +1035,17 @@ def train(cfg: TrainConfig, *, model: nn.Module | None = None) -> TrainResult:
             parts_sum: dict[str, float] = {}
             loss_sum = 0.0
             for micro in range(cfg.accumulate):
-                left, right, gt = (t.to(device, non_blocking=True) for t in next(data))
+                left, right, gt, ranges = next(data)
+                max_disp = int(ranges[0])
+                if bool((ranges != max_disp).any()):  # a sampler / dataset mismatch
+                    raise RuntimeError(f'a micro-batch mixes disparity ranges {ranges.tolist()}')
+                left, right, gt = (t.to(device, non_blocking=True) for t in (left, right, gt))
                 sync = (net.no_sync() if isinstance(net, nn.parallel.DistributedDataParallel)
                         and micro < cfg.accumulate - 1 else contextlib.nullcontext())
                 with sync:
                     with autocast():
-                        out = net(left, right)
-                    loss, parts = stereo_loss(out, gt, weights, cfg.max_disparity_px)
+                        out = net(left, right, max_disparity_px=max_disp)
+                    loss, parts = stereo_loss(out, gt, weights, max_disp)
                     loss.div(cfg.accumulate).backward()  # type: ignore[no-untyped-call]
                 loss_sum += float(loss.detach()) / cfg.accumulate
                 for key, value in parts.items():
@@ -1054,6 +1119,12 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
                         help='network max disparity (default: %(default)s)')
     parser.add_argument('--scene-max-disparity', type=float, default=None, metavar='PX',
                         help='largest disparity of the training scenes (default: --max-disparity)')
+    parser.add_argument('--disparity-ranges', type=parse_disparity_ranges, default=(),
+                        metavar='PX,PX,...',
+                        help='train at several network max disparities, one drawn per '
+                             'micro-batch, each with scenes up to it (capped by '
+                             '--scene-max-disparity), e.g. 64,128,192; validation stays at '
+                             '--max-disparity (default: --max-disparity only)')
     parser.add_argument('--stages', type=parse_stages,
                         default=','.join(f'{s.kind}={s.steps}' for s in d.stages),
                         help='KIND=STEPS,... with KIND in attention, refine, joint '
@@ -1123,7 +1194,8 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
                  else float(args.scene_max_disparity))
     return TrainConfig(
         run_dir=str(args.run_dir), variant=args.variant, max_disparity_px=args.max_disparity,
-        scene_max_disparity_px=scene_max, stages=stages, batch_size=args.batch_size,
+        scene_max_disparity_px=scene_max, disparity_ranges=tuple(args.disparity_ranges),
+        stages=stages, batch_size=args.batch_size,
         accumulate=args.accumulate, crop=crop, lr=args.lr, warmup_steps=args.warmup_steps,
         decay_stages=tuple(k.strip() for k in str(args.decay_stages).split(',') if k.strip()),
         seed=args.seed, init_weights=args.init_weights, workers=args.workers,

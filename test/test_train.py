@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import csv
 import dataclasses
 import json
@@ -30,7 +31,9 @@ from acv_core.train import (
     learning_rate,
     lineage_of,
     load_checkpoint,
+    micro_batch_range,
     normalise_image,
+    parse_disparity_ranges,
     parse_stages,
     probe_bf16_backward,
     resolve_training_precision,
@@ -196,6 +199,13 @@ def test_parse_stages_and_config_validation(tmp_path: Path) -> None:
         _cfg(tmp_path, attention_ce=-0.1).validate()
     with pytest.raises(InputError, match='needs acvnet_fast'):
         _cfg(tmp_path, variant='acvnet', attention_ce=0.5).validate()
+    assert parse_disparity_ranges('192, 64,128') == (64, 128, 192)
+    for bad in ('64,64', '0,64', '64,x', '', '-64'):
+        with pytest.raises(argparse.ArgumentTypeError, match='distinct positive'):
+            parse_disparity_ranges(bad)
+    with pytest.raises(InputError, match=r'multiple of 64 px\), got 96'):
+        _cfg(tmp_path, disparity_ranges=(64, 96)).validate()
+    _cfg(tmp_path, disparity_ranges=(64, 128, 256)).validate()
 
 
 # -- bf16 guard --------------------------------------------------------------------------
@@ -236,14 +246,68 @@ def test_dataset_samples_are_deterministic_normalised_crops() -> None:
     a, b = data[5], data[5]
     for x, y in zip(a, b, strict=True):
         torch.testing.assert_close(x, y, rtol=0, atol=0)
-    left, right, gt = a
+    left, right, gt, _network_max = a
     assert left.shape == right.shape == (3, 32, 64) and gt.shape == (32, 64)
     assert float(left.min()) > -3.0 and float(left.max()) < 3.0  # ImageNet-normalised
     assert float(gt.min()) > 0 and float(gt.max()) < 20.0
     assert not torch.equal(data[6][0], left)
 
 
+def test_dataset_with_disparity_ranges_draws_one_range_per_micro_batch() -> None:
+    kw = {'seed': 4, 'crop': (32, 64), 'max_disparity_px': 100.0}
+    plain = SyntheticStereoDataset(**kw, network_max_disparity_px=192)
+    assert [int(plain[k][3]) for k in range(3)] == [192] * 3
+    assert plain.sample_range(7) == (192, 100.0)  # scenes reach the scene maximum
+    data = SyntheticStereoDataset(**kw, ranges=(64, 128, 192), batch_size=3)
+    drawn = [micro_batch_range(4, g, (64, 128, 192)) for g in range(12)]
+    assert set(drawn) == {64, 128, 192}
+    assert drawn == [micro_batch_range(4, g, (64, 128, 192)) for g in range(12)]
+    for g in (0, 1, 5):
+        for k in range(3 * g, 3 * g + 3):  # the micro-batch's samples share its range
+            network, scene = data.sample_range(k)
+            assert network == drawn[g] and scene == min(drawn[g], 100.0)
+            left, _right, gt, rng = data[k]
+            assert int(rng) == drawn[g] and rng.dtype == torch.int64 and rng.dim() == 0
+            assert float(gt.max()) < scene and left.shape == (3, 32, 64)
+    # A 64-px micro-batch's scenes fill their range: ground truth near the top of it.
+    g64 = drawn.index(64)
+    tops = [float(data[k][2].max()) for k in range(3 * g64, 3 * g64 + 3)]
+    assert max(tops) > 0.5 * 64
+    with pytest.raises(InputError, match='no disparity ranges'):
+        micro_batch_range(0, 0, ())
+
+
 # -- the run -------------------------------------------------------------------------------
+
+def test_disparity_ranges_set_the_network_range_of_each_micro_batch(tmp_path: Path) -> None:
+    model = ToyStereo()
+    seen: list[int | None] = []
+    forward = model.forward
+
+    def recording(left: Tensor, right: Tensor, *, max_disparity_px: int | None = None,
+                  ) -> object:
+        if model.training:
+            seen.append(max_disparity_px)
+        return forward(left, right, max_disparity_px=max_disparity_px)
+
+    model.forward = recording  # type: ignore[method-assign]
+    cfg = _cfg(tmp_path / 'r', disparity_ranges=(64, 128), val_pairs=0, stop_at_step=3)
+    train(cfg, model=model)
+    # 3 steps x 2 micro-batches of 1: global micro-batches 0..5, in order.
+    assert seen == [micro_batch_range(cfg.seed, g, (64, 128)) for g in range(6)]
+    assert set(seen) == {64, 128}
+    # Resuming needs the same ranges; a checkpoint from before the option resumes as one
+    # without it.
+    with pytest.raises(InputError, match='differs in disparity_ranges'):
+        train(dataclasses.replace(cfg, disparity_ranges=(64,)), model=ToyStereo())
+    plain = _cfg(tmp_path / 'p', val_pairs=0, stop_at_step=1)
+    train(plain, model=ToyStereo())
+    ckpt_path = tmp_path / 'p' / 'last.pt'
+    ckpt = load_checkpoint(ckpt_path)
+    del ckpt['config']['disparity_ranges']
+    torch.save(ckpt, ckpt_path)
+    assert train(dataclasses.replace(plain, stop_at_step=2), model=ToyStereo()).step == 2
+
 
 def test_staging_freezes_what_it_should(tmp_path: Path) -> None:
     torch.manual_seed(0)
