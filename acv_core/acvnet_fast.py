@@ -85,10 +85,12 @@ Further details:
 * Left and right images go through separate trunk / concatconv calls in training, as in
   ACVNet, so batch statistics are per image; in eval mode they run as one batch (the same
   result up to float rounding, faster on CPU).
-* Confidence: at half resolution, ``sum_k p_k * max(0, 1 - |d_k - d| / 1.5)`` over the final
-  6-hypothesis distribution (1.5 half-res px = 3 input px, the KITTI error threshold),
-  bilinearly upsampled. It is 1 when the mass sits on the estimate and small for flat or
-  split distributions. It does not see errors of d_att larger than the hypothesis span.
+* Confidence: the mass of the full-range attention distribution P½ within the hypothesis
+  span of the estimate, ``sum_{|k - d| <= 3} P½[k]`` at half resolution (3 half-res px =
+  6 input px), bilinearly upsampled: how sure the attention branch is that the truth lies
+  where the refinement searched. The refinement's own 6-way distribution cannot be the
+  confidence: it does not see the attention branch's gross errors, which are most of the
+  errors, and it is most peaked where d_att is far off, at the edge of its span.
 * Input limits: H and W multiples of 32 (two stride-2 levels below 1/8), maximum
   disparity a multiple of 64 (the 1/8 hourglass bottleneck has D/32 bins, window 2).
   :func:`acv_core.models.run_network` pads images and rounds the disparity range.
@@ -119,11 +121,9 @@ from acv_core.blocks import (
     FeatureTrunk,
     Hourglass3d,
     StereoNetwork,
-    binned_confidence,
     classifier_head,
     conv_bn_2d,
     conv_pair_3d,
-    hypothesis_confidence,
     init_weights,
     regress_disparity,
     sample_along_disparity,
@@ -132,6 +132,7 @@ from acv_core.blocks import (
     upsample_disparity,
     upsample_logits,
     upsample_map,
+    window_mass,
 )
 
 __all__ = [
@@ -146,8 +147,6 @@ LOSS_WEIGHTS: dict[str, float] = {'d_att': 0.5, 'd': 1.0}
 
 CORRELATION_SCALE = 8
 CONCAT_SCALE = 2
-#: Half-width of the confidence triangle, in input pixels.
-CONFIDENCE_RADIUS_PX = 3.0
 
 
 class FastTrainOutput(NamedTuple):
@@ -199,6 +198,9 @@ class ACVNetFast(StereoNetwork):
         )
         self.num_hypotheses = num_hypotheses
         self.hypothesis_spacing = hypothesis_spacing
+        #: Half-width (half-resolution px) of the window whose attention mass is the
+        #: confidence: the span the hypotheses search.
+        self.confidence_radius = num_hypotheses * hypothesis_spacing / 2.0
         width = aggregation_channels
 
         self.feature_extraction = FeatureTrunk(layer_blocks=layer_blocks, layer3_stride=2)
@@ -248,9 +250,7 @@ class ACVNetFast(StereoNetwork):
             d_att = upsample_disparity(d_att_half, (height, width))
             if self.training:
                 return FastTrainOutput(d_att=d_att, d=None, attention_logits=attention_logits)
-            confidence = binned_confidence(
-                att_prob, d_att_half, CONFIDENCE_RADIUS_PX / CONCAT_SCALE
-            )
+            confidence = window_mass(att_prob, d_att_half, self.confidence_radius)
             return DisparityPrediction(d_att, upsample_map(confidence, (height, width)))
 
         with record_function('features'):
@@ -269,16 +269,14 @@ class ACVNetFast(StereoNetwork):
             cost = self.dres1(self.dres0(volume))
             logits = self.classif(cost).squeeze(1).float()  # (B, 6, H/2, W/2)
         with record_function('regression'):
-            d_half, prob = regress_disparity(logits, hypotheses)
+            d_half = regress_disparity(logits, hypotheses)[0]
             d = upsample_disparity(d_half, (height, width))
             if self.training:
                 if self.freeze_attention:
                     return FastTrainOutput(d_att=None, d=d)
                 return FastTrainOutput(d_att=upsample_disparity(d_att_half, (height, width)), d=d,
                                        attention_logits=attention_logits)
-            confidence = hypothesis_confidence(
-                prob, hypotheses, d_half, CONFIDENCE_RADIUS_PX / CONCAT_SCALE
-            )
+            confidence = window_mass(att_prob, d_half, self.confidence_radius)
             return DisparityPrediction(d, upsample_map(confidence, (height, width)))
 
 

@@ -44,7 +44,6 @@ __all__ = [
     'conv_bn_3d',
     'conv_pair_3d',
     'groupwise_correlation_volume',
-    'hypothesis_confidence',
     'init_weights',
     'integer_disparity',
     'patch_conv',
@@ -56,6 +55,7 @@ __all__ = [
     'upsample_disparity',
     'upsample_logits',
     'upsample_map',
+    'window_mass',
     'with_relu',
 ]
 
@@ -76,7 +76,7 @@ class DisparityPrediction(NamedTuple):
     disparity: Tensor
     """(B, H, W) disparity in input pixels."""
     confidence: Tensor
-    """(B, H, W) in [0, 1], see :func:`binned_confidence` / :func:`hypothesis_confidence`."""
+    """(B, H, W) in [0, 1], see :func:`binned_confidence` / :func:`window_mass`."""
 
 
 # --------------------------------------------------------------------------------------
@@ -679,20 +679,25 @@ def binned_confidence(prob: Tensor, disparity: Tensor, radius: float) -> Tensor:
     return (mass * weight * inside).sum(1).clamp(0.0, 1.0)
 
 
-def hypothesis_confidence(
-    prob: Tensor, hypotheses: Tensor, disparity: Tensor, radius: float
-) -> Tensor:
-    """Like :func:`binned_confidence` for a distribution over per-pixel hypotheses.
+def window_mass(prob: Tensor, center: Tensor, radius: float) -> Tensor:
+    """Probability mass of a distribution over integer bins 0..D-1 within ``radius`` bins
+    of ``center``: ``sum_{|k - c| <= radius} P[k]``. Only the bins of the window are gathered.
 
     Args:
-        prob: (B, K, H, W), sums to 1 over K.
-        hypotheses: (B, K, H, W) disparity of each hypothesis.
-        disparity: (B, H, W) estimate.
+        prob: (B, D, H, W), sums to 1 over D.
+        center: (B, H, W) in bins.
     Returns:
         (B, H, W) in [0, 1].
     """
-    weight = (1.0 - (hypotheses - disparity.unsqueeze(1)).abs() / radius).clamp(min=0)
-    return (prob * weight).sum(1).clamp(0.0, 1.0)
+    bins = prob.shape[1]
+    reach = math.ceil(radius) + 1
+    offsets = torch.arange(-reach, reach + 1, device=prob.device).view(1, -1, 1, 1)
+    center = center.detach()
+    index = center.floor().long().unsqueeze(1) + offsets  # (B, 2 * reach + 1, H, W)
+    inside = ((index >= 0) & (index < bins)
+              & ((index.to(prob.dtype) - center.unsqueeze(1)).abs() <= radius))
+    mass = torch.gather(prob, 1, index.clamp(0, bins - 1))
+    return (mass * inside).sum(1).clamp(0.0, 1.0)
 
 
 def upsample_disparity(disparity: Tensor, size: tuple[int, int]) -> Tensor:

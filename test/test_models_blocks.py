@@ -14,7 +14,6 @@ from acv_core.blocks import (
     binned_confidence,
     concat_volume,
     groupwise_correlation_volume,
-    hypothesis_confidence,
     patch_conv,
     planar_depthwise_conv,
     regress_disparity,
@@ -22,6 +21,7 @@ from acv_core.blocks import (
     sparse_concat_volume,
     uniform_hypotheses,
     upsample_disparity,
+    window_mass,
 )
 from acv_core.errors import InputError
 
@@ -233,13 +233,19 @@ def test_binned_confidence_values() -> None:
     assert binned_confidence(edge, torch.zeros(1, 1, 1), 3.0).item() == pytest.approx(1.0)
 
 
-def test_hypothesis_confidence_values() -> None:
-    hyps = torch.tensor([1.0, 2.0, 3.0]).view(1, 3, 1, 1)
-    prob = torch.tensor([0.0, 1.0, 0.0]).view(1, 3, 1, 1)
-    assert hypothesis_confidence(prob, hyps, torch.full((1, 1, 1), 2.0), 1.5).item() == 1.0
-    prob = torch.tensor([0.5, 0.0, 0.5]).view(1, 3, 1, 1)
-    conf = hypothesis_confidence(prob, hyps, torch.full((1, 1, 1), 2.0), 1.5).item()
-    assert conf == pytest.approx(1.0 / 3.0)
+def test_window_mass_values() -> None:
+    prob = torch.tensor([0.1, 0.2, 0.3, 0.25, 0.15]).view(1, 5, 1, 1)
+    at = torch.full((1, 1, 1), 2.0)
+    assert window_mass(prob, at, 1.0).item() == pytest.approx(0.75)  # bins 1, 2, 3
+    assert window_mass(prob, at, 0.5).item() == pytest.approx(0.3)
+    assert window_mass(prob, torch.full((1, 1, 1), 2.5), 1.0).item() == pytest.approx(0.55)
+    # The window is clipped at both ends of the range, never counted twice.
+    assert window_mass(prob, torch.zeros(1, 1, 1), 3.0).item() == pytest.approx(0.85)
+    assert window_mass(prob, torch.full((1, 1, 1), 4.0), 10.0).item() == pytest.approx(1.0)
+    # Per pixel.
+    two = torch.stack([prob.view(5), prob.view(5).flip(0)], -1).view(1, 5, 1, 2)
+    got = window_mass(two, torch.tensor([[[0.0, 0.0]]]), 1.0)
+    torch.testing.assert_close(got, torch.tensor([[[0.3, 0.4]]]))
 
 
 def test_upsample_disparity_scales_values_with_width() -> None:

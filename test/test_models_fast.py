@@ -187,3 +187,35 @@ def test_eval_batches_both_images_with_the_same_result() -> None:
 def test_constructor_rejects_bad_max_disparity() -> None:
     with pytest.raises(InputError, match='multiple of 64'):
         ACVNetFast(max_disparity_px=96)
+
+
+def test_confidence_is_the_attention_mass_in_the_searched_span(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    import acv_core.acvnet_fast as fast
+    from acv_core.blocks import upsample_logits, upsample_map, window_mass
+
+    torch.manual_seed(5)
+    model = trained_head(acvnet_fast(max_disparity_px=64)).eval()
+    captured: dict[str, torch.Tensor] = {}
+    model.classif_att.register_forward_hook(
+        lambda _m, _i, out: captured.__setitem__('logits', out.detach()))
+    calls = []
+
+    def recording(prob: torch.Tensor, center: torch.Tensor, radius: float) -> torch.Tensor:
+        calls.append((prob, center, radius))
+        return window_mass(prob, center, radius)
+
+    monkeypatch.setattr(fast, 'window_mass', recording)
+    left, right = small_pair(6, 64, 128)
+    with torch.inference_mode():
+        prediction = model(left, right)
+    assert isinstance(prediction, DisparityPrediction) and len(calls) == 1
+    prob, center, radius = calls[0]
+    assert radius == 3.0  # 6 hypotheses 1 half-resolution px apart
+    expected_prob = torch.softmax(upsample_logits(captured['logits'], (32, 32, 64)), dim=1)
+    torch.testing.assert_close(prob, expected_prob)  # the full-range attention distribution
+    # ... around the final estimate, not d_att
+    torch.testing.assert_close(upsample_disparity(center, (64, 128)), prediction.disparity)
+    want = upsample_map(window_mass(expected_prob, center, 3.0), (64, 128))
+    torch.testing.assert_close(prediction.confidence, want)
+    assert 0.0 < float(prediction.confidence.mean()) < 1.0
