@@ -48,20 +48,24 @@ from acv_core.metrics import disparity_metrics, valid_mask
 
 __all__ = [
     'DATASET_NAMES',
+    'ConfidenceScore',
     'EvalPair',
     'MethodScore',
     'PairScore',
+    'Prediction',
     'RangeScore',
     'comparison_picture',
     'configure_parser',
     'evaluate',
     'fill_row_holes',
+    'format_confidence_table',
     'format_pair_table',
     'format_range_table',
     'format_table',
     'load_dataset',
     'parse_ranges',
     'parse_size',
+    'parse_thresholds',
     'range_bounds',
     'range_label',
     'ranges_json',
@@ -121,6 +125,27 @@ class RangeScore:
 
 
 @dataclass(frozen=True)
+class ConfidenceScore:
+    """Metrics of one method on the scored pixels whose confidence is at least
+    ``threshold``, and the share of the scored pixels that kept (``density``, %)."""
+
+    threshold: float
+    pixels: int
+    density: float
+    metrics: dict[str, float]
+
+
+@dataclass(frozen=True)
+class Prediction:
+    """What a method gives for a pair: a dense disparity and, where it has one, a
+    confidence in [0, 1] of the same shape (the network's; SGBM's is 1 where it matched
+    and 0 where the hole filling set the value)."""
+
+    disparity: FloatImage
+    confidence: FloatImage | None = None
+
+
+@dataclass(frozen=True)
 class PairScore:
     """Metrics of one method on one pair's valid ground-truth pixels (NaN where none)."""
 
@@ -140,6 +165,7 @@ class MethodScore:
     pixels: int
     ranges: tuple[RangeScore, ...] = ()
     pairs: tuple[PairScore, ...] = ()
+    confidence: tuple[ConfidenceScore, ...] = ()
 
 
 # --------------------------------------------------------------------------------------
@@ -300,16 +326,20 @@ def load_dataset(name_or_dir: str | Path, *, pairs: int = 16, size: tuple[int, i
 # Scoring
 
 
-Method = Callable[[EvalPair], npt.NDArray[np.float32]]
+Method = Callable[[EvalPair], 'npt.NDArray[np.float32] | Prediction']
 
 
 def evaluate(pairs: Sequence[EvalPair], methods: dict[str, Method], *,
-             range_edges: Sequence[float] = ()) -> list[MethodScore]:
+             range_edges: Sequence[float] = (),
+             confidence_thresholds: Sequence[float] = ()) -> list[MethodScore]:
     """Score every method on the valid ground-truth pixels of all pairs together, and on
     each pair alone (:attr:`MethodScore.pairs`).
 
     ``range_edges`` (increasing, px) also scores each method on the pixels whose ground
-    truth lies in ``(0, e1]``, ``(e1, e2]``, ... and ``(en, inf)``.
+    truth lies in ``(0, e1]``, ``(e1, e2]``, ... and ``(en, inf)``. ``confidence_thresholds``
+    also scores each method that gives a confidence (a :class:`Prediction` with one) on the
+    scored pixels whose confidence is at least each threshold: what a confidence threshold
+    keeps, and how good that is.
     """
     if not pairs:
         raise InputError('no pairs to evaluate')
@@ -320,15 +350,26 @@ def evaluate(pairs: Sequence[EvalPair], methods: dict[str, Method], *,
     scores = []
     for name, method in methods.items():
         preds = []
+        confidences: list[FloatImage] | None = []
         elapsed = 0.0
         for pair in pairs:
             start = time.perf_counter()
-            pred = np.asarray(method(pair), dtype=np.float32)
+            given = method(pair)
             elapsed += time.perf_counter() - start
+            out = given if isinstance(given, Prediction) else Prediction(given)
+            pred = np.asarray(out.disparity, dtype=np.float32)
             if pred.shape != pair.disparity.shape:
                 raise InputError(f'{name}: prediction {pred.shape} for {pair.name} does not '
                                  f'match its ground truth {pair.disparity.shape}')
             preds.append(pred.ravel())
+            if out.confidence is None or confidences is None:
+                confidences = None
+            else:
+                conf = np.asarray(out.confidence, dtype=np.float32)
+                if conf.shape != pred.shape:
+                    raise InputError(f'{name}: confidence {conf.shape} for {pair.name} does '
+                                     f'not match its prediction {pred.shape}')
+                confidences.append(conf.ravel())
         elapsed_ms = elapsed * 1000.0 / len(pairs)
         per_pair = tuple(
             PairScore(pair.name, int(valid_mask(pair.disparity).sum()),
@@ -340,7 +381,17 @@ def evaluate(pairs: Sequence[EvalPair], methods: dict[str, Method], *,
         for low, high, mask in inside:
             ranges.append(RangeScore(low, high, int(mask.sum()),
                                      disparity_metrics(pred_all, gt, mask)))
-        scores.append(MethodScore(name, metrics, elapsed_ms, valid, tuple(ranges), per_pair))
+        kept = []
+        if confidence_thresholds and confidences is not None:
+            conf_all = np.concatenate(confidences)
+            for threshold in confidence_thresholds:
+                mask = valid_mask(gt, conf_all >= np.float32(threshold))
+                count = int(mask.sum())
+                kept.append(ConfidenceScore(float(threshold), count,
+                                            100.0 * count / valid if valid else math.nan,
+                                            disparity_metrics(pred_all, gt, mask)))
+        scores.append(MethodScore(name, metrics, elapsed_ms, valid, tuple(ranges), per_pair,
+                                  tuple(kept)))
     return scores
 
 
@@ -456,6 +507,36 @@ def parse_ranges(text: str) -> tuple[float, ...]:
     return edges
 
 
+def parse_thresholds(text: str) -> tuple[float, ...]:
+    """``'0.5,0.9'`` -> (0.5, 0.9): distinct confidence thresholds in [0, 1], sorted."""
+    try:
+        values = tuple(float(part) for part in text.split(','))
+    except ValueError:
+        values = ()
+    if not values or any(not 0.0 <= v <= 1.0 for v in values) or len(set(values)) < len(values):
+        raise argparse.ArgumentTypeError(
+            f'expected distinct confidence thresholds in [0, 1], e.g. 0.5,0.9, got {text!r}')
+    return tuple(sorted(values))
+
+
+def format_confidence_table(scores: Sequence[MethodScore]) -> str:
+    """A Markdown table of what each confidence threshold keeps (the share of the scored
+    pixels) and its EPE / bad-3 there, for the methods that give a confidence."""
+    rated = [s for s in scores if s.confidence]
+    if not rated:
+        raise InputError('no scores by confidence: evaluate with confidence_thresholds and '
+                         'methods that give a confidence')
+    thresholds = [c.threshold for c in rated[0].confidence]
+    lines = ['kept pixels (%): EPE (px) / bad-3 (%) by confidence threshold', '',
+             '| method | ' + ' | '.join(f'>= {t:g}' for t in thresholds) + ' |',
+             '|---|' + '---:|' * len(thresholds)]
+    for s in rated:
+        cells = [f'{c.density:.1f}: {c.metrics["epe"]:.2f} / {c.metrics["bad3"]:.1f}'
+                 if c.pixels else f'{c.density:.1f}: -' for c in s.confidence]
+        lines.append(f'| {s.method} | ' + ' | '.join(cells) + ' |')
+    return '\n'.join(lines)
+
+
 def format_pair_table(scores: Sequence[MethodScore]) -> str:
     """A Markdown table of EPE / bad-3 of each method on each pair, with its scored pixels;
     pairs without valid ground truth show -."""
@@ -496,6 +577,11 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--ranges', type=parse_ranges, default=(), metavar='PX,PX,...',
                         help='also score each method by ground-truth disparity range, split '
                              'at these values (e.g. 24,48,96: 0-24, 24-48, 48-96, > 96 px)')
+    parser.add_argument('--confidence', type=parse_thresholds, default=(), metavar='T,T,...',
+                        help='also score the pixels whose confidence is at least each '
+                             'threshold (and how many are kept), as confidence_threshold '
+                             "does in the node; SGBM's confidence is 1 where it matched, 0 "
+                             'where filled')
     parser.add_argument('--per-pair', action='store_true',
                         help="also show (and write to --json) each pair's EPE and bad-3")
     parser.add_argument('--json', type=Path, default=None, help='also write the scores as JSON')
@@ -514,6 +600,10 @@ def _score_json(score: MethodScore, *, per_pair: bool = False) -> dict[str, Any]
                            'ms_per_pair': score.ms_per_pair}
     if score.ranges:
         out['ranges'] = ranges_json(score.ranges)
+    if score.confidence:
+        out['confidence'] = [{'threshold': c.threshold, 'pixels': c.pixels,
+                              'density': _finite({'d': c.density})['d'], **_finite(c.metrics)}
+                             for c in score.confidence]
     if per_pair:
         out['pairs'] = [{'name': p.name, 'pixels': p.pixels, **_finite(p.metrics)}
                         for p in score.pairs]
@@ -540,27 +630,31 @@ def run(args: argparse.Namespace) -> int:
         if matcher.metadata is not None:
             label = f'{args.model} ({matcher.metadata.version})'
 
-        def network(pair: EvalPair) -> npt.NDArray[np.float32]:
-            return matcher.match(pair.left, pair.right).disparity
+        def network(pair: EvalPair) -> Prediction:
+            result = matcher.match(pair.left, pair.right)
+            return Prediction(result.disparity, result.confidence)
 
         methods[label] = network
     if 'sgbm' in wanted:
-        def sgbm(pair: EvalPair) -> npt.NDArray[np.float32]:
-            return sgbm_disparity(pair.left, pair.right, max_disparity_px=args.max_disparity)[0]
+        def sgbm(pair: EvalPair) -> Prediction:
+            disparity, matched = sgbm_disparity(pair.left, pair.right,
+                                                max_disparity_px=args.max_disparity)
+            return Prediction(disparity, matched.astype(np.float32))
 
         methods['OpenCV SGBM (3-way, filled)'] = sgbm
     first: dict[str, npt.NDArray[np.float32]] = {}
 
     def remembered(name: str, method: Method) -> Method:
-        def call(pair: EvalPair) -> npt.NDArray[np.float32]:
+        def call(pair: EvalPair) -> npt.NDArray[np.float32] | Prediction:
             out = method(pair)
             if pair is pairs[0]:
-                first[name] = np.asarray(out, dtype=np.float32)
+                disparity = out.disparity if isinstance(out, Prediction) else out
+                first[name] = np.asarray(disparity, dtype=np.float32)
             return out
         return call
 
     scores = evaluate(pairs, {name: remembered(name, m) for name, m in methods.items()},
-                      range_edges=args.ranges)
+                      range_edges=args.ranges, confidence_thresholds=args.confidence)
     if args.picture is not None:
         picture = comparison_picture(pairs[0], {name.split(' (')[0]: first[name]
                                                 for name in methods})
@@ -575,6 +669,9 @@ def run(args: argparse.Namespace) -> int:
     if args.ranges:
         print()
         print(format_range_table(scores))
+    if args.confidence:
+        print()
+        print(format_confidence_table(scores))
     if args.per_pair:
         print()
         print(format_pair_table(scores))

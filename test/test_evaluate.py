@@ -15,14 +15,17 @@ from acv_core.cli import main as cli_main
 from acv_core.errors import InputError
 from acv_core.evaluate import (
     EvalPair,
+    Prediction,
     comparison_picture,
     evaluate,
     fill_row_holes,
+    format_confidence_table,
     format_pair_table,
     format_range_table,
     format_table,
     load_dataset,
     parse_ranges,
+    parse_thresholds,
     sgbm_disparity,
 )
 from acv_core.io_utils import write_disparity, write_pfm
@@ -202,6 +205,44 @@ def test_evaluate_per_pair() -> None:
     assert '| c | 0 | - |' in table
 
 
+def test_evaluate_by_confidence_threshold() -> None:
+    gt = np.array([[10.0, 20.0, 30.0, 40.0, 0.0]], np.float32)
+    pair = EvalPair('x', np.zeros((1, 5, 3), np.uint8), np.zeros((1, 5, 3), np.uint8), gt)
+    # Errors 0, 1, 5 and 8 px on the four known pixels; the unknown one is never scored.
+    errors = np.array([[0.0, 1.0, 5.0, 8.0, 50.0]], np.float32)
+    confidence = np.array([[0.95, 0.9, 0.5, 0.2, 1.0]], np.float32)
+    methods = {'rated': lambda p: Prediction(p.disparity + errors, confidence),
+               'plain': lambda p: p.disparity + errors}
+    scores = evaluate([pair], methods, confidence_thresholds=(0.0, 0.5, 0.9, 0.99))
+    rated, plain = scores
+    assert plain.confidence == ()  # no confidence, no rows
+    assert [(c.threshold, c.pixels, c.density) for c in rated.confidence] == [
+        (0.0, 4, 100.0), (0.5, 3, 75.0), (0.9, 2, 50.0), (0.99, 0, 0.0)]
+    assert rated.confidence[0].metrics == rated.metrics
+    assert rated.confidence[1].metrics['epe'] == pytest.approx(2.0)
+    assert rated.confidence[1].metrics['bad3'] == pytest.approx(100.0 / 3)
+    assert rated.confidence[2].metrics['epe'] == pytest.approx(0.5)
+    assert rated.confidence[2].metrics['bad3'] == 0.0
+    assert np.isnan(rated.confidence[3].metrics['epe'])
+    table = format_confidence_table(scores)
+    assert '| method | >= 0 | >= 0.5 | >= 0.9 | >= 0.99 |' in table
+    assert ('| rated | 100.0: 3.50 / 50.0 | 75.0: 2.00 / 33.3 | 50.0: 0.50 / 0.0 | 0.0: - |'
+            in table)
+    assert '| plain |' not in table
+    with pytest.raises(InputError, match='no scores by confidence'):
+        format_confidence_table([plain])
+    with pytest.raises(InputError, match=r'confidence \(1, 2\) for x does not match'):
+        evaluate([pair], {'m': lambda p: Prediction(p.disparity, confidence[:, :2])},
+                 confidence_thresholds=(0.5,))
+
+
+def test_parse_thresholds() -> None:
+    assert parse_thresholds('0.9,0.5, 0') == (0.0, 0.5, 0.9)
+    for bad in ('', '1.5', '-0.1', '0.5,0.5', 'x', 'nan'):
+        with pytest.raises(argparse.ArgumentTypeError, match='confidence thresholds'):
+            parse_thresholds(bad)
+
+
 def test_parse_ranges() -> None:
     assert parse_ranges('24,48,96') == (24.0, 48.0, 96.0)
     assert parse_ranges('12.5') == (12.5,)
@@ -220,7 +261,7 @@ def test_eval_cli_prints_network_and_sgbm_rows(tmp_path: Path,
                      '--max-disparity', '64', '--weights', str(weights), '--device', 'cpu',
                      '--precision', 'fp32', '--threads', '1', '--json', str(out_json),
                      '--ranges', '8,24', '--picture', str(tmp_path / 'pic' / 'first.png'),
-                     '--per-pair'])
+                     '--per-pair', '--confidence', '0.5,1'])
     assert code == 0
     # left | network, SGBM | ground truth, each 64x128 (no shrinking below 1000 px a row).
     picture = cv2.imread(str(tmp_path / 'pic' / 'first.png'))
@@ -246,7 +287,18 @@ def test_eval_cli_prints_network_and_sgbm_rows(tmp_path: Path,
         pooled = sum(p['bad3'] * p['pixels'] for p in pairs) / sum(p['pixels'] for p in pairs)
         assert pooled == pytest.approx(score['bad3'], rel=1e-6)
         assert f"| {pairs[0]['name']} | {pairs[0]['pixels']} |" in text
-    sgbm = scores[1]
+    network, sgbm = scores
+    # SGBM's confidence is its own match mask: any threshold above 0 keeps its matches.
+    kept = sgbm['confidence']
+    assert [c['threshold'] for c in kept] == [0.5, 1.0]
+    assert kept[0] == {**kept[1], 'threshold': 0.5}
+    scored = sum(r['pixels'] for r in sgbm['ranges'])
+    assert 20.0 < kept[0]['density'] < 100.0
+    assert kept[0]['pixels'] == round(kept[0]['density'] / 100 * scored)
+    assert kept[0]['bad3'] < sgbm['bad3']  # its matches are better than its filled holes
+    assert [c['threshold'] for c in network['confidence']] == [0.5, 1.0]
+    assert network['confidence'][0]['pixels'] >= network['confidence'][1]['pixels']
+    assert '| method | >= 0.5 | >= 1 |' in text
     # Plausible figures: far better than chance on these scenes, not perfect.
     assert 0.3 < sgbm['epe'] < 15.0 and 1.0 < sgbm['bad3'] < 80.0
     assert sgbm['bad1'] >= sgbm['bad2'] >= sgbm['bad3']
