@@ -93,6 +93,31 @@ class StereoResult:
     inference_ms: float
 
 
+def _trained_ranges(variant: str, metadata: WeightsMetadata | None,
+                    model: nn.Module | None) -> tuple[int, ...]:
+    """The maximum disparities the network was trained at: the metadata's
+    ``disparity_ranges`` extra (comma-separated px, written by ``acv-stereo train``), else
+    its ``max_disparity_px``; weights without metadata (official checkpoints) were trained
+    at 192 px; a network given without weights at the range it was built for."""
+    from acv_core.models import round_max_disparity
+    from acv_core.weights import DEFAULT_MAX_DISPARITY_PX
+
+    if metadata is not None:
+        listed = metadata.extra.get('disparity_ranges', '')
+        try:
+            ranges = [int(part) for part in listed.split(',')] if listed else []
+        except ValueError:
+            ranges = []
+        if not ranges or min(ranges) < 1:
+            ranges = [metadata.max_disparity_px]
+    elif model is not None:
+        built = getattr(model, 'max_disparity_px', None)
+        ranges = [built] if isinstance(built, int) and not isinstance(built, bool) else []
+    else:
+        ranges = [DEFAULT_MAX_DISPARITY_PX]
+    return tuple(sorted({round_max_disparity(variant, r) for r in ranges if r > 0}))
+
+
 def cpu_has_fast_bf16(cpuinfo: Path = _CPUINFO) -> bool:
     """Whether this CPU has AMX or AVX512-BF16 (bf16 autocast then pays off)."""
     try:
@@ -274,6 +299,7 @@ class StereoMatcher:
         self._max_disparity_px = _check_max_disparity(max_disparity_px)
         self._input_scale = _check_input_scale(input_scale)
         metadata: WeightsMetadata | None = None
+        given = model
         if model is None:
             model, metadata = load_model(variant, weights, max_disparity_px=max_disparity_px)
         else:
@@ -283,6 +309,8 @@ class StereoMatcher:
                 load_state_dict_strict(model, state, source=str(weights))
         self.variant: str = variant
         self.metadata: WeightsMetadata | None = metadata
+        self.trained_ranges: tuple[int, ...] = _trained_ranges(
+            variant, metadata, given if weights is None else None)
         self.model: nn.Module = model.to(self._device).eval()
         if optimize is False:
             self._network: nn.Module = self.model
@@ -321,6 +349,21 @@ class StereoMatcher:
     @input_scale.setter
     def input_scale(self, value: float) -> None:
         self._input_scale = _check_input_scale(value)
+
+    def network_disparity_px(self, max_disparity_px: int) -> int:
+        """The maximum disparity the network runs at for a requested one (both in the
+        network's pixels): the smallest of :attr:`trained_ranges` that covers the request,
+        else the request itself (which the network rounds up to its step).
+
+        A network run over a narrower range than it was trained at loses the top of that
+        range: its 3D convolutions see the range's end, and weights trained at 192 px on
+        scenes up to 160 px learnt that the last 32 px never hold the truth (at 64 px, the
+        shipped weights put every Motorcycle pixel above 48 px about 16 px too near). The
+        wider run costs little (the 1/8-resolution volume; 64 -> 192 px: ~8 % on a CPU), and
+        pixels beyond the request are still marked invalid.
+        """
+        covering = [r for r in self.trained_ranges if r >= max_disparity_px]
+        return min(covering) if covering else max_disparity_px
 
     def __repr__(self) -> str:
         return (
@@ -399,7 +442,8 @@ class StereoMatcher:
                         right_t, size=size, mode='bilinear', align_corners=False, antialias=True
                     )
             with self._autocast():
-                out = run_network(self._network, left_t, right_t, max_disparity_px=run_max_disp)
+                out = run_network(self._network, left_t, right_t,
+                                  max_disparity_px=self.network_disparity_px(run_max_disp))
             with record_function('postprocess'):
                 disparity = out.disparity.float()
                 confidence = out.confidence.float()

@@ -845,6 +845,9 @@ def _metadata(cfg: TrainConfig, *, step: int, samples: int, stage: str,
                            f'height={cfg.val_size[0]}, width={cfg.val_size[1]}, '
                            f'max_disparity_px={cfg.max_disparity_px})'),
         'acv_core_version': __version__,
+        # The ranges the network learnt to run at (acv_core.session runs it at one of them).
+        'disparity_ranges': ','.join(str(r) for r in cfg.disparity_ranges
+                                     or (cfg.max_disparity_px,)),
     }
     if lineage.version is not None:
         extra['init_version'] = lineage.version

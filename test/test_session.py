@@ -126,6 +126,57 @@ def test_input_scale_returns_input_resolution(matcher: StereoMatcher) -> None:
     assert (result.disparity[result.valid] <= MAX_DISP).all()
 
 
+def test_the_network_runs_over_a_range_it_was_trained_at(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    calls: list[int | None] = []
+
+    def fake_run_network(
+        model: nn.Module, left: Tensor, right: Tensor, *, max_disparity_px: int | None = None
+    ) -> StereoOutput:
+        calls.append(max_disparity_px)
+        batch, _, height, width = left.shape
+        disparity = torch.full((batch, height, width), 50.0)
+        disparity[:, :, : width // 2] = 100.0
+        return StereoOutput(disparity, torch.ones_like(disparity), disparity <= 192.0)
+
+    model = build_model('acvnet_fast', max_disparity_px=64)
+    plain = tmp_path / 'plain.safetensors'
+    save_weights(plain, model, WeightsMetadata('acvnet_fast', 192, 'synthetic', 'v1'))
+    ranged = tmp_path / 'ranged.safetensors'
+    save_weights(ranged, model, WeightsMetadata('acvnet_fast', 192, 'synthetic', 'v2',
+                                                extra={'disparity_ranges': '64,128,192'}))
+    monkeypatch.setattr(session_mod, 'run_network', fake_run_network)
+    left, right = _pair(size=(64, 96))
+    # Weights trained at 192 px only: any request up to 192 px runs over all of it ...
+    single = StereoMatcher(weights=plain, device='cpu', precision='fp32', max_disparity_px=64)
+    assert single.trained_ranges == (192,)
+    result = single.match(left, right)
+    assert calls == [192]
+    # ... and what lies beyond the request is still invalid.
+    assert result.max_disparity_px == 64.0
+    assert result.valid[:, -40:].all() and not result.valid[:, :40].any()
+    single.match(left, right, max_disparity_px=256)
+    assert calls[-1] == 256  # beyond the trained range: the request (rounded by the network)
+    # At half scale the request is 32 network pixels: still the trained 192.
+    single.match(left, right, input_scale=0.5)
+    assert calls[-1] == 192
+    # Weights trained at several ranges run at the smallest that covers the request.
+    multi = StereoMatcher(weights=ranged, device='cpu', precision='fp32', max_disparity_px=64)
+    assert multi.trained_ranges == (64, 128, 192)
+    assert [multi.network_disparity_px(d) for d in (1, 64, 65, 128, 150, 192, 200)] == [
+        64, 64, 128, 128, 192, 192, 200]
+    multi.match(left, right, max_disparity_px=96)
+    assert calls[-1] == 128
+    # A network given without weights: the range it was built for; official checkpoints
+    # (no metadata) were trained at 192 px.
+    built = StereoMatcher(model=build_model('acvnet_fast', max_disparity_px=128),
+                          device='cpu', precision='fp32')
+    assert built.trained_ranges == (128,) and built.network_disparity_px(64) == 128
+    assert session_mod._trained_ranges('acvnet', None, None) == (192,)
+    broken = WeightsMetadata('acvnet_fast', 192, 'x', 'v', extra={'disparity_ranges': 'a,b'})
+    assert session_mod._trained_ranges('acvnet_fast', broken, None) == (192,)
+
+
 def test_input_scale_rescales_disparity(monkeypatch: pytest.MonkeyPatch) -> None:
     """Network runs at half size; its 10 px (and 40 px) come back as 20 px (and 80 px)."""
     calls: list[dict[str, Any]] = []

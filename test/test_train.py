@@ -286,16 +286,20 @@ def test_disparity_ranges_set_the_network_range_of_each_micro_batch(tmp_path: Pa
 
     def recording(left: Tensor, right: Tensor, *, max_disparity_px: int | None = None,
                   ) -> object:
-        if model.training:
+        if model.concatconv.training:  # a training step, not a validation
             seen.append(max_disparity_px)
         return forward(left, right, max_disparity_px=max_disparity_px)
 
     model.forward = recording  # type: ignore[method-assign]
-    cfg = _cfg(tmp_path / 'r', disparity_ranges=(64, 128), val_pairs=0, stop_at_step=3)
+    cfg = _cfg(tmp_path / 'r', disparity_ranges=(64, 128), stop_at_step=3)
     train(cfg, model=model)
     # 3 steps x 2 micro-batches of 1: global micro-batches 0..5, in order.
     assert seen == [micro_batch_range(cfg.seed, g, (64, 128)) for g in range(6)]
     assert set(seen) == {64, 128}
+    # The weights say which ranges they were trained at (the session runs them at one).
+    meta = load_weights(tmp_path / 'r' / 'best_attention.safetensors', variant='acvnet_fast')[1]
+    assert meta is not None and meta.extra['disparity_ranges'] == '64,128'
+    assert json.loads(meta.extra['recipe'])['disparity_ranges'] == [64, 128]
     # Resuming needs the same ranges; a checkpoint from before the option resumes as one
     # without it.
     with pytest.raises(InputError, match='differs in disparity_ranges'):
