@@ -4,7 +4,9 @@
 NumPy images into a :class:`StereoResult`. Per frame it validates the pair, normalises it as
 the official ACVNet code does (RGB, divide by 255, ImageNet mean and std), optionally runs
 the network on a smaller copy (``input_scale``) and scales the disparity back to input
-pixels, all under :func:`torch.inference_mode` and, where chosen, autocast.
+pixels, all under :func:`torch.inference_mode` and, where chosen, autocast. The network runs
+over a disparity range its weights were trained at (:meth:`StereoMatcher.network_disparity_px`)
+and pixels beyond the requested maximum are marked invalid.
 
 By default the network runs as an inference-only copy made by
 :func:`acv_core.optimize.optimize_for_inference` (BatchNorm folded into the convolutions,
