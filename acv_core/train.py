@@ -17,7 +17,9 @@ the compute at hand:
 * Data: :func:`acv_core.synthetic.generate_pair` scenes, generated in DataLoader worker
   processes, random crops, asymmetric colour augmentation, vertical flips of both views
   and right-image occlusion patches. Sample ``k`` of a run depends only on ``(seed, k)``,
-  so the data position is one integer.
+  so the data position is one integer. With ``--disparity-ranges`` each micro-batch runs the
+  network at one of several maximum disparities, on scenes that reach it, so that the top
+  of each range is supervised (:class:`SyntheticStereoDataset`); the weights record them.
 * Gradient accumulation for a larger effective batch.
 * A checkpoint (``last.pt`` in the run directory) every few minutes, on stop signals and
   at the end, holding model, optimiser, schedule position, data position and RNG states:
