@@ -602,7 +602,8 @@ def _score_json(score: MethodScore, *, per_pair: bool = False) -> dict[str, Any]
         out['ranges'] = ranges_json(score.ranges)
     if score.confidence:
         out['confidence'] = [{'threshold': c.threshold, 'pixels': c.pixels,
-                              'density': _finite({'d': c.density})['d'], **_finite(c.metrics)}
+                              'density': c.density if math.isfinite(c.density) else None,
+                              **_finite(c.metrics)}
                              for c in score.confidence]
     if per_pair:
         out['pairs'] = [{'name': p.name, 'pixels': p.pixels, **_finite(p.metrics)}
