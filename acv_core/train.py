@@ -1186,6 +1186,11 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--no-progress', action='store_true', help='no progress bar')
     parser.add_argument('--export-best', type=Path, default=None, metavar='PATH',
                         help="do not train: copy the run's best weights (with metadata) to PATH")
+    parser.add_argument('--export-ranges', type=parse_disparity_ranges, default=None,
+                        metavar='PX,PX,...',
+                        help='with --export-best: declare only these of the trained disparity '
+                             'ranges in the exported weights (the session runs the network at '
+                             'the smallest declared range covering a request)')
     parser.add_argument('--attention', action='store_true',
                         help='with --export-best: the best d_att of the attention-only stages '
                              f'({BEST_ATTENTION_WEIGHTS_NAME}) instead')
@@ -1213,22 +1218,43 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         time_limit_minutes=args.time_limit, progress=not args.no_progress)
 
 
-def export_best(run_dir: Path, target: Path, *, attention: bool = False) -> dict[str, str]:
+def export_best(run_dir: Path, target: Path, *, attention: bool = False,
+                ranges: Sequence[int] | None = None) -> dict[str, str]:
     """Copy the run's ``best.safetensors`` (``best_attention.safetensors`` with
-    ``attention``) to ``target``; returns its metadata extras."""
-    from acv_core.weights import load_weights
+    ``attention``) to ``target``; returns its metadata extras.
+
+    ``ranges`` (a subset of the ranges the weights were trained at) replaces their
+    ``disparity_ranges``, the ranges the inference session may run them at: declare only
+    those whose results were checked (the recipe keeps what training used).
+    """
+    from acv_core.weights import load_weights, save_weights
 
     source = run_dir / (BEST_ATTENTION_WEIGHTS_NAME if attention else BEST_WEIGHTS_NAME)
     if not source.is_file():
         stage = 'an attention' if attention else 'a refine or joint'
         raise InputError(f'{source}: no best weights yet (they appear after the first '
                          f'validation of {stage} stage)')
-    _state, metadata = load_weights(source, variant=_read_variant(source))
+    state, metadata = load_weights(source, variant=_read_variant(source))
     target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = target.with_name(target.name + '.tmp')
-    shutil.copyfile(source, tmp)
-    os.replace(tmp, target)
-    return {} if metadata is None else dict(metadata.extra)
+    if ranges is None:
+        tmp = target.with_name(target.name + '.tmp')
+        shutil.copyfile(source, tmp)
+        os.replace(tmp, target)
+        return {} if metadata is None else dict(metadata.extra)
+    if metadata is None:
+        raise InputError(f'{source}: no metadata to set the disparity ranges in')
+    listed = metadata.extra.get('disparity_ranges', str(metadata.max_disparity_px))
+    try:
+        trained = {int(r) for r in listed.split(',')}
+    except ValueError:
+        raise InputError(f'{source}: unreadable disparity_ranges {listed!r}') from None
+    if not ranges or not set(ranges) <= trained:
+        raise InputError(f'--export-ranges: expected some of the ranges the weights were '
+                         f'trained at ({",".join(map(str, sorted(trained)))}), got '
+                         f'{",".join(map(str, ranges)) or "none"}')
+    extra = {**metadata.extra, 'disparity_ranges': ','.join(map(str, sorted(ranges)))}
+    save_weights(target, state, dataclasses.replace(metadata, extra=extra))
+    return extra
 
 
 def _read_variant(path: Path) -> str:
@@ -1257,14 +1283,15 @@ def _summary(cfg: TrainConfig, result: TrainResult) -> str:
 def run(args: argparse.Namespace) -> int:
     if args.export_best is not None:
         extra = export_best(Path(args.run_dir), Path(args.export_best),
-                            attention=args.attention)
+                            attention=args.attention, ranges=args.export_ranges)
         print(f'wrote {args.export_best} (step {extra.get("iterations", "?")}, val EPE '
               f'{extra.get("val_epe", "-")}, bad-3 {extra.get("val_bad3", "-")} %, val EPE '
               f'd_att {extra.get("val_epe_att", "?")}, bad-3 d_att '
               f'{extra.get("val_bad3_att", "?")} %)')
         return 0
-    if args.attention:
-        raise InputError('--attention goes with --export-best')
+    if args.attention or args.export_ranges is not None:
+        raise InputError(f'{"--attention" if args.attention else "--export-ranges"} goes with '
+                         '--export-best')
     cfg = config_from_args(args)
     result = train(cfg)
     if _distributed()[0] == 0:

@@ -279,7 +279,8 @@ def test_dataset_with_disparity_ranges_draws_one_range_per_micro_batch() -> None
 
 # -- the run -------------------------------------------------------------------------------
 
-def test_disparity_ranges_set_the_network_range_of_each_micro_batch(tmp_path: Path) -> None:
+def test_disparity_ranges_set_the_network_range_of_each_micro_batch(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     model = ToyStereo()
     seen: list[int | None] = []
     forward = model.forward
@@ -300,6 +301,23 @@ def test_disparity_ranges_set_the_network_range_of_each_micro_batch(tmp_path: Pa
     meta = load_weights(tmp_path / 'r' / 'best_attention.safetensors', variant='acvnet_fast')[1]
     assert meta is not None and meta.extra['disparity_ranges'] == '64,128'
     assert json.loads(meta.extra['recipe'])['disparity_ranges'] == [64, 128]
+    # An export may declare fewer ranges than were trained (those whose results were checked).
+    out = tmp_path / 'only128.safetensors'
+    assert cli_main(['train', '--run-dir', str(tmp_path / 'r'), '--export-best', str(out),
+                     '--attention', '--export-ranges', '128']) == 0
+    exported = load_weights(out, variant='acvnet_fast')[1]
+    assert exported is not None and exported.extra['disparity_ranges'] == '128'
+    assert exported.extra['recipe'] == meta.extra['recipe']
+    assert exported.extra['val_bad3_att'] == meta.extra['val_bad3_att']
+    torch.testing.assert_close(load_weights(out, variant='acvnet_fast')[0],
+                               load_weights(tmp_path / 'r' / 'best_attention.safetensors',
+                                            variant='acvnet_fast')[0], rtol=0, atol=0)
+    assert cli_main(['train', '--run-dir', str(tmp_path / 'r'), '--export-best', str(out),
+                     '--attention', '--export-ranges', '64,192']) == 2
+    assert 'expected some of the ranges the weights were trained at (64,128)' in \
+        capsys.readouterr().err
+    assert cli_main(['train', '--run-dir', str(tmp_path / 'r'), '--export-ranges', '64']) == 2
+    assert '--export-ranges goes with --export-best' in capsys.readouterr().err
     # Resuming needs the same ranges; a checkpoint from before the option resumes as one
     # without it.
     with pytest.raises(InputError, match='differs in disparity_ranges'):
