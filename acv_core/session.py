@@ -105,13 +105,7 @@ def _trained_ranges(variant: str, metadata: WeightsMetadata | None,
     from acv_core.weights import DEFAULT_MAX_DISPARITY_PX
 
     if metadata is not None:
-        listed = metadata.extra.get('disparity_ranges', '')
-        try:
-            ranges = [int(part) for part in listed.split(',')] if listed else []
-        except ValueError:
-            ranges = []
-        if not ranges or min(ranges) < 1:
-            ranges = [metadata.max_disparity_px]
+        ranges = list(metadata.disparity_ranges)
     elif model is not None:
         built = getattr(model, 'max_disparity_px', None)
         ranges = [built] if isinstance(built, int) and not isinstance(built, bool) else []

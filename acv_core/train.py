@@ -818,7 +818,7 @@ def lineage_of(metadata: Any) -> Lineage:
 def _metadata(cfg: TrainConfig, *, step: int, samples: int, stage: str,
               figures: Mapping[str, float], precision: str,
               lineage: Lineage) -> Any:
-    from acv_core.weights import WeightsMetadata
+    from acv_core.weights import DISPARITY_RANGES_KEY, WeightsMetadata
 
     recipe = {
         'stages': ','.join(f'{s.kind}={s.steps}' for s in cfg.stages),
@@ -848,7 +848,7 @@ def _metadata(cfg: TrainConfig, *, step: int, samples: int, stage: str,
                            f'max_disparity_px={cfg.max_disparity_px})'),
         'acv_core_version': __version__,
         # The ranges the network learnt to run at (acv_core.session runs it at one of them).
-        'disparity_ranges': ','.join(str(r) for r in cfg.disparity_ranges
+        DISPARITY_RANGES_KEY: ','.join(str(r) for r in cfg.disparity_ranges
                                      or (cfg.max_disparity_px,)),
     }
     if lineage.version is not None:
@@ -1227,7 +1227,7 @@ def export_best(run_dir: Path, target: Path, *, attention: bool = False,
     ``disparity_ranges``, the ranges the inference session may run them at: declare only
     those whose results were checked (the recipe keeps what training used).
     """
-    from acv_core.weights import load_weights, save_weights
+    from acv_core.weights import DISPARITY_RANGES_KEY, load_weights, save_weights
 
     source = run_dir / (BEST_ATTENTION_WEIGHTS_NAME if attention else BEST_WEIGHTS_NAME)
     if not source.is_file():
@@ -1243,16 +1243,12 @@ def export_best(run_dir: Path, target: Path, *, attention: bool = False,
         return {} if metadata is None else dict(metadata.extra)
     if metadata is None:
         raise InputError(f'{source}: no metadata to set the disparity ranges in')
-    listed = metadata.extra.get('disparity_ranges', str(metadata.max_disparity_px))
-    try:
-        trained = {int(r) for r in listed.split(',')}
-    except ValueError:
-        raise InputError(f'{source}: unreadable disparity_ranges {listed!r}') from None
-    if not ranges or not set(ranges) <= trained:
+    trained = metadata.disparity_ranges
+    if not ranges or not set(ranges) <= set(trained):
         raise InputError(f'--export-ranges: expected some of the ranges the weights were '
-                         f'trained at ({",".join(map(str, sorted(trained)))}), got '
+                         f'trained at ({",".join(map(str, trained))}), got '
                          f'{",".join(map(str, ranges)) or "none"}')
-    extra = {**metadata.extra, 'disparity_ranges': ','.join(map(str, sorted(ranges)))}
+    extra = {**metadata.extra, DISPARITY_RANGES_KEY: ','.join(map(str, sorted(ranges)))}
     save_weights(target, state, dataclasses.replace(metadata, extra=extra))
     return extra
 

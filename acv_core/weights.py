@@ -38,6 +38,7 @@ from acv_core.errors import InputError, WeightsError
 
 __all__ = [
     'CHECKPOINT_SUFFIXES',
+    'DISPARITY_RANGES_KEY',
     'SAFETENSORS_SUFFIX',
     'WeightsMetadata',
     'check_state_dict',
@@ -65,6 +66,8 @@ DEFAULT_MAX_DISPARITY_PX = 192
 _META_PREFIX = 'acv.'
 _EXTRA_PREFIX = 'acv.extra.'
 _META_FIELDS = ('variant', 'max_disparity_px', 'training_data', 'version')
+#: Metadata extra: the maximum disparities the weights were trained to run at.
+DISPARITY_RANGES_KEY = 'disparity_ranges'
 
 
 @dataclass(frozen=True)
@@ -104,6 +107,20 @@ class WeightsMetadata:
                 raise InputError(
                     f'metadata extra must map non-empty strings to strings: got {key!r}: {value!r}'
                 )
+
+    @property
+    def disparity_ranges(self) -> tuple[int, ...]:
+        """The maximum disparities (px) the weights were trained to run at, increasing: the
+        ``disparity_ranges`` extra (comma-separated, written by ``acv-stereo train``), else
+        just ``max_disparity_px`` (also when that extra is unreadable)."""
+        listed = self.extra.get(DISPARITY_RANGES_KEY, '')
+        try:
+            ranges = sorted({int(part) for part in listed.split(',')}) if listed else []
+        except ValueError:
+            ranges = []
+        if not ranges or ranges[0] < 1:
+            return (self.max_disparity_px,)
+        return tuple(ranges)
 
     def to_header(self) -> dict[str, str]:
         """The string table written into the safetensors header."""

@@ -175,6 +175,9 @@ def test_the_network_runs_over_a_range_it_was_trained_at(
     assert session_mod._trained_ranges('acvnet', None, None) == (192,)
     broken = WeightsMetadata('acvnet_fast', 192, 'x', 'v', extra={'disparity_ranges': 'a,b'})
     assert session_mod._trained_ranges('acvnet_fast', broken, None) == (192,)
+    assert broken.disparity_ranges == (192,)
+    listed = WeightsMetadata('acvnet_fast', 192, 'x', 'v', extra={'disparity_ranges': '128,64'})
+    assert listed.disparity_ranges == (64, 128)
 
 
 def test_input_scale_rescales_disparity(monkeypatch: pytest.MonkeyPatch) -> None:
