@@ -655,6 +655,19 @@ def regress_disparity(logits: Tensor, values: Tensor | None = None) -> tuple[Ten
     return torch.sum(prob * values, 1), prob
 
 
+def _bins_near(prob: Tensor, center: Tensor, radius: float) -> tuple[Tensor, Tensor, Tensor]:
+    """The bins of a (B, D, H, W) distribution around a (B, H, W) centre that can lie within
+    ``radius`` of it: (their probabilities, their signed distance k - c, inside 0..D-1), each
+    (B, K, H, W). Only these K bins are gathered, not the whole distribution."""
+    bins = prob.shape[1]
+    reach = math.ceil(radius) + 1
+    offsets = torch.arange(-reach, reach + 1, device=prob.device).view(1, -1, 1, 1)
+    index = center.detach().floor().long().unsqueeze(1) + offsets
+    inside = (index >= 0) & (index < bins)
+    mass = torch.gather(prob, 1, index.clamp(0, bins - 1))
+    return mass, index.to(prob.dtype) - center.unsqueeze(1), inside
+
+
 def binned_confidence(prob: Tensor, disparity: Tensor, radius: float) -> Tensor:
     """Confidence from a distribution over integer disparity bins 0..D-1.
 
@@ -669,13 +682,8 @@ def binned_confidence(prob: Tensor, disparity: Tensor, radius: float) -> Tensor:
     Returns:
         (B, H, W) in [0, 1].
     """
-    bins = prob.shape[1]
-    reach = math.ceil(radius)
-    offsets = torch.arange(-reach, reach + 1, device=prob.device).view(1, -1, 1, 1)
-    index = disparity.detach().floor().long().unsqueeze(1) + offsets  # (B, 2r+1, H, W)
-    inside = (index >= 0) & (index < bins)
-    mass = torch.gather(prob, 1, index.clamp(0, bins - 1))
-    weight = (1.0 - (index.to(prob.dtype) - disparity.unsqueeze(1)).abs() / radius).clamp(min=0)
+    mass, distance, inside = _bins_near(prob, disparity, radius)
+    weight = (1.0 - distance.abs() / radius).clamp(min=0)
     return (mass * weight * inside).sum(1).clamp(0.0, 1.0)
 
 
@@ -689,15 +697,8 @@ def window_mass(prob: Tensor, center: Tensor, radius: float) -> Tensor:
     Returns:
         (B, H, W) in [0, 1].
     """
-    bins = prob.shape[1]
-    reach = math.ceil(radius) + 1
-    offsets = torch.arange(-reach, reach + 1, device=prob.device).view(1, -1, 1, 1)
-    center = center.detach()
-    index = center.floor().long().unsqueeze(1) + offsets  # (B, 2 * reach + 1, H, W)
-    inside = ((index >= 0) & (index < bins)
-              & ((index.to(prob.dtype) - center.unsqueeze(1)).abs() <= radius))
-    mass = torch.gather(prob, 1, index.clamp(0, bins - 1))
-    return (mass * inside).sum(1).clamp(0.0, 1.0)
+    mass, distance, inside = _bins_near(prob, center.detach(), radius)
+    return (mass * (inside & (distance.abs() <= radius))).sum(1).clamp(0.0, 1.0)
 
 
 def upsample_disparity(disparity: Tensor, size: tuple[int, int]) -> Tensor:
