@@ -36,7 +36,7 @@ import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import cv2
 import numpy as np
@@ -63,6 +63,7 @@ __all__ = [
     'format_range_table',
     'format_table',
     'load_dataset',
+    'number_list',
     'parse_ranges',
     'parse_size',
     'parse_thresholds',
@@ -101,6 +102,7 @@ ground truth (left-view disparity in px): .pfm (float, inf or 0 = unknown),
   .png (KITTI uint16, disparity x 256, 0 = unknown) or .npy (float32)"""
 
 Image = npt.NDArray[Any]
+Number = TypeVar('Number', int, float)
 FloatImage = npt.NDArray[np.float32]
 
 
@@ -494,12 +496,18 @@ def parse_size(text: str) -> tuple[int, int]:
     return int(h), int(w)
 
 
+def number_list(text: str, kind: Callable[[str], Number]) -> tuple[Number, ...]:
+    """``'1,2, 3'`` -> its comma-separated numbers converted by ``kind`` (``int`` or
+    ``float``); () when any of them does not convert, for the option parsers to reject."""
+    try:
+        return tuple(kind(part) for part in text.split(','))
+    except ValueError:
+        return ()
+
+
 def parse_ranges(text: str) -> tuple[float, ...]:
     """``'24,48,96'`` -> (24.0, 48.0, 96.0): increasing positive disparities (px)."""
-    try:
-        edges = tuple(float(part) for part in text.split(','))
-    except ValueError:
-        edges = ()
+    edges = number_list(text, float)
     if (not edges or any(not math.isfinite(e) or e <= 0 for e in edges)
             or any(b <= a for a, b in itertools.pairwise(edges))):
         raise argparse.ArgumentTypeError(
@@ -509,10 +517,7 @@ def parse_ranges(text: str) -> tuple[float, ...]:
 
 def parse_thresholds(text: str) -> tuple[float, ...]:
     """``'0.5,0.9'`` -> (0.5, 0.9): distinct confidence thresholds in [0, 1], sorted."""
-    try:
-        values = tuple(float(part) for part in text.split(','))
-    except ValueError:
-        values = ()
+    values = number_list(text, float)
     if not values or any(not 0.0 <= v <= 1.0 for v in values) or len(set(values)) < len(values):
         raise argparse.ArgumentTypeError(
             f'expected distinct confidence thresholds in [0, 1], e.g. 0.5,0.9, got {text!r}')

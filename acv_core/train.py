@@ -78,7 +78,7 @@ from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 from acv_core import __version__
 from acv_core.blocks import StereoNetwork
 from acv_core.errors import DeviceError, InputError
-from acv_core.evaluate import parse_size
+from acv_core.evaluate import number_list, parse_size
 from acv_core.metrics import disparity_metrics
 from acv_core.session import IMAGENET_MEAN, IMAGENET_STD, cpu_has_fast_bf16, resolve_device
 from acv_core.synthetic import (
@@ -219,6 +219,12 @@ class TrainConfig:
         plain = json.loads(json.dumps(dataclasses.asdict(self)))
         return {name: plain[name] for name in _IDENTITY_FIELDS}
 
+    @property
+    def network_ranges(self) -> tuple[int, ...]:
+        """The maximum disparities the network trains at: ``disparity_ranges``, or just
+        ``max_disparity_px``."""
+        return self.disparity_ranges or (self.max_disparity_px,)
+
     def differs_from(self, stored: Mapping[str, Any]) -> list[str]:
         """The identity fields in which a checkpoint's stored identity differs from this
         run's; a field the checkpoint predates counts as its default."""
@@ -287,12 +293,11 @@ def parse_stages(text: str) -> tuple[Stage, ...]:
 def parse_disparity_ranges(text: str) -> tuple[int, ...]:
     """``'64,128,192'`` -> (64, 128, 192): distinct positive integers (px), for
     ``--disparity-ranges``; whether the network runs at each is checked with the config."""
-    parts = [part.strip() for part in text.split(',')]
-    if not parts or not all(part.isdigit() and int(part) > 0 for part in parts) \
-            or len(set(parts)) != len(parts):
+    values = number_list(text, int)
+    if not values or min(values) < 1 or len(set(values)) != len(values):
         raise argparse.ArgumentTypeError(
             f'expected distinct positive disparities in px, e.g. 64,128,192, got {text!r}')
-    return tuple(sorted(int(part) for part in parts))
+    return tuple(sorted(values))
 
 
 def stage_at(stages: Sequence[Stage], step: int) -> tuple[int, int]:
@@ -832,7 +837,7 @@ def _metadata(cfg: TrainConfig, *, step: int, samples: int, stage: str,
             {k: stage_loss_weights(cfg.variant, k, cfg.attention_ce) for k in STAGE_KINDS}),
         'precision': precision, 'seed': cfg.seed,
         'scene_max_disparity_px': cfg.scene_max_disparity_px,
-        'disparity_ranges': list(cfg.disparity_ranges) or [cfg.max_disparity_px],
+        'disparity_ranges': list(cfg.network_ranges),
         'best_metric': cfg.best_metric, 'ema_decay': cfg.ema_decay,
         'init_weights': None if cfg.init_weights is None else Path(cfg.init_weights).name,
     }
@@ -848,8 +853,7 @@ def _metadata(cfg: TrainConfig, *, step: int, samples: int, stage: str,
                            f'max_disparity_px={cfg.max_disparity_px})'),
         'acv_core_version': __version__,
         # The ranges the network learnt to run at (acv_core.session runs it at one of them).
-        DISPARITY_RANGES_KEY: ','.join(str(r) for r in cfg.disparity_ranges
-                                     or (cfg.max_disparity_px,)),
+        DISPARITY_RANGES_KEY: ','.join(map(str, cfg.network_ranges)),
     }
     if lineage.version is not None:
         extra['init_version'] = lineage.version
