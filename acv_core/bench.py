@@ -5,7 +5,9 @@ goes through :meth:`acv_core.session.StereoMatcher.match` -- NumPy images in, Nu
 disparity out, exactly what ``stereo_node`` and ``acv-bag process`` call -- ``--warmup``
 times untimed, then ``--runs`` times timed. Reported:
 
-- ``median_ms`` / ``min_ms`` / ``max_ms`` of the whole inference (wall clock, unprofiled);
+- ``median_ms`` / ``min_ms`` / ``max_ms`` of the whole inference (wall clock, unprofiled),
+  with the network over ``network_max_disparity_px``: the requested range, or the wider one
+  its weights were trained over, as every caller of the session runs it;
 - ``stages``: the median time of each stage, from separate passes under
   :mod:`torch.profiler` (interleaved with the timed ones, so that both see the same machine
   load) that read the ``record_function`` ranges of the session (``preprocess``,
@@ -311,6 +313,7 @@ def run_benchmark(args: argparse.Namespace) -> dict[str, Any]:
         'runs': args.runs,
         'warmup': args.warmup,
         'max_disparity_px': args.max_disparity,
+        'network_max_disparity_px': _network_range(args, matcher),
         'weights': setup.weights,
         'optimized': not args.no_optimize,
         'channels_last': not (args.no_optimize or args.no_channels_last),
@@ -350,6 +353,12 @@ def run_benchmark(args: argparse.Namespace) -> dict[str, Any]:
     return report
 
 
+def _network_range(args: argparse.Namespace, matcher: StereoMatcher) -> int:
+    """The disparity range (px) the timed network runs over: the request, or the wider
+    range its weights were trained over (:meth:`StereoMatcher.network_disparity_px`)."""
+    return round_max_disparity(args.model, matcher.network_disparity_px(args.max_disparity))
+
+
 def _add_flops(
     report: dict[str, Any], args: argparse.Namespace, matcher: StereoMatcher,
     left: npt.NDArray[np.uint8], threads: int,
@@ -361,10 +370,8 @@ def _add_flops(
     stride = int(getattr(matcher.model, 'stride', 1))
     padded = (1, 3, math.ceil(height / stride) * stride, math.ceil(width / stride) * stride)
     zeros = torch.zeros(padded, device=matcher.device)
-    flops = count_flops(
-        matcher.model, zeros, zeros,
-        max_disparity_px=round_max_disparity(args.model, args.max_disparity),
-    )
+    flops = count_flops(matcher.model, zeros, zeros,
+                        max_disparity_px=_network_range(args, matcher))
     achieved = flops / (report['median_ms'] / 1e3) / 1e9
     report['flops'] = flops
     report['gflops_per_s'] = achieved
@@ -445,6 +452,8 @@ def format_report(report: dict[str, Any]) -> str:
         f'{report["model"]} {report["height"]}x{report["width"]}, {report["precision"]}, '
         f'{report["threads"]} threads on {report["device"]} ({report["machine"]["cpu"]}, '
         f'{report["machine"]["cpu_capability"]}), weights: {report["weights"]}',
+        f'max disparity {report["max_disparity_px"]} px, the network runs over '
+        f'{report["network_max_disparity_px"]} px',
         f'inference (match, {report["runs"]} runs after {report["warmup"]} warm-up): median '
         f'{_fmt(report["median_ms"])}, min {_fmt(report["min_ms"])}, '
         f'max {_fmt(report["max_ms"])}',

@@ -44,9 +44,15 @@ from torch import Tensor, nn
 from torch.profiler import record_function
 
 from acv_core.errors import DeviceError, InputError
-from acv_core.models import run_network
+from acv_core.models import round_max_disparity, run_network
 from acv_core.optimize import InferenceOptions, optimize_for_inference
-from acv_core.weights import WeightsMetadata, load_model, load_state_dict_strict, load_weights
+from acv_core.weights import (
+    DEFAULT_MAX_DISPARITY_PX,
+    WeightsMetadata,
+    load_model,
+    load_state_dict_strict,
+    load_weights,
+)
 
 __all__ = [
     'COLOR_ORDERS',
@@ -85,6 +91,9 @@ class StereoResult:
         confidence: ``H x W`` float32 in [0, 1], from the network's disparity distribution.
         valid: ``H x W`` bool; False where the disparity exceeds ``max_disparity_px``.
         max_disparity_px: the max disparity asked for, in input pixels.
+        network_max_disparity_px: the range the network ran over, in input pixels: the
+            request, or wider when its weights were trained over a wider range
+            (:meth:`StereoMatcher.network_disparity_px`); scaled by ``1 / input_scale``.
         inference_ms: wall time of :meth:`StereoMatcher.match`, from arrays to arrays.
     """
 
@@ -92,6 +101,7 @@ class StereoResult:
     confidence: npt.NDArray[np.float32]
     valid: npt.NDArray[np.bool_]
     max_disparity_px: float
+    network_max_disparity_px: float
     inference_ms: float
 
 
@@ -101,9 +111,6 @@ def _trained_ranges(variant: str, metadata: WeightsMetadata | None,
     ``disparity_ranges`` extra (comma-separated px, written by ``acv-stereo train``), else
     its ``max_disparity_px``; weights without metadata (official checkpoints) were trained
     at 192 px; a network given without weights at the range it was built for."""
-    from acv_core.models import round_max_disparity
-    from acv_core.weights import DEFAULT_MAX_DISPARITY_PX
-
     if metadata is not None:
         ranges = list(metadata.disparity_ranges)
     elif model is not None:
@@ -437,9 +444,10 @@ class StereoMatcher:
                     right_t = F.interpolate(
                         right_t, size=size, mode='bilinear', align_corners=False, antialias=True
                     )
+            network_disp = self.network_disparity_px(run_max_disp)
             with self._autocast():
                 out = run_network(self._network, left_t, right_t,
-                                  max_disparity_px=self.network_disparity_px(run_max_disp))
+                                  max_disparity_px=network_disp)
             with record_function('postprocess'):
                 disparity = out.disparity.float()
                 confidence = out.confidence.float()
@@ -466,5 +474,8 @@ class StereoMatcher:
             confidence=confidence_np,
             valid=valid_np,
             max_disparity_px=float(max_disp),
+            network_max_disparity_px=(
+                round_max_disparity(self.variant, network_disp) / width_ratio
+            ),
             inference_ms=(time.perf_counter() - start) * 1000.0,
         )

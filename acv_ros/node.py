@@ -114,6 +114,8 @@ class StereoNode(Node):
         )
         self._last_stamps: dict[str, int] = {}
         self._camera_warnings: tuple[str, ...] = ()
+        #: Range (input px) the network ran over for the last processed frame.
+        self._network_range_px: float | None = None
         # (pairs, left images, right images) when the pair count last changed.
         self._pairing_mark = (0, 0, 0)
 
@@ -243,6 +245,7 @@ class StereoNode(Node):
             self._log_frame_problem(exc.reason, str(exc))
             return
         self._camera_warnings = tuple(w.message for w in result.warnings)
+        self._network_range_px = result.network_max_disparity
         if self._worker.stopping:
             self.stats.drops.add('shutdown')
             return
@@ -307,7 +310,12 @@ class StereoNode(Node):
         status.hardware_id = _describe_matcher(self.matcher)
         values = summary.key_values()
         camera_warnings = self._camera_warnings
+        network_range = self._network_range_px
         values += [
+            ('max_disparity_px', str(self.get_parameter('max_disparity').value)),
+            # Wider than asked when the weights were trained over a wider range.
+            ('network_max_disparity_px',
+             'none yet' if network_range is None else f'{network_range:g}'),
             ('queued', str(queued)),
             ('sync_resets', str(resets)),
             ('camera_info_warnings', '; '.join(camera_warnings) or 'none'),

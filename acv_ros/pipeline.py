@@ -99,7 +99,9 @@ class PipelineResult:
     ``disparity`` (float32, rectified-frame pixels) holds ``invalid_value`` (``min_disparity
     - 1``) where ``valid`` is False; ``depth`` (float32 metres) is NaN there;
     ``confidence`` (float32, 0..1) is the network's own, unmasked.
-    ``valid_window`` is ``(x_offset, y_offset, width, height)``.
+    ``valid_window`` is ``(x_offset, y_offset, width, height)``. ``network_max_disparity``
+    is the range the network ran over, in input pixels (the request, or the wider range its
+    weights were trained over).
     """
 
     header: Any
@@ -118,6 +120,7 @@ class PipelineResult:
     config: PipelineConfig
     inference_ms: float
     processing_ms: float
+    network_max_disparity: float
     warnings: tuple[CameraWarning, ...] = field(default=())
 
     @property
@@ -257,6 +260,9 @@ class StereoPipeline:
             config=cfg,
             inference_ms=float(getattr(matched, 'inference_ms', math.nan)),
             processing_ms=(time.perf_counter() - started) * 1e3,
+            network_max_disparity=float(
+                getattr(matched, 'network_max_disparity_px', max_disparity_px)
+            ),
             warnings=camera.warnings,
         )
 

@@ -53,7 +53,7 @@ class FakeMatcher:
         disparity = (2.0 + grey / 32.0).astype(np.float32)
         confidence = (grey / 255.0).astype(np.float32)
         max_disp = float(max_disparity_px or 192)
-        return StereoResult(disparity, confidence, disparity <= max_disp, max_disp, 1.0)
+        return StereoResult(disparity, confidence, disparity <= max_disp, max_disp, max_disp, 1.0)
 
 
 def fake_pipeline(**overrides: Any) -> Any:

@@ -41,6 +41,11 @@ def test_json_report(capsys: pytest.CaptureFixture[str]) -> None:
     assert (report['height'], report['width']) == (64, 128)
     assert report['precision'] == 'fp32'  # auto resolves to fp32 on a CPU without AMX
     assert report['threads'] == 1
+    # Timed (and FLOPs counted) over the range the session runs: the shipped weights were
+    # trained over 192 px, so the requested 64 px runs over 192.
+    shipped = report['weights'] != 'random'
+    assert report['max_disparity_px'] == 64
+    assert report['network_max_disparity_px'] == (192 if shipped else 64)
     assert report['weights'] in ('random', str(bench.default_weights_path('acvnet_fast')))
     assert report['optimized'] is True and report['channels_last'] is True
     assert list(report['stages']) == [*bench.STAGES, 'other']
@@ -55,6 +60,10 @@ def test_json_report(capsys: pytest.CaptureFixture[str]) -> None:
         assert positive(report[key]), key
     assert report['min_ms'] <= report['median_ms'] <= report['max_ms']
     assert isinstance(report['flops'], int)
+    zeros = torch.zeros(1, 3, 64, 128)
+    network = bench.build_model('acvnet_fast', max_disparity_px=64).eval()
+    assert report['flops'] == bench.count_flops(
+        network, zeros, zeros, max_disparity_px=report['network_max_disparity_px'])
     assert report['inference_mem_mb'] is not None
     assert 'FMA' in report['peak_assumption'] and 'MHz' in report['peak_assumption']
     assert report['machine']['cpu_capability'] == str(torch.backends.cpu.get_cpu_capability())

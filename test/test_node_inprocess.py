@@ -197,7 +197,11 @@ def test_frames_without_camera_info_are_counted(harness: Harness) -> None:
 
 
 def test_diagnostics_report_counts_and_timings(make_harness: Any) -> None:
-    harness = make_harness(diagnostics_period_seconds=0.2)
+    harness = make_harness(diagnostics_period_seconds=0.2, max_disparity=64)
+    assert harness.wait(lambda: harness.latest_status() is not None, 5.0)
+    before = harness.latest_status()
+    assert before is not None
+    assert (before['max_disparity_px'], before['network_max_disparity_px']) == ('64', 'none yet')
     image = pixels()
     for i in range(3):
         harness.request_disparity(100 + 10 * i, image, period_s=0.25)
@@ -211,6 +215,8 @@ def test_diagnostics_report_counts_and_timings(make_harness: Any) -> None:
                 'inference_ms.mean', 'latency_ms.max', 'processing_ms.last', 'sync_resets'):
         assert key in values, key
     assert float(values['inference_ms.last']) == 1.0
+    # The matcher runs its weights' trained 192 px for the requested 64.
+    assert (values['max_disparity_px'], values['network_max_disparity_px']) == ('64', '192')
     accounted = int(values['published']) + int(values['dropped']) + int(values['queued'])
     assert int(values['left_images']) == accounted + int(values['in_progress'])
 

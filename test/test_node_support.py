@@ -132,13 +132,15 @@ class FakeResult:
     confidence: np.ndarray
     valid: np.ndarray
     max_disparity_px: float
+    network_max_disparity_px: float
     inference_ms: float
 
 
 class RampMatcher:
     """A deterministic stand-in for StereoMatcher: disparity = column index / 4.
 
-    Records the arguments of each call; ``delay_s`` simulates slow inference.
+    Records the arguments of each call; ``delay_s`` simulates slow inference. Like weights
+    trained at 192 px only, it runs over 192 px for any request up to that.
     """
 
     variant = 'ramp'
@@ -180,6 +182,7 @@ class RampMatcher:
             confidence=confidence,
             valid=disparity <= max_disp,
             max_disparity_px=float(max_disp),
+            network_max_disparity_px=float(max(max_disp, 192)),
             inference_ms=1.0,
         )
 

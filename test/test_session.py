@@ -154,19 +154,24 @@ def test_the_network_runs_over_a_range_it_was_trained_at(
     assert calls == [192]
     # ... and what lies beyond the request is still invalid.
     assert result.max_disparity_px == 64.0
+    assert result.network_max_disparity_px == 192.0
     assert result.valid[:, -40:].all() and not result.valid[:, :40].any()
-    single.match(left, right, max_disparity_px=256)
+    result = single.match(left, right, max_disparity_px=256)
     assert calls[-1] == 256  # beyond the trained range: the request (rounded by the network)
-    # At half scale the request is 32 network pixels: still the trained 192.
-    single.match(left, right, input_scale=0.5)
+    assert result.network_max_disparity_px == 256.0
+    # At half scale the request is 32 network pixels: still the trained 192, which covers
+    # 384 input pixels.
+    result = single.match(left, right, input_scale=0.5)
     assert calls[-1] == 192
+    assert result.network_max_disparity_px == 384.0
     # Weights trained at several ranges run at the smallest that covers the request.
     multi = StereoMatcher(weights=ranged, device='cpu', precision='fp32', max_disparity_px=64)
     assert multi.trained_ranges == (64, 128, 192)
     assert [multi.network_disparity_px(d) for d in (1, 64, 65, 128, 150, 192, 200)] == [
         64, 64, 128, 128, 192, 192, 200]
-    multi.match(left, right, max_disparity_px=96)
+    result = multi.match(left, right, max_disparity_px=96)
     assert calls[-1] == 128
+    assert (result.max_disparity_px, result.network_max_disparity_px) == (96.0, 128.0)
     # A network given without weights: the range it was built for; official checkpoints
     # (no metadata) were trained at 192 px.
     built = StereoMatcher(model=build_model('acvnet_fast', max_disparity_px=128),
@@ -202,6 +207,8 @@ def test_input_scale_rescales_disparity(monkeypatch: pytest.MonkeyPatch) -> None
     left, right = _pair(size=(64, 96))
     result = matcher.match(left, right, input_scale=0.5)
     assert calls == [{'shape': (1, 3, 32, 48), 'max_disparity_px': 32}]
+    # The network rounds 32 up to its 64-px step: 128 input pixels.
+    assert result.network_max_disparity_px == 128.0
     np.testing.assert_allclose(result.disparity[:, -20:], 20.0)
     np.testing.assert_allclose(result.disparity[:, :20], 80.0)
     np.testing.assert_allclose(result.confidence, 0.75)
