@@ -74,6 +74,7 @@ def test_infer_writes_all_formats(
     out = capsys.readouterr().out
     assert f'{npy}: {WIDTH}x{HEIGHT} disparity' in out
     assert 'acvnet_fast on cpu (fp32)' in out
+    assert 'max disparity 64 px (network over 64 px)' in out  # the weights' trained range
     assert _infer(files, pfm) == 0
     assert _infer(files, png) == 0
     reference = np.load(npy)
@@ -90,10 +91,14 @@ def test_infer_writes_all_formats(
     assert (picture[reference == 0] == 0).all()
 
 
-def test_infer_input_scale(files: dict[str, Path], tmp_path: Path) -> None:
+def test_infer_input_scale(
+    files: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     out = tmp_path / 'half.npy'
     assert _infer(files, out, '--input-scale', '0.5', pair='big_') == 0
     assert np.load(out).shape == (64, 96)
+    # At half scale the network's 64 px cover 128 input pixels.
+    assert 'max disparity 64 px (network over 128 px)' in capsys.readouterr().out
 
 
 def _error_line(capsys: pytest.CaptureFixture[str]) -> str:

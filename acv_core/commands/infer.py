@@ -113,6 +113,8 @@ def run(args: argparse.Namespace) -> int:
     height, width = result.disparity.shape
     print(
         f'{args.output}: {width}x{height} disparity {span}, {valid_pct:.1f} % valid, '
+        f'max disparity {result.max_disparity_px:g} px (network over '
+        f'{result.network_max_disparity_px:g} px), '
         f'{matcher.variant} on {matcher.device} ({matcher.precision}) '
         f'in {result.inference_ms:.0f} ms'
     )
