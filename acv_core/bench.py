@@ -371,7 +371,7 @@ def _add_flops(
     padded = (1, 3, math.ceil(height / stride) * stride, math.ceil(width / stride) * stride)
     zeros = torch.zeros(padded, device=matcher.device)
     flops = count_flops(matcher.model, zeros, zeros,
-                        max_disparity_px=_network_range(args, matcher))
+                        max_disparity_px=report['network_max_disparity_px'])
     achieved = flops / (report['median_ms'] / 1e3) / 1e9
     report['flops'] = flops
     report['gflops_per_s'] = achieved
