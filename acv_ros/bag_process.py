@@ -93,6 +93,8 @@ class ProcessSummary:
     messages_read: int = 0
     elapsed_s: float = 0.0
     inference_ms_total: float = 0.0
+    #: Processed pairs by (requested max disparity, range the network ran over), in pixels.
+    disparity_ranges: Counter[tuple[float, float]] = field(default_factory=Counter)
 
     @property
     def pairs_found(self) -> int:
@@ -121,6 +123,12 @@ class ProcessSummary:
             lines.append(
                 f'{self.elapsed_s:.1f} s, {mean_ms:.0f} ms inference per pair; wrote {out}'
             )
+            ranges = sorted(self.disparity_ranges.items())
+            lines.append('; '.join(
+                f'max disparity {asked:g} px, network over {ran:g} px'
+                + ('' if len(ranges) == 1 else f' ({n} pair{"s" * (n != 1)})')
+                for (asked, ran), n in ranges
+            ))
         else:
             lines.append(f'{self.elapsed_s:.1f} s; wrote {out} (no disparity)')
         if self.interrupted:
@@ -300,6 +308,8 @@ class _Processor:
             self._write(self.outputs.depth, log_time_ns, depth_message(result, header))
         self.summary.processed += 1
         self.summary.inference_ms_total += result.inference_ms
+        self.summary.disparity_ranges[
+            (float(result.config.max_disparity_px), result.network_max_disparity)] += 1
 
     def _write(self, topic: str, log_time_ns: int, message: Any) -> None:
         """Store an rclpy message built by the node's builders, as canonical CDR.

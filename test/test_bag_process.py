@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import signal
+from collections import Counter
 
 import numpy as np
 import pytest
@@ -25,7 +26,7 @@ from acv_ros import bag_process
 from acv_ros.bag_cli import main
 from acv_ros.bag_eval import disparity_to_array, float_image_to_array
 from acv_ros.bag_io import BagError, BagReader, BagWriter, TopicNames
-from acv_ros.bag_process import OutputTopics, build_pipeline, process_bag
+from acv_ros.bag_process import OutputTopics, ProcessSummary, build_pipeline, process_bag
 from acv_ros.bag_sample import write_sample
 from acv_ros.conversions import image_to_array
 from acv_ros.pipeline import PipelineConfig, StereoPipeline
@@ -136,11 +137,13 @@ def test_cli_end_to_end_with_weights_file_and_copy_inputs(tmp_path, samples, cap
     weights = make_random_weights(tmp_path / 'tiny.safetensors', max_disparity_px=16)
     out = tmp_path / 'out'
     code = main(['process', str(samples['sqlite3']), str(out), '--weights', str(weights),
-                 '--max-disparity', '16', '--precision', 'fp32', '--device', 'cpu',
+                 '--max-disparity', '8', '--precision', 'fp32', '--device', 'cpu',
                  '--threads', '1', '--copy-inputs', '--storage', 'sqlite3', '--no-progress'])
     err = capsys.readouterr().err
     assert code == 0, err
     assert f'pairs found {PAIRS} (left images), processed {PAIRS}, skipped 0' in err
+    # ACVNet-Fast's smallest range is 64 px (round_max_disparity); the summary says so.
+    assert 'acv-bag process: max disparity 8 px, network over 64 px\n' in err
     with BagReader(out) as bag, BagReader(samples['sqlite3']) as source:
         assert set(bag.topics) == {*source.topics, '/disparity'}
         assert bag.message_counts['/gt/disparity'] == PAIRS
@@ -223,8 +226,17 @@ def test_bad_frames_are_skipped_with_reasons_and_every_pair_accounted(tmp_path):
     assert summary.right_images == 5 and dict(summary.right_unpaired) == {'no_partner': 1}
     assert 'yuv422' in summary.examples['bad_encoding']
     assert summary.camera_info_undecodable == 1
+    assert dict(summary.disparity_ranges) == {(192.0, 192.0): 2}  # processed pairs only
     stamps = [stamp_ns(m) for _t, m, _r in read_topic(tmp_path / 'out', '/disparity')]
     assert stamps == [100 * NS, 100 * NS + 5 * NS // 10]
+
+
+def test_summary_names_each_range_the_network_ran_over(tmp_path):
+    summary = ProcessSummary(left_in_bag=3, processed=3, inference_ms_total=30.0,
+                             disparity_ranges=Counter({(64.0, 192.0): 2, (300.0, 300.0): 1}))
+    assert ('max disparity 64 px, network over 192 px (2 pairs); '
+            'max disparity 300 px, network over 300 px (1 pair)') in summary.lines('out')
+    assert not any('network over' in line for line in ProcessSummary().lines('out'))
 
 
 def test_cli_summary_of_bad_frames(tmp_path, capsys, monkeypatch):
