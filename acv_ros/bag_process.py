@@ -124,11 +124,12 @@ class ProcessSummary:
                 f'{self.elapsed_s:.1f} s, {mean_ms:.0f} ms inference per pair; wrote {out}'
             )
             ranges = sorted(self.disparity_ranges.items())
-            lines.append('; '.join(
-                f'max disparity {asked:g} px, network over {ran:g} px'
-                + ('' if len(ranges) == 1 else f' ({n} pair{"s" * (n != 1)})')
-                for (asked, ran), n in ranges
-            ))
+            if ranges:  # empty only for a summary built by hand
+                lines.append('; '.join(
+                    f'max disparity {asked:g} px, network over {ran:g} px'
+                    + ('' if len(ranges) == 1 else f' ({n} pair{"s" * (n != 1)})')
+                    for (asked, ran), n in ranges
+                ))
         else:
             lines.append(f'{self.elapsed_s:.1f} s; wrote {out} (no disparity)')
         if self.interrupted:
