@@ -41,11 +41,24 @@ Choices made where the paper is silent (rows of the specification's ACVNet-Fast 
                                       as ACVNet's (4, 4, 4) at 1/4.
  6    attention to 1/2                trilinear upsampling of the logits to (D/2, H/2, W/2),
                                       align_corners=False, softmax over disparity, soft-
-                                      argmin: d_att in half-resolution pixels.
- 7    hypotheses                      d_k = clamp(d_att + k - 2.5, 0, D/2 - 1), k = 0..5:
-                                      offsets +-0.5, +-1.5, +-2.5 (spacing 1 half-res px
-                                      = 2 input px), strictly inside (d_att - 3, d_att + 3).
-                                      d_att is detached: no gradient through positions.
+                                      argmin: d_att in half-resolution pixels, which the
+                                      loss trains. The estimate the rest uses (and
+                                      inference outputs for d_att) is the soft-argmin
+                                      within 4 bins (8 input px) of the distribution's
+                                      peak (``peak_radius``, :func:`~acv_core.blocks.
+                                      peak_disparity`): where the attention has several
+                                      modes, on repetitive or faint texture, the full
+                                      soft-argmin falls between them, on no surface.
+                                      With the shipped weights it lowered synthetic-val
+                                      bad-3 from 34.64 to 32.44 % (radius 2, 8, 16: 33.31,
+                                      32.86, 33.92 %), on pairs 16-63 from 41.35 to
+                                      38.95 % (radius 3, 6: 38.99, 39.20 %), and
+                                      Motorcycle's from 14.9 to 14.0 %.
+ 7    hypotheses                      d_k = clamp(c + k - 2.5, 0, D/2 - 1), k = 0..5, about
+                                      the peak estimate c of row 6: offsets +-0.5, +-1.5,
+                                      +-2.5 (spacing 1 half-res px = 2 input px), strictly
+                                      inside (c - 3, c + 3). c is detached: no gradient
+                                      through positions.
  8    attention at the hypotheses     the upsampled logits are linearly interpolated at
                                       each d_k and a softmax over the 6 values gives the
                                       sparse attention (the specification's alternative).
@@ -102,7 +115,7 @@ Further details:
   spread by several units and a 6-way softmax saturated before training (mean largest
   probability 0.75), where its gradients vanish; after 3,900 training steps it was still
   saturated (0.97) and d no better than d_att. Zeroed, the softmax starts uniform, so d
-  starts exactly at d_att (the mean of hypotheses symmetric about it) and every
+  starts exactly at the hypotheses' centre (their mean, symmetric about it) and every
   hypothesis gets a gradient. Its first step only moves ``classif.2``; the rest follows.
 """
 
@@ -125,6 +138,7 @@ from acv_core.blocks import (
     conv_bn_2d,
     conv_pair_3d,
     init_weights,
+    peak_disparity,
     regress_disparity,
     sample_along_disparity,
     sparse_concat_volume,
@@ -152,14 +166,18 @@ CONCAT_SCALE = 2
 class FastTrainOutput(NamedTuple):
     """Train-mode predictions, (B, H, W) input pixels; None for what a stage skips.
 
+    ``d_att`` is the soft-argmin over the whole attention distribution, which the loss
+    trains; ``d_att_peak`` is the attention branch's estimate as inference uses it (the
+    hypotheses' centre, :func:`~acv_core.blocks.peak_disparity`), which validation scores.
     ``attention_logits`` are the attention branch's (B, D/2, H/2, W/2) logits over the
-    half-resolution disparity bins 0..D/2-1 that d_att regresses, for a distribution loss;
-    given whenever d_att is.
+    half-resolution disparity bins 0..D/2-1 that d_att regresses, for a distribution loss.
+    All three are given whenever d_att is.
     """
 
     d_att: Tensor | None
     d: Tensor | None
     attention_logits: Tensor | None = None
+    d_att_peak: Tensor | None = None
 
 
 class ACVNetFast(StereoNetwork):
@@ -188,6 +206,7 @@ class ACVNetFast(StereoNetwork):
         hypothesis_spacing: float = 1.0,
         attention_window: tuple[int, int, int] = (2, 4, 4),
         aggregation_window: tuple[int, int, int] = (6, 4, 4),
+        peak_radius: int | None = 4,
         attention_only: bool = False,
         freeze_attention: bool = False,
     ) -> None:
@@ -201,6 +220,9 @@ class ACVNetFast(StereoNetwork):
         #: Half-width (half-resolution px) of the window whose attention mass is the
         #: confidence: the span the hypotheses search.
         self.confidence_radius = num_hypotheses * hypothesis_spacing / 2.0
+        #: Half-width (half-resolution bins) of :func:`peak_disparity`'s window for the
+        #: hypotheses' centre; None: the soft-argmin over the whole range.
+        self.peak_radius = peak_radius
         width = aggregation_channels
 
         self.feature_extraction = FeatureTrunk(layer_blocks=layer_blocks, layer3_stride=2)
@@ -225,7 +247,7 @@ class ACVNetFast(StereoNetwork):
         init_weights(self)
         head = self.classif[2]
         assert isinstance(head, nn.Conv3d)
-        nn.init.zeros_(head.weight)  # d starts at d_att (module docstring)
+        nn.init.zeros_(head.weight)  # d starts at the hypotheses' centre (module docstring)
 
     def forward(
         self, left: Tensor, right: Tensor, *, max_disparity_px: int | None = None
@@ -244,14 +266,18 @@ class ACVNetFast(StereoNetwork):
                 attention_logits = upsample_logits(
                     self.classif_att(cost), (half_bins, *half_size)
                 )  # (B, D/2, H/2, W/2)
-                d_att_half, att_prob = regress_disparity(attention_logits)
+                d_att_half, att_prob = regress_disparity(attention_logits)  # what the loss trains
+                centre = (d_att_half if self.peak_radius is None
+                          else peak_disparity(att_prob, self.peak_radius))
 
         if self.attention_only:
-            d_att = upsample_disparity(d_att_half, (height, width))
+            d_att_peak = upsample_disparity(centre, (height, width))
             if self.training:
-                return FastTrainOutput(d_att=d_att, d=None, attention_logits=attention_logits)
-            confidence = window_mass(att_prob, d_att_half, self.confidence_radius)
-            return DisparityPrediction(d_att, upsample_map(confidence, (height, width)))
+                return FastTrainOutput(d_att=upsample_disparity(d_att_half, (height, width)),
+                                       d=None, attention_logits=attention_logits,
+                                       d_att_peak=d_att_peak)
+            confidence = window_mass(att_prob, centre, self.confidence_radius)
+            return DisparityPrediction(d_att_peak, upsample_map(confidence, (height, width)))
 
         with record_function('features'):
             concat_left, concat_right = self.both_sides(
@@ -259,7 +285,7 @@ class ACVNetFast(StereoNetwork):
             )
         with record_function('cost_volumes'):
             hypotheses = uniform_hypotheses(
-                d_att_half, self.num_hypotheses, self.hypothesis_spacing, half_bins - 1
+                centre, self.num_hypotheses, self.hypothesis_spacing, half_bins - 1
             )  # (B, 6, H/2, W/2)
             sparse_attention = torch.softmax(
                 sample_along_disparity(attention_logits, hypotheses), dim=1
@@ -275,7 +301,8 @@ class ACVNetFast(StereoNetwork):
                 if self.freeze_attention:
                     return FastTrainOutput(d_att=None, d=d)
                 return FastTrainOutput(d_att=upsample_disparity(d_att_half, (height, width)), d=d,
-                                       attention_logits=attention_logits)
+                                       attention_logits=attention_logits,
+                                       d_att_peak=upsample_disparity(centre, (height, width)))
             confidence = window_mass(att_prob, d_half, self.confidence_radius)
             return DisparityPrediction(d, upsample_map(confidence, (height, width)))
 
@@ -296,6 +323,7 @@ def acvnet_fast(
         hypothesis_spacing=1.0,
         attention_window=(2, 4, 4),
         aggregation_window=(6, 4, 4),
+        peak_radius=4,
         attention_only=attention_only,
         freeze_attention=freeze_attention,
     )

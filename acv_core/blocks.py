@@ -47,6 +47,7 @@ __all__ = [
     'init_weights',
     'integer_disparity',
     'patch_conv',
+    'peak_disparity',
     'planar_depthwise_conv',
     'regress_disparity',
     'sample_along_disparity',
@@ -666,6 +667,28 @@ def _bins_near(prob: Tensor, center: Tensor, radius: float) -> tuple[Tensor, Ten
     inside = (index >= 0) & (index < bins)
     mass = torch.gather(prob, 1, index.clamp(0, bins - 1))
     return mass, index.to(prob.dtype) - center.unsqueeze(1), inside
+
+
+def peak_disparity(prob: Tensor, radius: int) -> Tensor:
+    """Soft-argmin about the peak: the expectation of a (B, D, H, W) distribution over
+    integer bins 0..D-1 within ``radius`` bins of its most probable bin, renormalised.
+
+    Where the distribution has one mode this is the soft-argmin. Where it has several (a
+    repetitive or faint texture matches at more than one disparity) the soft-argmin falls
+    between them, on no surface, while this stays on the most probable one. Only the
+    ``2 * radius + 1`` bins of the window are gathered; no gradient flows through the choice
+    of the peak.
+
+    Returns:
+        (B, H, W) in bins.
+    """
+    if radius < 0:
+        raise InputError(f'peak radius must be >= 0 bins, got {radius}')
+    peak = prob.detach().argmax(1).to(prob.dtype)
+    mass, distance, inside = _bins_near(prob, peak, radius)
+    weight = mass * (inside & (distance.abs() <= radius))
+    # The window holds the peak, whose probability is at least 1/D: the sum is positive.
+    return (weight * (peak.unsqueeze(1) + distance)).sum(1) / weight.sum(1)
 
 
 def binned_confidence(prob: Tensor, disparity: Tensor, radius: float) -> Tensor:

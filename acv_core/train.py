@@ -699,6 +699,9 @@ def validate(model: nn.Module, pairs: Sequence[Any], *, device: torch.device,
              max_disparity_px: int) -> dict[str, float]:
     """Metrics of d and d_att over the validation pairs, with running BN statistics.
 
+    d_att is scored as inference uses it: ``d_att_peak`` where the network gives one
+    (ACVNet-Fast's hypotheses' centre), otherwise the soft-argmin ``d_att`` the loss trains.
+
     The network is put in eval mode and only its own ``training`` flag is raised, so its
     heads return every prediction while every BatchNorm uses its running statistics.
     """
@@ -717,7 +720,9 @@ def validate(model: nn.Module, pairs: Sequence[Any], *, device: torch.device,
             with autocast():
                 out = net(left, right, max_disparity_px=max_disparity_px)
             for name, collected in preds.items():
-                value = getattr(out, name, None)
+                value = getattr(out, 'd_att_peak', None) if name == 'd_att' else None
+                if value is None:
+                    value = getattr(out, name, None)
                 if value is not None:
                     collected.append(value[0].float().cpu().numpy())
             gts.append(pair.disparity)

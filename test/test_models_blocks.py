@@ -15,6 +15,7 @@ from acv_core.blocks import (
     concat_volume,
     groupwise_correlation_volume,
     patch_conv,
+    peak_disparity,
     planar_depthwise_conv,
     regress_disparity,
     sample_along_disparity,
@@ -231,6 +232,24 @@ def test_binned_confidence_values() -> None:
     edge = torch.zeros(1, 10, 1, 1)
     edge[0, 0] = 1.0  # window reaching past bin 0 must not double count
     assert binned_confidence(edge, torch.zeros(1, 1, 1), 3.0).item() == pytest.approx(1.0)
+
+
+def test_peak_disparity_stays_on_the_most_probable_mode() -> None:
+    prob = torch.zeros(1, 12, 1, 4)
+    prob[0, [2, 3, 4], 0, 0] = torch.tensor([0.2, 0.5, 0.3])  # one mode: the soft-argmin
+    prob[0, [1, 2, 9], 0, 1] = torch.tensor([0.1, 0.3, 0.6])  # two: the soft-argmin is 6.1
+    prob[0, [0, 1, 11], 0, 2] = torch.tensor([0.6, 0.2, 0.2])  # peak at the range's start
+    prob[0, [5, 7], 0, 3] = torch.tensor([0.5, 0.5])  # a tie: the first, both in the window
+    got = peak_disparity(prob, 2)
+    torch.testing.assert_close(got, torch.tensor([[[3.1, 9.0, 0.25, 6.0]]]))
+    soft = (prob * torch.arange(12.0).view(1, 12, 1, 1)).sum(1)
+    torch.testing.assert_close(got[..., 0], soft[..., 0])
+    assert soft[0, 0, 1].item() == pytest.approx(6.1)
+    # Radius 0 is the argmax; a window wider than the range is the soft-argmin.
+    torch.testing.assert_close(peak_disparity(prob, 0), torch.tensor([[[3.0, 9.0, 0.0, 5.0]]]))
+    torch.testing.assert_close(peak_disparity(prob, 12), soft)
+    with pytest.raises(InputError, match='radius'):
+        peak_disparity(prob, -1)
 
 
 def test_window_mass_values() -> None:

@@ -6,7 +6,12 @@ import pytest
 import torch
 
 from acv_core.acvnet_fast import ACVNetFast, FastTrainOutput, acvnet_fast
-from acv_core.blocks import DisparityPrediction, regress_disparity, upsample_disparity
+from acv_core.blocks import (
+    DisparityPrediction,
+    peak_disparity,
+    regress_disparity,
+    upsample_disparity,
+)
 from acv_core.errors import InputError
 
 
@@ -67,17 +72,32 @@ def test_gradients_reach_every_parameter() -> None:
     assert missing == []
 
 
-def test_untrained_refinement_starts_uniform_at_d_att() -> None:
+def test_untrained_refinement_starts_uniform_at_d_att(monkeypatch: pytest.MonkeyPatch) -> None:
+    import acv_core.acvnet_fast as fast
+    from acv_core.blocks import peak_disparity, uniform_hypotheses
+
+    centres: list[torch.Tensor] = []
+
+    def recording(prob: torch.Tensor, radius: int) -> torch.Tensor:
+        centres.append(peak_disparity(prob, radius))
+        return centres[-1]
+
+    monkeypatch.setattr(fast, 'peak_disparity', recording)
     model = acvnet_fast(max_disparity_px=64).train()
     assert not model.classif[2].weight.any() and model.classif_att[2].weight.any()
     left, right = small_pair(6)
     out = model(left, right)
-    assert isinstance(out, FastTrainOutput) and out.d is not None and out.d_att is not None
-    # Uniform over 6 hypotheses symmetric about d_att: d = d_att wherever none is clamped
-    # (the hypotheses span d_att +- 2.5 half-resolution px, i.e. +- 5 px here).
-    inside = (out.d_att > 6.0) & (out.d_att < 62.0 - 6.0)
-    assert inside.float().mean() > 0.5
-    torch.testing.assert_close(out.d[inside], out.d_att[inside], rtol=0, atol=1e-4)
+    assert isinstance(out, FastTrainOutput) and out.d is not None and out.d_att_peak is not None
+    (centre,) = centres  # half-resolution bins 0..31
+    torch.testing.assert_close(out.d_att_peak, upsample_disparity(centre, (32, 64)))
+    # Uniform over 6 hypotheses about the centre, d_att at the attention's peak: d is their
+    # mean, which is the centre wherever none is clamped to 0..31 (most pixels).
+    hypotheses = uniform_hypotheses(centre, 6, 1.0, 31.0)
+    unclamped = (centre >= 2.5) & (centre <= 31.0 - 2.5)
+    assert unclamped.float().mean() > 0.5
+    torch.testing.assert_close(hypotheses.mean(1)[unclamped], centre[unclamped])
+    torch.testing.assert_close(out.d, upsample_disparity(hypotheses.mean(1), (32, 64)),
+                               rtol=0, atol=1e-4)
     # Every hypothesis gets a gradient at the head: the softmax is not saturated.
     out.d.mean().backward()
     grad = model.classif[2].weight.grad
@@ -103,8 +123,13 @@ def test_attention_only_stage() -> None:
     # The logits d_att regresses, over the half-resolution bins, for a distribution loss.
     assert out.attention_logits is not None
     assert out.attention_logits.shape == (1, 32, 16, 32)
-    half = regress_disparity(out.attention_logits)[0]
-    torch.testing.assert_close(upsample_disparity(half, (32, 64)), out.d_att)
+    half, prob = regress_disparity(out.attention_logits)
+    torch.testing.assert_close(upsample_disparity(half, (32, 64)), out.d_att)  # the loss's
+    # ... and d_att as inference uses it, about the attention's peak (4 half-res bins).
+    assert out.d_att_peak is not None
+    torch.testing.assert_close(upsample_disparity(peak_disparity(prob, 4), (32, 64)),
+                               out.d_att_peak)
+    assert not torch.equal(out.d_att_peak, out.d_att)  # untrained: far from one mode
     out.d_att.mean().backward()
     assert model.concatconv[2].weight.grad is None
     assert model.classif[2].weight.grad is None
@@ -112,8 +137,15 @@ def test_attention_only_stage() -> None:
     model.eval()
     with torch.inference_mode():
         prediction = model(left, right)
-    assert isinstance(prediction, DisparityPrediction)
+        model.peak_radius = None  # the paper's soft-argmin over the whole range
+        soft = model(left, right)
+        model.train()
+        soft_train = model(left, right)
+    assert isinstance(prediction, DisparityPrediction) and isinstance(soft, DisparityPrediction)
     assert prediction.disparity.shape == (1, 32, 64)
+    assert not torch.allclose(prediction.disparity, soft.disparity)
+    assert isinstance(soft_train, FastTrainOutput) and soft_train.d_att is not None
+    torch.testing.assert_close(soft_train.d_att_peak, soft_train.d_att)
     assert prediction.confidence.min() >= 0 and prediction.confidence.max() <= 1
 
 

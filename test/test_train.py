@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import dataclasses
 import json
 import math
 import signal
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import pytest
@@ -40,6 +42,7 @@ from acv_core.train import (
     stage_loss_weights,
     stereo_loss,
     train,
+    validate,
 )
 from acv_core.weights import load_weights
 
@@ -75,6 +78,37 @@ class ToyStereo(StereoNetwork):
         if self.training:
             return FastTrainOutput(d_att=None if self.freeze_attention else d_att, d=d)
         return DisparityPrediction(d, torch.ones_like(d))
+
+
+class _ConstantPair(NamedTuple):
+    left: np.ndarray
+    right: np.ndarray
+    disparity: np.ndarray
+
+
+class _PeakStub(ToyStereo):
+    """Constant predictions: d_att 15, its peak estimate 5 (the truth) or none, d 6."""
+
+    def __init__(self, peak: bool) -> None:
+        super().__init__()
+        self.peak = peak
+
+    def forward(self, left: Tensor, right: Tensor, *, max_disparity_px: int | None = None,
+                ) -> FastTrainOutput | DisparityPrediction:
+        full = left.new_ones(left.shape[0], *left.shape[-2:])
+        return FastTrainOutput(d_att=15.0 * full, d=6.0 * full,
+                               d_att_peak=5.0 * full if self.peak else None)
+
+
+def test_validation_scores_d_att_as_inference_uses_it() -> None:
+    pairs = [_ConstantPair(np.zeros((32, 64, 3), np.uint8), np.zeros((32, 64, 3), np.uint8),
+                           np.full((32, 64), 5.0, np.float32))]
+    for peak, epe_att in ((True, 0.0), (False, 10.0)):
+        figures = validate(_PeakStub(peak), pairs, device=CPU, autocast=contextlib.nullcontext,
+                           stage='joint', max_disparity_px=64)
+        assert figures['val_epe_att'] == pytest.approx(epe_att)
+        assert figures['val_epe'] == pytest.approx(1.0)
+        assert figures['val_bad3_att'] == pytest.approx(0.0 if peak else 100.0)
 
 
 def _cfg(run_dir: Path, **kw: object) -> TrainConfig:
