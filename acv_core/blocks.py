@@ -675,9 +675,9 @@ def peak_disparity(prob: Tensor, radius: int) -> Tensor:
 
     Where the distribution has one mode this is the soft-argmin. Where it has several (a
     repetitive or faint texture matches at more than one disparity) the soft-argmin falls
-    between them, on no surface, while this stays on the most probable one. Only the
-    ``2 * radius + 1`` bins of the window are gathered; no gradient flows through the choice
-    of the peak.
+    between them, on no surface, while this stays on the most probable one. Only the bins
+    of the window (and one beyond each end) are gathered; no gradient flows through the
+    choice of the peak.
 
     Returns:
         (B, H, W) in bins.
