@@ -771,6 +771,9 @@ class StereoNetwork(nn.Module):
             features it will see in inference, and d_att does not drift. (The official
             ACVNet training leaves them in train mode.) Set the flag before ``train()``.
         frozen_modules: the submodules ``freeze_attention`` covers.
+        frozen_batchnorm: :meth:`train` keeps every BatchNorm in eval mode, so that it
+            normalises with its running statistics and never updates them (fine-tuning
+            trained weights with small batches). Set it before ``train()``.
     """
 
     variant: str = ''
@@ -793,13 +796,19 @@ class StereoNetwork(nn.Module):
         self.max_disparity_px = self.check_max_disparity(max_disparity_px)
         self.attention_only = attention_only
         self.freeze_attention = freeze_attention
+        self.frozen_batchnorm = False
 
     def train(self, mode: bool = True) -> Self:
-        """``nn.Module.train``; with ``freeze_attention``, the frozen part stays in eval."""
+        """``nn.Module.train``; with ``freeze_attention`` the frozen part, and with
+        ``frozen_batchnorm`` every BatchNorm, stays in eval mode."""
         super().train(mode)
         if mode and self.freeze_attention:
             for name in self.frozen_modules:
                 getattr(self, name).eval()
+        if mode and self.frozen_batchnorm:
+            for module in self.modules():
+                if isinstance(module, nn.modules.batchnorm._BatchNorm):
+                    module.eval()
         return self
 
     def check_max_disparity(self, max_disparity_px: int) -> int:

@@ -206,6 +206,7 @@ class TrainConfig:
     best_metric: str = 'epe'
     ema_decay: float = 0.0
     attention_ce: float = 0.0
+    frozen_batchnorm: bool = False
     log_every: int = 10
     stop_at_step: int | None = None
     time_limit_minutes: float | None = None
@@ -846,6 +847,8 @@ def _metadata(cfg: TrainConfig, *, step: int, samples: int, stage: str,
         'best_metric': cfg.best_metric, 'ema_decay': cfg.ema_decay,
         'init_weights': None if cfg.init_weights is None else Path(cfg.init_weights).name,
     }
+    if cfg.frozen_batchnorm:
+        recipe['batchnorm'] = 'running statistics, frozen'
     extra = {
         'recipe': json.dumps(recipe),
         'iterations': str(step),
@@ -1029,6 +1032,7 @@ def train(cfg: TrainConfig, *, model: nn.Module | None = None) -> TrainResult:
             if stage_index != current_stage:
                 inner = _unwrap(net)
                 _set_stage_flags(inner, STAGE_FLAGS[kind])
+                cast(StereoNetwork, inner).frozen_batchnorm = cfg.frozen_batchnorm
                 inner.train()
                 net = inner
                 if world > 1:
@@ -1182,6 +1186,9 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
                              'this weight in the stages that train it (acvnet_fast; not in the '
                              'paper; 0 = off; may change when a run resumes) '
                              '(default: %(default)s)')
+    parser.add_argument('--frozen-batchnorm', action='store_true',
+                        help='every BatchNorm normalises with its running statistics and keeps '
+                             'them (fine-tuning trained weights; may change when a run resumes)')
     parser.add_argument('--val-pairs', type=int, default=d.val_pairs,
                         help='held-out synthetic validation pairs (default: %(default)s)')
     parser.add_argument('--val-size', type=parse_size, default='x'.join(map(str, d.val_size)),
@@ -1222,7 +1229,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         threads=args.threads, checkpoint_minutes=args.checkpoint_minutes,
         validate_every=args.validate_every, val_pairs=args.val_pairs, val_size=val_size,
         best_metric=args.best_metric, ema_decay=args.ema, attention_ce=args.attention_ce,
-        log_every=args.log_every,
+        frozen_batchnorm=args.frozen_batchnorm, log_every=args.log_every,
         stop_at_step=args.stop_at_step,
         time_limit_minutes=args.time_limit, progress=not args.no_progress)
 

@@ -599,6 +599,36 @@ def test_refine_stage_keeps_the_frozen_batchnorm_statistics(tmp_path: Path) -> N
     assert not torch.equal(final['concatconv.weight'], after_attention['concatconv.weight'])
 
 
+def test_frozen_batchnorm_keeps_every_running_statistic(tmp_path: Path) -> None:
+    start = _state(ToyStereo())
+    stages = (Stage('attention', 2), Stage('joint', 2))
+    for frozen in (False, True):
+        model = ToyStereo()
+        model.load_state_dict(start)
+        run_dir = tmp_path / f'frozen-{frozen}'
+        train(_cfg(run_dir, stages=stages, validate_every=1, frozen_batchnorm=frozen),
+              model=model)  # validations between the steps restore train mode
+        final = load_checkpoint(run_dir / 'last.pt')['model']
+        stats = [k for k in final if 'running' in k]
+        assert stats
+        assert all(torch.equal(final[k], start[k]) for k in stats) == frozen
+        # The weights train either way, the BatchNorm's affine ones included.
+        assert _changed(start, final, 'feature_extraction.1.')
+        assert _changed(start, final, 'classif_att.')
+        meta = load_weights(run_dir / 'best.safetensors', variant='acvnet_fast')[1]
+        assert meta is not None
+        recipe = json.loads(meta.extra['recipe'])
+        assert recipe.get('batchnorm') == ('running statistics, frozen' if frozen else None)
+
+
+def test_frozen_batchnorm_flag(tmp_path: Path) -> None:
+    parser = argparse.ArgumentParser()
+    train_mod.configure_parser(parser)
+    for argv, frozen in (([], False), (['--frozen-batchnorm'], True)):
+        args = parser.parse_args(['--run-dir', str(tmp_path), *argv])
+        assert train_mod.config_from_args(args).frozen_batchnorm is frozen
+
+
 def test_ema_averages_the_trajectory_without_changing_it(tmp_path: Path) -> None:
     decay = 0.6
     # The raw weights after each step, from a run without EMA resumed step by step.
