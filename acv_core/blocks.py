@@ -807,7 +807,7 @@ class StereoNetwork(nn.Module):
                 getattr(self, name).eval()
         if mode and self.frozen_batchnorm:
             for module in self.modules():
-                if isinstance(module, nn.modules.batchnorm._BatchNorm):
+                if isinstance(module, nn.BatchNorm2d | nn.BatchNorm3d):
                     module.eval()
         return self
 
