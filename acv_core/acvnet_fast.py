@@ -266,13 +266,18 @@ class ACVNetFast(StereoNetwork):
                 attention_logits = upsample_logits(
                     self.classif_att(cost), (half_bins, *half_size)
                 )  # (B, D/2, H/2, W/2)
-                d_att_half, att_prob = regress_disparity(attention_logits)  # what the loss trains
+                if self.training or self.peak_radius is None:
+                    d_att_half, att_prob = regress_disparity(attention_logits)  # the loss's
+                else:  # inference about the peak: the full soft-argmin is never used
+                    d_att_half, att_prob = None, torch.softmax(attention_logits, dim=1)
                 centre = (d_att_half if self.peak_radius is None
                           else peak_disparity(att_prob, self.peak_radius))
+                assert centre is not None
 
         if self.attention_only:
             d_att_peak = upsample_disparity(centre, (height, width))
             if self.training:
+                assert d_att_half is not None  # regressed in training
                 return FastTrainOutput(d_att=upsample_disparity(d_att_half, (height, width)),
                                        d=None, attention_logits=attention_logits,
                                        d_att_peak=d_att_peak)
@@ -300,6 +305,7 @@ class ACVNetFast(StereoNetwork):
             if self.training:
                 if self.freeze_attention:
                     return FastTrainOutput(d_att=None, d=d)
+                assert d_att_half is not None  # regressed in training
                 return FastTrainOutput(d_att=upsample_disparity(d_att_half, (height, width)), d=d,
                                        attention_logits=attention_logits,
                                        d_att_peak=upsample_disparity(centre, (height, width)))
