@@ -171,7 +171,8 @@ class FastTrainOutput(NamedTuple):
     hypotheses' centre, :func:`~acv_core.blocks.peak_disparity`), which validation scores.
     ``attention_logits`` are the attention branch's (B, D/2, H/2, W/2) logits over the
     half-resolution disparity bins 0..D/2-1 that d_att regresses, for a distribution loss.
-    All three are given whenever d_att is.
+    All three are given whenever d_att is; ``d_att_peak`` also when only d is (the
+    refinement stage), for a loss on d restricted to the hypotheses' reach.
     """
 
     d_att: Tensor | None
@@ -303,12 +304,13 @@ class ACVNetFast(StereoNetwork):
             d_half = regress_disparity(logits, hypotheses)[0]
             d = upsample_disparity(d_half, (height, width))
             if self.training:
+                d_att_peak = upsample_disparity(centre, (height, width))
                 if self.freeze_attention:
-                    return FastTrainOutput(d_att=None, d=d)
+                    return FastTrainOutput(d_att=None, d=d, d_att_peak=d_att_peak)
                 assert d_att_half is not None  # regressed in training
                 return FastTrainOutput(d_att=upsample_disparity(d_att_half, (height, width)), d=d,
                                        attention_logits=attention_logits,
-                                       d_att_peak=upsample_disparity(centre, (height, width)))
+                                       d_att_peak=d_att_peak)
             confidence = window_mass(att_prob, d_half, self.confidence_radius)
             return DisparityPrediction(d, upsample_map(confidence, (height, width)))
 

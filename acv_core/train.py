@@ -143,8 +143,8 @@ ASYMMETRIC_JITTER_SPREAD = (0.15, 0.15, 0.2, 0.08)
 CROP_MARGIN = 0.25
 LOG_COLUMNS = (
     'time', 'step', 'stage', 'lr', 'loss', 'loss_d_att', 'loss_d', 'loss_attention_ce',
-    'train_epe_att',
-    'train_epe', 'sec_per_step', 'val_epe', 'val_d1', 'val_bad1', 'val_bad2', 'val_bad3',
+    'train_epe_att', 'train_epe', 'train_d_span_share', 'sec_per_step',
+    'val_epe', 'val_d1', 'val_bad1', 'val_bad2', 'val_bad3',
     'val_epe_att', 'val_d1_att', 'val_bad1_att', 'val_bad2_att', 'val_bad3_att',
 )
 #: Config fields that must match to resume a run.
@@ -206,6 +206,7 @@ class TrainConfig:
     best_metric: str = 'epe'
     ema_decay: float = 0.0
     attention_ce: float = 0.0
+    d_loss_span: float = 0.0
     frozen_batchnorm: bool = False
     log_every: int = 10
     stop_at_step: int | None = None
@@ -263,6 +264,11 @@ class TrainConfig:
         if self.attention_ce > 0 and self.variant != 'acvnet_fast':
             raise InputError('--attention-ce needs acvnet_fast (its train output has the '
                              'attention logits)')
+        if not (math.isfinite(self.d_loss_span) and self.d_loss_span >= 0.0):
+            raise InputError(f'd loss span must be >= 0 px, got {self.d_loss_span}')
+        if self.d_loss_span > 0 and self.variant != 'acvnet_fast':
+            raise InputError('--d-loss-span needs acvnet_fast (its refinement searches about '
+                             'a centre)')
         from acv_core.models import round_max_disparity
 
         for value in self.disparity_ranges:
@@ -376,12 +382,18 @@ def attention_cross_entropy(logits: Tensor, gt: Tensor, max_disparity_px: float)
 
 
 def stereo_loss(output: Any, gt: Tensor, weights: Mapping[str, float], max_disparity_px: float,
-                ) -> tuple[Tensor, dict[str, float]]:
+                *, d_span_px: float = 0.0) -> tuple[Tensor, dict[str, float]]:
     """Weighted Smooth-L1 (beta 1, mean) over pixels with ``0 < gt < max_disparity_px``.
+
+    ``d_span_px`` > 0 restricts d's term to the pixels whose truth lies within that many
+    pixels of the refinement's centre (the output's ``d_att_peak``): where the attention
+    branch is further off, no hypothesis is near the truth and d's gradient only pushes
+    the refinement towards the edge of its span. d's loss and EPE parts are then over
+    those pixels, and ``d_span_share`` is their share of the valid pixels.
 
     Returns the loss and, per output, its unweighted loss and EPE on those pixels.
     """
-    mask = (gt > 0) & (gt < max_disparity_px)
+    valid = (gt > 0) & (gt < max_disparity_px)
     total = gt.new_zeros(())
     parts: dict[str, float] = {}
     for name, weight in weights.items():
@@ -394,6 +406,14 @@ def stereo_loss(output: Any, gt: Tensor, weights: Mapping[str, float], max_dispa
             parts['loss_attention_ce'] = float(ce.detach())
             continue
         pred = pred.float()
+        mask = valid
+        if name == 'd' and d_span_px > 0:
+            centre = getattr(output, 'd_att_peak', None)
+            if centre is None:
+                raise InputError('--d-loss-span needs the refinement centre (d_att_peak) in '
+                                 'the train output')
+            mask = valid & ((gt - centre.detach().float()).abs() <= d_span_px)
+            parts['d_span_share'] = float(mask.sum()) / max(int(valid.sum()), 1)
         if not bool(mask.any()):
             total = total + 0.0 * pred.sum()
             continue
@@ -845,6 +865,7 @@ def _metadata(cfg: TrainConfig, *, step: int, samples: int, stage: str,
         'scene_max_disparity_px': cfg.scene_max_disparity_px,
         'disparity_ranges': list(cfg.network_ranges),
         'best_metric': cfg.best_metric, 'ema_decay': cfg.ema_decay,
+        **({'d_loss_span_px': cfg.d_loss_span} if cfg.d_loss_span > 0 else {}),
         'init_weights': None if cfg.init_weights is None else Path(cfg.init_weights).name,
     }
     if cfg.frozen_batchnorm:
@@ -1063,7 +1084,8 @@ def train(cfg: TrainConfig, *, model: nn.Module | None = None) -> TrainResult:
                 with sync:
                     with autocast():
                         out = net(left, right, max_disparity_px=max_disp)
-                    loss, parts = stereo_loss(out, gt, weights, max_disp)
+                    loss, parts = stereo_loss(out, gt, weights, max_disp,
+                                              d_span_px=cfg.d_loss_span)
                     loss.div(cfg.accumulate).backward()  # type: ignore[no-untyped-call]
                 loss_sum += float(loss.detach()) / cfg.accumulate
                 for key, value in parts.items():
@@ -1090,6 +1112,7 @@ def train(cfg: TrainConfig, *, model: nn.Module | None = None) -> TrainResult:
                     'loss_attention_ce': mean.get('loss_attention_ce', ''),
                     'train_epe_att': mean.get('epe_d_att', ''),
                     'train_epe': mean.get('epe_d', ''),
+                    'train_d_span_share': mean.get('d_span_share', ''),
                     'sec_per_step': (now - window_start) / len(window),
                 })
                 window, window_start = [], now
@@ -1186,6 +1209,11 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
                              'this weight in the stages that train it (acvnet_fast; not in the '
                              'paper; 0 = off; may change when a run resumes) '
                              '(default: %(default)s)')
+    parser.add_argument('--d-loss-span', type=float, default=d.d_loss_span, metavar='PX',
+                        help="train d only where the truth lies within PX input pixels of the "
+                             "refinement's centre, which its hypotheses span +-5 px about "
+                             '(acvnet_fast; not in the paper; 0 = every pixel; may change when '
+                             'a run resumes) (default: %(default)s)')
     parser.add_argument('--frozen-batchnorm', action='store_true',
                         help='every BatchNorm normalises with its running statistics and keeps '
                              'them (fine-tuning trained weights; may change when a run resumes)')
@@ -1229,6 +1257,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         threads=args.threads, checkpoint_minutes=args.checkpoint_minutes,
         validate_every=args.validate_every, val_pairs=args.val_pairs, val_size=val_size,
         best_metric=args.best_metric, ema_decay=args.ema, attention_ce=args.attention_ce,
+        d_loss_span=args.d_loss_span,
         frozen_batchnorm=args.frozen_batchnorm, log_every=args.log_every,
         stop_at_step=args.stop_at_step,
         time_limit_minutes=args.time_limit, progress=not args.no_progress)

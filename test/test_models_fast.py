@@ -155,6 +155,10 @@ def test_freeze_attention_stage() -> None:
     out = model(left, right)
     assert isinstance(out, FastTrainOutput)
     assert out.d_att is None and out.d is not None
+    # The refinement's centre comes along, without a gradient path, for a loss on d
+    # restricted to the hypotheses' reach; d stays within +-5 input px (2.5 half-res) of it.
+    assert out.d_att_peak is not None and not out.d_att_peak.requires_grad
+    assert float((out.d.detach() - out.d_att_peak).abs().max()) <= 5.0 + 1e-3
     out.d.mean().backward()
     frozen = ('feature_extraction', 'patch', 'dres1_att', 'dres2_att', 'classif_att')
     for name, param in model.named_parameters():

@@ -203,6 +203,32 @@ def test_stereo_loss_golden_values_and_mask() -> None:
         stereo_loss(FastTrainOutput(d_att=gt, d=None), gt, {'d': 1.0}, 64)
 
 
+def test_stereo_loss_d_span_keeps_the_pixels_within_reach_of_the_centre() -> None:
+    gt = torch.tensor([[[10.0, 20.0, 30.0, 40.0, 0.0]]])  # the last has no ground truth
+    centre = torch.tensor([[[12.0, 31.0, 30.0, 44.0, 0.0]]])  # 2, 11, 0, 4 px off
+    out = FastTrainOutput(d_att=gt + 0.5, d=gt + torch.tensor([[[2.0, 9.0, 0.5, -3.0, 0.0]]]),
+                          d_att_peak=centre)
+    loss, parts = stereo_loss(out, gt, {'d_att': 0.5, 'd': 1.0}, 64, d_span_px=4.0)
+    # d over pixels 0, 2, 3 only (pixel 1's truth is 11 px from the centre): Smooth-L1
+    # 1.5, 0.125, 2.5; d_att over all four valid pixels.
+    assert parts['loss_d'] == pytest.approx((1.5 + 0.125 + 2.5) / 3)
+    assert parts['epe_d'] == pytest.approx((2.0 + 0.5 + 3.0) / 3)
+    assert parts['d_span_share'] == pytest.approx(0.75)
+    assert parts['loss_d_att'] == pytest.approx(0.125)
+    assert float(loss) == pytest.approx(0.5 * 0.125 + (1.5 + 0.125 + 2.5) / 3)
+    # Without the span every valid pixel counts, and no share is reported.
+    _, full = stereo_loss(out, gt, {'d': 1.0}, 64)
+    assert full['loss_d'] == pytest.approx((1.5 + 8.5 + 0.125 + 2.5) / 4)
+    assert 'd_span_share' not in full
+    # No pixel within reach: 0 with a gradient path; no centre: a clear error.
+    d = (gt + 1.0).requires_grad_()
+    none, parts = stereo_loss(FastTrainOutput(d_att=None, d=d, d_att_peak=gt + 50.0), gt,
+                              {'d': 1.0}, 64, d_span_px=4.0)
+    assert float(none.detach()) == 0.0 and none.requires_grad and parts['d_span_share'] == 0.0
+    with pytest.raises(InputError, match='refinement centre'):
+        stereo_loss(FastTrainOutput(d_att=None, d=gt), gt, {'d': 1.0}, 64, d_span_px=4.0)
+
+
 def test_learning_rate_warmup_and_paper_halvings_per_stage() -> None:
     stages = (Stage('attention', 64), Stage('joint', 640))
     assert learning_rate(stages, 0, 1e-3, 4) == pytest.approx(1e-3 / 5)
@@ -233,6 +259,10 @@ def test_parse_stages_and_config_validation(tmp_path: Path) -> None:
         _cfg(tmp_path, attention_ce=-0.1).validate()
     with pytest.raises(InputError, match='needs acvnet_fast'):
         _cfg(tmp_path, variant='acvnet', attention_ce=0.5).validate()
+    with pytest.raises(InputError, match='d loss span must be >= 0'):
+        _cfg(tmp_path, d_loss_span=-1.0).validate()
+    with pytest.raises(InputError, match='--d-loss-span needs acvnet_fast'):
+        _cfg(tmp_path, variant='acvnet', d_loss_span=6.0).validate()
     assert parse_disparity_ranges('192, 64,128') == (64, 128, 192)
     for bad in ('64,64', '0,64', '64,x', '', '-64'):
         with pytest.raises(argparse.ArgumentTypeError, match='distinct positive'):
@@ -414,7 +444,7 @@ def test_exact_resume_gives_identical_parameters(tmp_path: Path) -> None:
 def test_exact_resume_of_the_real_network(tmp_path: Path) -> None:
     cfg = _cfg(tmp_path / 'x', stages=(Stage('attention', 1), Stage('refine', 1),
                                        Stage('joint', 2)), crop=(64, 64), val_pairs=0,
-               attention_ce=0.5)
+               attention_ce=0.5, d_loss_span=6.0)
     torch.manual_seed(0)
     straight = build_model('acvnet_fast', max_disparity_px=64)
     torch.manual_seed(0)
@@ -426,11 +456,16 @@ def test_exact_resume_of_the_real_network(tmp_path: Path) -> None:
     train(cfg_b, model=fresh)
     for key, value in straight.state_dict().items():
         torch.testing.assert_close(fresh.state_dict()[key], value, rtol=0, atol=0, msg=key)
-    # The attention distribution loss is logged where the attention branch trains.
+    # The attention distribution loss is logged where the attention branch trains, the
+    # share of pixels within d's span where d trains (the refinement's centre is in the
+    # refine stage's output too).
     with (tmp_path / 'x' / 'log.csv').open(newline='') as fh:
         rows = list(csv.DictReader(fh))
     assert [r['stage'] for r in rows] == ['attention', 'refine', 'joint', 'joint']
     for row in rows:
+        assert (row['train_d_span_share'] != '') == (row['stage'] != 'attention'), row
+        if row['stage'] != 'attention':
+            assert 0.0 <= float(row['train_d_span_share']) <= 1.0
         assert (row['loss_attention_ce'] != '') == (row['stage'] != 'refine'), row
         if row['stage'] != 'refine':
             ce, total = float(row['loss_attention_ce']), float(row['loss'])
