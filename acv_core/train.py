@@ -865,9 +865,10 @@ def _metadata(cfg: TrainConfig, *, step: int, samples: int, stage: str,
         'scene_max_disparity_px': cfg.scene_max_disparity_px,
         'disparity_ranges': list(cfg.network_ranges),
         'best_metric': cfg.best_metric, 'ema_decay': cfg.ema_decay,
-        **({'d_loss_span_px': cfg.d_loss_span} if cfg.d_loss_span > 0 else {}),
         'init_weights': None if cfg.init_weights is None else Path(cfg.init_weights).name,
     }
+    if cfg.d_loss_span > 0:
+        recipe['d_loss_span_px'] = cfg.d_loss_span
     if cfg.frozen_batchnorm:
         recipe['batchnorm'] = 'running statistics, frozen'
     extra = {

@@ -664,6 +664,19 @@ def test_frozen_batchnorm_flag(tmp_path: Path) -> None:
         assert train_mod.config_from_args(args).frozen_batchnorm is frozen
 
 
+
+def test_d_loss_span_flag_and_recipe(tmp_path: Path) -> None:
+    parser = argparse.ArgumentParser()
+    train_mod.configure_parser(parser)
+    for argv, span in (([], 0.0), (['--d-loss-span', '6'], 6.0)):
+        cfg = train_mod.config_from_args(parser.parse_args(['--run-dir', str(tmp_path), *argv]))
+        assert cfg.d_loss_span == span
+        meta = train_mod._metadata(cfg, step=1, samples=4, stage='refine', figures={},
+                                   precision='fp32', lineage=train_mod.Lineage())
+        recipe = json.loads(meta.extra['recipe'])
+        assert recipe.get('d_loss_span_px') == (span or None)
+
+
 def test_ema_averages_the_trajectory_without_changing_it(tmp_path: Path) -> None:
     decay = 0.6
     # The raw weights after each step, from a run without EMA resumed step by step.
