@@ -104,6 +104,12 @@ Further details:
   where the refinement searched. The refinement's own 6-way distribution cannot be the
   confidence: it does not see the attention branch's gross errors, which are most of the
   errors, and it is most peaked where d_att is far off, at the edge of its span.
+* Full-resolution refinement (optional, not in the paper): ``full_refinement=True`` adds
+  :class:`~acv_core.full_refine.FullResolutionRefinement` as ``refine_full``, which
+  :func:`acv_core.weights.load_model` builds whenever the weights hold its keys (the shipped
+  ones do). In eval it corrects the upsampled d at the input resolution from the two images;
+  the confidence stays the attention mass of the network's d. Train-mode outputs are the
+  network's without it: ``acv_core.train_refinement`` trains it on the frozen network.
 * Input limits: H and W multiples of 32 (two stride-2 levels below 1/8), maximum
   disparity a multiple of 64 (the 1/8 hourglass bottleneck has D/32 bins, window 2).
   :func:`acv_core.models.run_network` pads images and rounds the disparity range.
@@ -148,6 +154,7 @@ from acv_core.blocks import (
     upsample_map,
     window_mass,
 )
+from acv_core.full_refine import FullResolutionRefinement
 
 __all__ = [
     'LOSS_WEIGHTS',
@@ -210,6 +217,7 @@ class ACVNetFast(StereoNetwork):
         peak_radius: int | None = 4,
         attention_only: bool = False,
         freeze_attention: bool = False,
+        full_refinement: bool = False,
     ) -> None:
         super().__init__(
             max_disparity_px=max_disparity_px,
@@ -249,6 +257,9 @@ class ACVNetFast(StereoNetwork):
         head = self.classif[2]
         assert isinstance(head, nn.Conv3d)
         nn.init.zeros_(head.weight)  # d starts at the hypotheses' centre (module docstring)
+        #: Optional, not in the paper: :mod:`acv_core.full_refine`, applied in inference
+        #: only (``acv_core.train_refinement`` trains it on the frozen network's output).
+        self.refine_full = FullResolutionRefinement() if full_refinement else None
 
     def forward(
         self, left: Tensor, right: Tensor, *, max_disparity_px: int | None = None
@@ -311,8 +322,12 @@ class ACVNetFast(StereoNetwork):
                 return FastTrainOutput(d_att=upsample_disparity(d_att_half, (height, width)), d=d,
                                        attention_logits=attention_logits,
                                        d_att_peak=d_att_peak)
-            confidence = window_mass(att_prob, d_half, self.confidence_radius)
-            return DisparityPrediction(d, upsample_map(confidence, (height, width)))
+            confidence = upsample_map(window_mass(att_prob, d_half, self.confidence_radius),
+                                      (height, width))
+        if self.refine_full is not None:
+            with record_function('full_refinement'):
+                d = self.refine_full(left, right, d, confidence)
+        return DisparityPrediction(d, confidence)
 
 
 def acvnet_fast(
@@ -320,8 +335,10 @@ def acvnet_fast(
     max_disparity_px: int = 192,
     attention_only: bool = False,
     freeze_attention: bool = False,
+    full_refinement: bool = False,
 ) -> ACVNetFast:
-    """ACVNet-Fast with every hyperparameter spelled out."""
+    """ACVNet-Fast with every hyperparameter spelled out; ``full_refinement`` adds the
+    optional :class:`~acv_core.full_refine.FullResolutionRefinement` (not in the paper)."""
     return ACVNetFast(
         max_disparity_px=max_disparity_px,
         layer_blocks=(3, 4, 3, 3),
@@ -334,4 +351,5 @@ def acvnet_fast(
         peak_radius=4,
         attention_only=attention_only,
         freeze_attention=freeze_attention,
+        full_refinement=full_refinement,
     )

@@ -12,7 +12,8 @@ times untimed, then ``--runs`` times timed. Reported:
   :mod:`torch.profiler` (interleaved with the timed ones, so that both see the same machine
   load) that read the ``record_function`` ranges of the session (``preprocess``,
   ``postprocess``) and of the networks (``features``, ``cost_volumes``, ``attention``,
-  ``aggregation``, ``regression``; regression includes the upsampling to full resolution).
+  ``aggregation``, ``regression``, ``full_refinement``; regression includes the upsampling to
+  full resolution, and ``full_refinement`` is 0 for weights without that module).
   ``other`` is the rest of a profiled pass (input padding, cropping, Python);
 - ``peak_mem_mb``: the process's resident-memory high-water mark (``VmHWM`` of
   ``/proc/self/status``, reset before the first inference where the kernel allows) and
@@ -65,7 +66,7 @@ from acv_core.models import VARIANTS, build_model, round_max_disparity, run_netw
 from acv_core.optimize import InferenceOptions
 from acv_core.session import PRECISIONS, StereoMatcher
 from acv_core.synthetic import SceneConfig, generate_pair
-from acv_core.weights import default_weights_path
+from acv_core.weights import default_weights_path, has_full_refinement, load_weights
 
 __all__ = [
     'BENCH_SEED',
@@ -81,7 +82,8 @@ __all__ = [
 ]
 
 #: Stages in pipeline order: the session's two and the networks' record_function ranges.
-NETWORK_STAGES = ('features', 'cost_volumes', 'attention', 'aggregation', 'regression')
+NETWORK_STAGES = ('features', 'cost_volumes', 'attention', 'aggregation', 'regression',
+                  'full_refinement')
 STAGES = ('preprocess', *NETWORK_STAGES, 'postprocess')
 #: Seed of the benchmark scene (a fixed, reproducible pair).
 BENCH_SEED = 20_220_601
@@ -263,7 +265,11 @@ def _build(args: argparse.Namespace) -> _Setup:
         raise InputError('--dds needs --node')
     max_disp = round_max_disparity(args.model, args.max_disparity)
     weights: Path | None = args.weights or default_weights_path(args.model)
-    model = build_model(args.model, max_disparity_px=max_disp)
+    # The network is built here (at the benchmarked range); the weights say whether it has
+    # the optional full-resolution refinement.
+    refined = weights is not None and has_full_refinement(load_weights(weights,
+                                                                       variant=args.model)[0])
+    model = build_model(args.model, max_disparity_px=max_disp, full_refinement=refined)
     optimize: bool | InferenceOptions = False
     if not args.no_optimize:
         optimize = InferenceOptions(channels_last=not args.no_channels_last, compile=args.compile)

@@ -25,6 +25,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     'info': ('acv_core.commands.info', 'list variants, parameter counts and default weights'),
     'eval': ('acv_core.evaluate', 'score a network and OpenCV SGBM against ground truth'),
     'train': ('acv_core.train', 'train a network on synthetic stereo scenes'),
+    'train-refinement': ('acv_core.train_refinement',
+                         "train the full-resolution refinement on a network's output"),
     'bench': ('acv_core.bench', 'measure inference latency per stage against SGBM'),
 }
 

@@ -93,15 +93,19 @@ def round_max_disparity(variant: str, max_disparity_px: int) -> int:
     return max(step, math.ceil(max_disparity_px / step) * step)
 
 
-def build_model(variant: str, *, max_disparity_px: int = 192) -> StereoNetwork:
+def build_model(variant: str, *, max_disparity_px: int = 192,
+                full_refinement: bool = False) -> StereoNetwork:
     """A freshly initialised network (train mode, random weights).
 
     ``max_disparity_px`` becomes the network's default, rounded up with
-    :func:`round_max_disparity`.
+    :func:`round_max_disparity`. ``full_refinement`` adds ACVNet-Fast's optional
+    full-resolution refinement (:mod:`acv_core.full_refine`); ACVNet has none.
     """
     max_disp = round_max_disparity(variant, max_disparity_px)
     if variant == 'acvnet_fast':
-        return _acvnet_fast.acvnet_fast(max_disparity_px=max_disp)
+        return _acvnet_fast.acvnet_fast(max_disparity_px=max_disp, full_refinement=full_refinement)
+    if full_refinement:
+        raise InputError(f'{variant}: has no full-resolution refinement (acvnet_fast only)')
     return _acvnet.acvnet(max_disparity_px=max_disp)
 
 

@@ -934,10 +934,20 @@ def train(cfg: TrainConfig, *, model: nn.Module | None = None) -> TrainResult:
     ckpt_path = run_dir / CHECKPOINT_NAME
     lineage = Lineage()
     if cfg.init_weights is not None and not ckpt_path.exists():
-        from acv_core.weights import load_state_dict_strict, load_weights
+        from acv_core.weights import (
+            has_full_refinement,
+            load_state_dict_strict,
+            load_weights,
+            without_full_refinement,
+        )
 
         init_state, init_meta = load_weights(cfg.init_weights, variant=cfg.variant)
-        load_state_dict_strict(model, init_state, source=cfg.init_weights)
+        if has_full_refinement(init_state) and main:
+            # Trained on this network's output, it would not fit what training makes of it.
+            print(f'{cfg.init_weights}: its full-resolution refinement is left out; train a '
+                  'new one for the result with acv-stereo train-refinement', file=sys.stderr)
+        load_state_dict_strict(model, without_full_refinement(init_state),
+                               source=cfg.init_weights)
         lineage = lineage_of(init_meta)
     model.to(device)
     # An exponential moving average of the weights (parameters and BatchNorm statistics)

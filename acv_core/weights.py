@@ -39,14 +39,17 @@ from acv_core.errors import InputError, WeightsError
 __all__ = [
     'CHECKPOINT_SUFFIXES',
     'DISPARITY_RANGES_KEY',
+    'FULL_REFINEMENT_PREFIX',
     'SAFETENSORS_SUFFIX',
     'WeightsMetadata',
     'check_state_dict',
     'default_weights_path',
+    'has_full_refinement',
     'load_model',
     'load_state_dict_strict',
     'load_weights',
     'save_weights',
+    'without_full_refinement',
 ]
 
 SAFETENSORS_SUFFIX = '.safetensors'
@@ -60,6 +63,8 @@ STATE_DICT_ENTRIES = ('model', 'state_dict')
 KEYS_SHOWN = 5
 #: Folder of the weights shipped inside the package.
 DATA_DIR = Path(__file__).resolve().parent / 'data'
+#: Key prefix of ACVNet-Fast's optional full-resolution refinement (acv_core.full_refine).
+FULL_REFINEMENT_PREFIX = 'refine_full.'
 #: Default max disparity when neither the caller nor the weights say otherwise.
 DEFAULT_MAX_DISPARITY_PX = 192
 
@@ -384,6 +389,17 @@ def save_weights(
             os.unlink(tmp_name)
 
 
+def has_full_refinement(state: Mapping[str, Tensor]) -> bool:
+    """Whether a state dict holds the optional full-resolution refinement
+    (:mod:`acv_core.full_refine`, keys under :data:`FULL_REFINEMENT_PREFIX`)."""
+    return any(key.startswith(FULL_REFINEMENT_PREFIX) for key in state)
+
+
+def without_full_refinement(state: Mapping[str, Tensor]) -> dict[str, Tensor]:
+    """``state`` less the full-resolution refinement's entries."""
+    return {k: v for k, v in state.items() if not k.startswith(FULL_REFINEMENT_PREFIX)}
+
+
 def default_weights_path(variant: str) -> Path | None:
     """The shipped weights of ``variant`` (``acv_core/data/<variant>.safetensors``), if any."""
     candidate = DATA_DIR / f'{variant}{SAFETENSORS_SUFFIX}'
@@ -418,7 +434,8 @@ def load_model(
         max_disparity_px = (
             metadata.max_disparity_px if metadata is not None else DEFAULT_MAX_DISPARITY_PX
         )
-    model = build_model(variant, max_disparity_px=max_disparity_px)
+    model = build_model(variant, max_disparity_px=max_disparity_px,
+                        full_refinement=has_full_refinement(state))
     load_state_dict_strict(model, state, source=str(weights))
     model.eval()
     return model, metadata

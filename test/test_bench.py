@@ -51,9 +51,12 @@ def test_json_report(capsys: pytest.CaptureFixture[str]) -> None:
     assert list(report['stages']) == [*bench.STAGES, 'other']
     assert bench.STAGES == (
         'preprocess', 'features', 'cost_volumes', 'attention', 'aggregation', 'regression',
-        'postprocess',
+        'full_refinement', 'postprocess',
     )
     for name in bench.STAGES:
+        if name == 'full_refinement' and not shipped:  # random weights: no such module
+            assert report['stages'][name] == 0.0
+            continue
         assert positive(report['stages'][name]), name
     for key in ('median_ms', 'min_ms', 'max_ms', 'sgbm_ms', 'peak_mem_mb', 'flops',
                 'gflops_per_s', 'peak_gflops', 'fraction_of_peak', 'profiled_median_ms'):
@@ -61,7 +64,8 @@ def test_json_report(capsys: pytest.CaptureFixture[str]) -> None:
     assert report['min_ms'] <= report['median_ms'] <= report['max_ms']
     assert isinstance(report['flops'], int)
     zeros = torch.zeros(1, 3, 64, 128)
-    network = bench.build_model('acvnet_fast', max_disparity_px=64).eval()
+    network = bench.build_model('acvnet_fast', max_disparity_px=64,
+                                full_refinement=shipped).eval()  # the shipped weights have it
     assert report['flops'] == bench.count_flops(
         network, zeros, zeros, max_disparity_px=report['network_max_disparity_px'])
     assert report['inference_mem_mb'] is not None

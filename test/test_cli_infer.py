@@ -270,6 +270,7 @@ def test_info_without_shipped_weights(
     fast = info['variants']['acvnet_fast']
     assert fast['parameters'] == sum(p.numel() for p in build_model('acvnet_fast').parameters())
     assert fast['default_weights'] is None and fast['metadata'] is None
+    assert fast['full_refinement_parameters'] == 0
 
 
 def test_info_with_shipped_weights(
@@ -284,6 +285,7 @@ def test_info_with_shipped_weights(
     out = capsys.readouterr().out
     assert 'trained at max disparity 64 px on random initialisation, version test' in out
     assert 'iterations: 0' in out
+    assert 'full-resolution refinement' not in out  # the test weights have none
     assert main(['info', '--json']) == 0
     meta = json.loads(capsys.readouterr().out)['variants']['acvnet_fast']['metadata']
     assert meta == {
@@ -293,3 +295,14 @@ def test_info_with_shipped_weights(
         'version': 'test',
         'extra': {'iterations': '0'},
     }
+
+
+def test_info_counts_a_shipped_refinement(capsys: pytest.CaptureFixture[str]) -> None:
+    from acv_core.full_refine import FullResolutionRefinement
+    from acv_core.models import count_parameters
+
+    assert main(['info', '--json']) == 0
+    fast = json.loads(capsys.readouterr().out)['variants']['acvnet_fast']
+    assert fast['full_refinement_parameters'] == count_parameters(FullResolutionRefinement())
+    assert main(['info']) == 0
+    assert 'with the full-resolution refinement: 31,089 parameters more' in capsys.readouterr().out

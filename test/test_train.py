@@ -6,6 +6,7 @@ import argparse
 import contextlib
 import csv
 import dataclasses
+import io
 import json
 import math
 import signal
@@ -502,6 +503,21 @@ def test_init_weights_start_a_new_run_from_a_file(tmp_path: Path) -> None:
     assert result.finished
     for key, value in direct.state_dict().items():
         torch.testing.assert_close(again.state_dict()[key], value, rtol=0, atol=0, msg=key)
+    # A full-resolution refinement in the file is left out, and said so: it was trained on
+    # the network's output as it was, which training changes.
+    with_refinement = tmp_path / 'with_refinement.safetensors'
+    save_weights(with_refinement, {**start.state_dict(),
+                                   'refine_full.residual.weight': torch.ones(1, 16, 3, 3)},
+                 meta('acvnet_fast'))
+    refined_start = ToyStereo()
+    capture = io.StringIO()
+    with contextlib.redirect_stderr(capture):
+        train(_cfg(tmp_path / 'from_refined', val_pairs=0, init_weights=str(with_refinement)),
+              model=refined_start)
+    assert 'full-resolution refinement is left out' in capture.getvalue()
+    for key, value in direct.state_dict().items():
+        torch.testing.assert_close(refined_start.state_dict()[key], value, rtol=0, atol=0,
+                                   msg=key)
     # Weights of another variant are refused with the file named.
     other = tmp_path / 'other.safetensors'
     save_weights(other, start.state_dict(), meta('acvnet'))

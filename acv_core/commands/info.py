@@ -8,7 +8,12 @@ from typing import Any
 
 from acv_core import __version__
 from acv_core.models import VARIANTS, build_model, count_parameters
-from acv_core.weights import WeightsMetadata, default_weights_path, load_weights
+from acv_core.weights import (
+    WeightsMetadata,
+    default_weights_path,
+    has_full_refinement,
+    load_weights,
+)
 
 __all__ = ['configure_parser', 'describe', 'run']
 
@@ -35,9 +40,12 @@ def describe() -> dict[str, Any]:
     for variant in VARIANTS:
         model = build_model(variant)
         path = default_weights_path(variant)
-        metadata = load_weights(path, variant=variant)[1] if path is not None else None
+        state, metadata = load_weights(path, variant=variant) if path is not None else ({}, None)
+        refinement = (count_parameters(build_model(variant, full_refinement=True))
+                      - count_parameters(model)) if has_full_refinement(state) else 0
         variants[variant] = {
             'parameters': count_parameters(model),
+            'full_refinement_parameters': refinement,
             'default_max_disparity_px': int(model.max_disparity_px),
             'stride_px': int(model.stride),
             'default_weights': None if path is None else str(path),
@@ -61,6 +69,9 @@ def run(args: argparse.Namespace) -> int:
             print('  default weights: none shipped')
             continue
         print(f'  default weights: {entry["default_weights"]}')
+        if entry['full_refinement_parameters']:
+            print(f'  with the full-resolution refinement: '
+                  f'{entry["full_refinement_parameters"]:,} parameters more')
         meta = entry['metadata']
         if meta is None:
             print('  metadata: none')

@@ -1,0 +1,436 @@
+"""``acv-stereo train-refinement``: train the full-resolution refinement on frozen weights.
+
+The network (``--weights``, default: the shipped ones) stays as it is; only
+:class:`~acv_core.full_refine.FullResolutionRefinement` learns. Its input is the network's
+output, which does not change while it trains, so the network runs once per scene:
+
+1. *Scenes.* ``--scenes`` training scenes (:func:`~acv_core.synthetic.generate_pair`,
+   ``SceneConfig.training()``, seeds ``training_seed(--scene-seed, i)``, 256x512, disparities
+   below the network's maximum) go through the network at its maximum disparity, and the
+   images, the disparity (float16), the confidence (uint8) and the truth (float16) are kept in
+   ``cache/scenes_NNNNN.npz`` shards of the run directory, 50 scenes each (38 MB). A stopped run
+   keeps its finished shards. The 16 synthetic-val pairs are cached the same way.
+2. *Training.* Random ``--crop`` crops of ``--batch-size`` cached scenes, flipped
+   upside down (both views; a rectified pair stays one) with probability 1/2, both views'
+   contrast scaled by a factor in [0.8, 1.2] and the right one's by another in [0.9, 1.1].
+   Smooth-L1 loss on the pixels whose truth lies in (0, max disparity) and within ``--span``
+   px of the network's disparity: beyond that the truth is out of the module's sight. Adam
+   (0.9, 0.999), one-cycle learning rate (5 % warm-up to ``--lr``, cosine decay). The head
+   starts from ``torch.manual_seed(--seed)`` and the crops from ``default_rng(--seed)``.
+3. *Checkpoints and log.* ``last.pt`` (module, optimiser, schedule, random state, step) every
+   ``--checkpoint-minutes`` and at the end or on Ctrl-C, loaded with ``weights_only=True``:
+   a resumed run goes on exactly. ``log.csv`` holds the running loss, and EPE / bad-1 / bad-3
+   on the validation pairs of the network and of the refined disparity every
+   ``--validate-every`` steps.
+4. *Weights.* ``--out`` gets the network's weights with the module's under ``refine_full.``
+   and the network's metadata, its version suffixed ``+fullres<steps>`` and the recipe and
+   validation figures added. Every loader builds the module when those keys are there.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import signal
+import sys
+import time
+from collections.abc import Iterator
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any, cast
+
+import numpy as np
+import numpy.typing as npt
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from acv_core.errors import InputError
+from acv_core.full_refine import FullResolutionRefinement
+from acv_core.session import IMAGENET_MEAN, IMAGENET_STD
+
+__all__ = [
+    'RefinementConfig',
+    'cache_scenes',
+    'configure_parser',
+    'export_weights',
+    'load_network',
+    'refinement_batch',
+    'run',
+    'train_refinement',
+]
+
+SHARD_SCENES = 50
+SCENE_SIZE = (256, 512)
+CHECKPOINT_NAME = 'last.pt'
+LOG_NAME = 'log.csv'
+VAL_NAME = 'validation.npz'
+_FIELDS = ('left', 'right', 'd', 'c', 'g')
+_LOG_COLUMNS = ('time', 'step', 'lr', 'loss', 'val_epe_network', 'val_bad1_network',
+                'val_bad3_network', 'val_epe', 'val_bad1', 'val_bad3')
+_MEAN = np.asarray(IMAGENET_MEAN, np.float32).reshape(1, 3, 1, 1)
+_STD = np.asarray(IMAGENET_STD, np.float32).reshape(1, 3, 1, 1)
+
+
+@dataclass(frozen=True)
+class RefinementConfig:
+    run_dir: str
+    weights: str | None = None
+    scenes: int = 800
+    scene_seed: int = 777
+    steps: int = 4000
+    batch_size: int = 4
+    crop: tuple[int, int] = (128, 256)
+    lr: float = 1e-3
+    span_px: float = 6.0
+    seed: int = 0
+    validate_every: int = 1000
+    val_pairs: int = 16
+    checkpoint_minutes: float = 5.0
+
+    def validate(self) -> None:
+        if self.scenes < 1 or self.steps < 1 or self.batch_size < 1 or self.val_pairs < 1:
+            raise InputError('--scenes, --steps, --batch-size and --val-pairs must be >= 1')
+        if not (0 < self.crop[0] <= SCENE_SIZE[0] and 0 < self.crop[1] <= SCENE_SIZE[1]):
+            raise InputError(f'--crop must fit in {SCENE_SIZE[0]}x{SCENE_SIZE[1]}, got '
+                             f'{self.crop[0]}x{self.crop[1]}')
+        if not (self.lr > 0 and self.span_px > 0):
+            raise InputError('--lr and --span must be > 0')
+        if self.validate_every < 1 or self.checkpoint_minutes <= 0:
+            raise InputError('--validate-every must be >= 1 and --checkpoint-minutes > 0')
+
+
+def _normalised(images: npt.NDArray[np.uint8]) -> Tensor:
+    """uint8 (B, H, W, 3) -> normalised float32 (B, 3, H, W), as the network's input."""
+    x = np.ascontiguousarray(images).transpose(0, 3, 1, 2).astype(np.float32) / 255.0
+    return torch.from_numpy((x - _MEAN) / _STD)
+
+
+def _source(weights: str | None) -> Path | str:
+    from acv_core.weights import default_weights_path
+
+    source = weights if weights is not None else default_weights_path('acvnet_fast')
+    if source is None:
+        raise InputError('no shipped acvnet_fast weights: give --weights')
+    return source
+
+
+def load_network(weights: str | None) -> torch.nn.Module:
+    """ACVNet-Fast from ``weights`` (None: the shipped ones), in eval mode, without any
+    full-resolution refinement they hold: the network a new one is trained for."""
+    from acv_core.models import build_model
+    from acv_core.weights import load_state_dict_strict, load_weights, without_full_refinement
+
+    source = _source(weights)
+    state, meta = load_weights(source, variant='acvnet_fast')
+    max_disp = meta.max_disparity_px if meta is not None else 192
+    model = build_model('acvnet_fast', max_disparity_px=max_disp)
+    load_state_dict_strict(model, without_full_refinement(state), source=str(source))
+    return model.eval()
+
+
+def _network_outputs(model: torch.nn.Module, pairs: Iterator[Any]) -> dict[str, npt.NDArray[Any]]:
+    from acv_core.models import run_network
+
+    out: dict[str, list[npt.NDArray[Any]]] = {k: [] for k in _FIELDS}
+    with torch.inference_mode():
+        for pair in pairs:
+            result = run_network(model, _normalised(pair.left[None]),
+                                 _normalised(pair.right[None]))
+            out['left'].append(pair.left)
+            out['right'].append(pair.right)
+            out['d'].append(result.disparity[0].numpy().astype(np.float16))
+            out['c'].append((result.confidence[0].numpy() * 255).astype(np.uint8))  # 1/255 steps
+            out['g'].append(pair.disparity.astype(np.float16))
+    return {k: np.stack(v) for k, v in out.items()}
+
+
+def cache_scenes(cfg: RefinementConfig, model: torch.nn.Module, *, quiet: bool = False) -> None:
+    """Write the missing scene shards and the validation cache (module docstring, 1)."""
+    from tqdm import tqdm
+
+    from acv_core.synthetic import SceneConfig, generate_pair, training_seed, validation_set
+
+    cache = Path(cfg.run_dir) / 'cache'
+    cache.mkdir(parents=True, exist_ok=True)
+    max_disp = float(getattr(model, 'max_disparity_px', 192))
+    scene_cfg = SceneConfig.training()
+    shards = math.ceil(cfg.scenes / SHARD_SCENES)
+    missing = [s for s in range(shards) if not (cache / f'scenes_{s:05d}.npz').is_file()]
+    with tqdm(total=cfg.scenes, initial=(shards - len(missing)) * SHARD_SCENES, unit='scene',
+              disable=quiet, desc='scenes') as progress:
+        for shard in missing:
+            first, last = shard * SHARD_SCENES, min(cfg.scenes, (shard + 1) * SHARD_SCENES)
+
+            def pairs(first: int = first, last: int = last) -> Iterator[Any]:
+                for i in range(first, last):
+                    yield generate_pair(training_seed(cfg.scene_seed, i), height=SCENE_SIZE[0],
+                                        width=SCENE_SIZE[1], max_disparity_px=max_disp,
+                                        config=scene_cfg)
+                    progress.update(1)
+
+            arrays = _network_outputs(model, pairs())
+            tmp = cache / f'scenes_{shard:05d}.tmp.npz'
+            np.savez(tmp, **cast(dict[str, Any], arrays))
+            tmp.replace(cache / f'scenes_{shard:05d}.npz')
+    val_file = cache / VAL_NAME
+    if not val_file.is_file():
+        arrays = _network_outputs(model, iter(validation_set(cfg.val_pairs)))
+        tmp = cache / 'validation.tmp.npz'
+        np.savez(tmp, **cast(dict[str, Any], arrays))
+        tmp.replace(val_file)
+
+
+def _load_cache(cfg: RefinementConfig) -> tuple[dict[str, npt.NDArray[Any]],
+                                                dict[str, npt.NDArray[Any]]]:
+    cache = Path(cfg.run_dir) / 'cache'
+    shards = [cache / f'scenes_{s:05d}.npz' for s in range(math.ceil(cfg.scenes / SHARD_SCENES))]
+    parts: dict[str, list[npt.NDArray[Any]]] = {k: [] for k in _FIELDS}
+    for shard in shards:
+        with np.load(shard) as archive:
+            for k in _FIELDS:
+                parts[k].append(archive[k])
+    scenes = {k: np.concatenate(v)[:cfg.scenes] for k, v in parts.items()}
+    with np.load(cache / VAL_NAME) as archive:
+        val = {k: archive[k][:cfg.val_pairs] for k in _FIELDS}
+    return scenes, val
+
+
+def refinement_batch(rng: np.random.Generator, scenes: dict[str, npt.NDArray[Any]],
+                     batch_size: int, crop: tuple[int, int]) -> tuple[Tensor, ...]:
+    """One training batch (module docstring, 2): left, right, disparity, confidence, truth."""
+    count, height, width = scenes['d'].shape
+    index = rng.integers(0, count, batch_size)
+    y0 = rng.integers(0, height - crop[0] + 1, batch_size)
+    x0 = rng.integers(0, width - crop[1] + 1, batch_size)
+
+    def cut(name: str) -> npt.NDArray[Any]:
+        return np.stack([scenes[name][index[i], y0[i]:y0[i] + crop[0], x0[i]:x0[i] + crop[1]]
+                         for i in range(batch_size)])
+
+    left, right, d, c, g = (cut(k) for k in _FIELDS)
+    d, g = d.astype(np.float32), g.astype(np.float32)
+    c = c.astype(np.float32) / 255.0
+    for i in np.nonzero(rng.random(batch_size) < 0.5)[0]:
+        for array in (left, right, d, c, g):
+            array[i] = array[i, ::-1]
+    gain = torch.from_numpy(rng.uniform(0.8, 1.2, (batch_size, 1, 1, 1)).astype(np.float32))
+    right_gain = torch.from_numpy(rng.uniform(0.9, 1.1, (batch_size, 1, 1, 1)).astype(np.float32))
+    return (_normalised(left) * gain, _normalised(right) * gain * right_gain,
+            torch.from_numpy(np.ascontiguousarray(d)), torch.from_numpy(np.ascontiguousarray(c)),
+            torch.from_numpy(np.ascontiguousarray(g)))
+
+
+def _validate(head: FullResolutionRefinement, val: dict[str, npt.NDArray[Any]],
+              max_disp: float) -> dict[str, float]:
+    sums = {'network': np.zeros(4), '': np.zeros(4)}  # error sum, >1, >3, pixels
+    head.eval()
+    with torch.inference_mode():
+        for i in range(len(val['d'])):
+            d = torch.from_numpy(val['d'][i:i + 1].astype(np.float32))
+            c = torch.from_numpy(val['c'][i:i + 1].astype(np.float32) / 255.0)
+            refined = head(_normalised(val['left'][i:i + 1]), _normalised(val['right'][i:i + 1]),
+                           d, c)[0].numpy()
+            g = val['g'][i].astype(np.float32)
+            mask = (g > 0) & (g < max_disp)
+            for key, pred in (('network', d[0].numpy()), ('', refined)):
+                err = np.abs(pred - g)[mask]
+                sums[key] += (err.sum(), (err > 1).sum(), (err > 3).sum(), err.size)
+    head.train()
+    figures: dict[str, float] = {}
+    for key, (total, bad1, bad3, pixels) in sums.items():
+        suffix = f'_{key}' if key else ''
+        figures[f'val_epe{suffix}'] = float(total / pixels)
+        figures[f'val_bad1{suffix}'] = float(100.0 * bad1 / pixels)
+        figures[f'val_bad3{suffix}'] = float(100.0 * bad3 / pixels)
+    return figures
+
+
+def _rng_state(rng: np.random.Generator) -> dict[str, Any]:
+    return {'numpy': json.dumps(rng.bit_generator.state), 'torch': torch.get_rng_state()}
+
+
+def train_refinement(cfg: RefinementConfig, *, quiet: bool = False) -> dict[str, Any]:
+    """Cache, train, checkpoint; return the last validation figures and the step."""
+    from tqdm import tqdm
+
+    cfg.validate()
+    run_dir = Path(cfg.run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    model = load_network(cfg.weights)
+    max_disp = float(getattr(model, 'max_disparity_px', 192))
+    cache_scenes(cfg, model, quiet=quiet)
+    del model
+    scenes, val = _load_cache(cfg)
+
+    torch.manual_seed(cfg.seed)
+    head = FullResolutionRefinement()
+    rng = np.random.default_rng(cfg.seed)
+    optimizer = torch.optim.Adam(head.parameters(), lr=cfg.lr, betas=(0.9, 0.999))
+    schedule = torch.optim.lr_scheduler.OneCycleLR(optimizer, max_lr=cfg.lr,
+                                                   total_steps=cfg.steps, pct_start=0.05)
+    step, running = 0, math.nan
+    ckpt = run_dir / CHECKPOINT_NAME
+    if ckpt.is_file():
+        state = torch.load(ckpt, map_location='cpu', weights_only=True)
+        if state['config'] != json.dumps(asdict(cfg), sort_keys=True):
+            raise InputError(f'{ckpt}: written for another configuration; use a new --run-dir')
+        head.load_state_dict(state['head'])
+        optimizer.load_state_dict(state['optimizer'])
+        schedule.load_state_dict(state['schedule'])
+        rng.bit_generator.state = json.loads(state['rng']['numpy'])
+        torch.set_rng_state(state['rng']['torch'])
+        step, running = int(state['step']), float(state['running_loss'])
+
+    def save() -> None:
+        tmp = ckpt.with_suffix('.tmp')
+        torch.save({'config': json.dumps(asdict(cfg), sort_keys=True), 'head': head.state_dict(),
+                    'optimizer': optimizer.state_dict(), 'schedule': schedule.state_dict(),
+                    'rng': _rng_state(rng), 'step': step, 'running_loss': running}, tmp)
+        tmp.replace(ckpt)
+
+    log_path = run_dir / LOG_NAME
+    new_log = not log_path.is_file()
+    stop = {'now': False}
+    previous = signal.signal(signal.SIGINT, lambda *_: stop.update(now=True))
+    figures: dict[str, float] = {}
+    try:
+        with open(log_path, 'a', newline='') as log_file, \
+                tqdm(total=cfg.steps, initial=step, unit='step', disable=quiet) as progress:
+            log = csv.DictWriter(log_file, fieldnames=_LOG_COLUMNS)
+            if new_log:
+                log.writeheader()
+            last_save = time.monotonic()
+            head.train()
+            while step < cfg.steps and not stop['now']:
+                left, right, d, c, g = refinement_batch(rng, scenes, cfg.batch_size, cfg.crop)
+                mask = (g > 0) & (g < max_disp) & ((d - g).abs() < cfg.span_px)
+                loss = F.smooth_l1_loss(head(left, right, d, c)[mask], g[mask])
+                optimizer.zero_grad()
+                loss.backward()  # type: ignore[no-untyped-call]
+                optimizer.step()
+                schedule.step()
+                step += 1
+                value = loss.item()
+                running = value if math.isnan(running) else 0.98 * running + 0.02 * value
+                progress.update(1)
+                progress.set_postfix(loss=f'{running:.3f}')
+                row: dict[str, Any] = {'time': round(time.time(), 1), 'step': step,
+                                       'lr': schedule.get_last_lr()[0], 'loss': running}
+                if step % cfg.validate_every == 0 or step == cfg.steps:
+                    figures = _validate(head, val, max_disp)
+                    row.update(figures)
+                    progress.write(f'step {step}: ' + ', '.join(
+                        f'{k} {v:.3f}' for k, v in figures.items()))
+                if step % 50 == 0 or 'val_epe' in row:
+                    log.writerow(row)
+                    log_file.flush()
+                if time.monotonic() - last_save > 60 * cfg.checkpoint_minutes:
+                    save()
+                    last_save = time.monotonic()
+            save()
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    if not figures:  # resumed after the last step
+        figures = _validate(head, val, max_disp)
+    return {'step': step, 'stopped': step < cfg.steps, 'head': head, **figures}
+
+
+def export_weights(cfg: RefinementConfig, head: FullResolutionRefinement, out: Path,
+                   figures: dict[str, Any]) -> str:
+    """Write the network's weights plus the module's (module docstring, 4); its version."""
+    from acv_core.weights import (
+        FULL_REFINEMENT_PREFIX,
+        WeightsMetadata,
+        load_weights,
+        save_weights,
+        without_full_refinement,
+    )
+
+    source = _source(cfg.weights)
+    state, meta = load_weights(source, variant='acvnet_fast')
+    if meta is None:
+        raise InputError(f'{source}: has no metadata (not written by acv-stereo train)')
+    state = without_full_refinement(state)
+    for key, value in head.state_dict().items():
+        state[FULL_REFINEMENT_PREFIX + key] = value
+    recipe = {k: v for k, v in asdict(cfg).items() if k not in ('run_dir', 'weights')}
+    extra = dict(meta.extra)
+    extra['full_refinement_recipe'] = json.dumps(recipe, sort_keys=True)
+    extra['full_refinement_validation'] = json.dumps(
+        {k: round(float(v), 4) for k, v in figures.items() if k.startswith('val_')},
+        sort_keys=True)
+    base_version = meta.version.split('+fullres')[0]  # a refinement replaced, not stacked
+    version = f'{base_version}+fullres{cfg.steps}'
+    save_weights(out, state, WeightsMetadata(variant=meta.variant,
+                                             max_disparity_px=meta.max_disparity_px,
+                                             training_data=meta.training_data,
+                                             version=version, extra=extra))
+    return version
+
+
+def _size(text: str) -> tuple[int, int]:
+    from acv_core.evaluate import parse_size
+
+    return parse_size(text)
+
+
+def configure_parser(parser: argparse.ArgumentParser) -> None:
+    d = RefinementConfig(run_dir='')
+    parser.add_argument('--run-dir', type=Path, required=True,
+                        help='run directory: scene cache, checkpoint (resumed if present), log')
+    parser.add_argument('--weights', default=None,
+                        help='network weights to refine; a refinement they hold is replaced '
+                             '(default: the shipped ones)')
+    parser.add_argument('--out', type=Path, required=True,
+                        help='weights file (.safetensors) to write: network + refinement')
+    parser.add_argument('--scenes', type=int, default=d.scenes,
+                        help='training scenes, each run through the network once '
+                             '(default: %(default)s)')
+    parser.add_argument('--scene-seed', type=int, default=d.scene_seed,
+                        help='seed of the training scenes (default: %(default)s)')
+    parser.add_argument('--steps', type=int, default=d.steps, help='optimizer steps')
+    parser.add_argument('--batch-size', type=int, default=d.batch_size, help='crops per step')
+    parser.add_argument('--crop', type=_size, default='x'.join(map(str, d.crop)),
+                        help='crop HxW (default: %(default)s)')
+    parser.add_argument('--lr', type=float, default=d.lr, help='peak learning rate')
+    parser.add_argument('--span', type=float, default=d.span_px, metavar='PX',
+                        help='train where the truth is within PX of the network (default: '
+                             '%(default)s)')
+    parser.add_argument('--seed', type=int, default=d.seed,
+                        help='seed of the initial weights and the crops (default: %(default)s)')
+    parser.add_argument('--validate-every', type=int, default=d.validate_every,
+                        help='steps between validations (default: %(default)s)')
+    parser.add_argument('--val-pairs', type=int, default=d.val_pairs,
+                        help='synthetic-val pairs (default: %(default)s)')
+    parser.add_argument('--checkpoint-minutes', type=float, default=d.checkpoint_minutes,
+                        help='minutes between checkpoints (default: %(default)s)')
+    parser.add_argument('--threads', type=int, default=None, help='CPU threads')
+    parser.add_argument('--quiet', action='store_true', help='no progress bars')
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.threads is not None:
+        if args.threads < 1:
+            raise InputError(f'--threads must be >= 1, got {args.threads}')
+        torch.set_num_threads(args.threads)
+    if Path(args.out).suffix.lower() != '.safetensors':
+        raise InputError(f'--out: expected a .safetensors file, got {args.out}')
+    cfg = RefinementConfig(
+        run_dir=str(args.run_dir), weights=args.weights, scenes=args.scenes,
+        scene_seed=args.scene_seed, steps=args.steps, batch_size=args.batch_size,
+        crop=tuple(args.crop), lr=args.lr, span_px=args.span, seed=args.seed,
+        validate_every=args.validate_every, val_pairs=args.val_pairs,
+        checkpoint_minutes=args.checkpoint_minutes)
+    result = train_refinement(cfg, quiet=args.quiet)
+    if result['stopped']:
+        print(f'stopped at step {result["step"]} of {cfg.steps}; the same command resumes',
+              file=sys.stderr)
+        return 130
+    version = export_weights(cfg, result['head'], Path(args.out), result)
+    print(f'wrote {args.out} ({version}): validation EPE {result["val_epe"]:.3f} px, bad-3 '
+          f'{result["val_bad3"]:.2f} % (network: {result["val_epe_network"]:.3f} px, '
+          f'{result["val_bad3_network"]:.2f} %)')
+    return 0

@@ -1,0 +1,262 @@
+"""The optional full-resolution refinement: the module, its place in ACVNet-Fast, loading,
+and ``acv-stereo train-refinement`` (cache, training, exact resume, exported weights)."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import signal
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from acv_core import train_refinement as tr
+from acv_core.acvnet_fast import acvnet_fast
+from acv_core.cli import main as cli_main
+from acv_core.errors import InputError
+from acv_core.full_refine import FullResolutionRefinement, warp_to_left
+from acv_core.models import build_model, run_network
+from acv_core.weights import (
+    FULL_REFINEMENT_PREFIX,
+    WeightsMetadata,
+    has_full_refinement,
+    load_model,
+    load_weights,
+    save_weights,
+    without_full_refinement,
+)
+
+
+@pytest.fixture(autouse=True)
+def _few_threads() -> None:
+    torch.set_num_threads(2)
+
+
+def _randomise_residual(module: FullResolutionRefinement, seed: int = 5) -> None:
+    torch.nn.init.normal_(module.residual.weight, 0.0, 0.1,
+                          generator=torch.Generator().manual_seed(seed))
+
+
+def test_warp_to_left_moves_the_right_view_by_the_disparity() -> None:
+    right = torch.arange(2 * 4 * 10, dtype=torch.float32).reshape(2, 1, 4, 10)
+    disparity = torch.full((2, 4, 10), 3.0)
+    warped = warp_to_left(right, disparity)
+    # x - 3 for x >= 3; zeros where x - 3 falls outside the image
+    assert torch.allclose(warped[..., 3:], right[..., :7], atol=1e-4)
+    assert torch.allclose(warped[..., :3], torch.zeros(2, 1, 4, 3), atol=1e-4)
+    half = warp_to_left(right, torch.full((2, 4, 10), 0.5))
+    assert torch.allclose(half[..., 1:], right[..., 1:] - 0.5, atol=1e-4)
+
+
+def test_untrained_module_returns_the_disparity_and_trains() -> None:
+    torch.manual_seed(0)
+    module = FullResolutionRefinement().train()
+    left, right = torch.randn(2, 3, 32, 48), torch.randn(2, 3, 32, 48)
+    disparity = torch.rand(2, 32, 48) * 20
+    confidence = torch.rand(2, 32, 48)
+    out = module(left, right, disparity, confidence)
+    assert out.shape == disparity.shape and out.dtype == torch.float32
+    assert torch.equal(out, disparity)  # zero-initialised residual
+    out.sum().backward()
+    assert module.residual.weight.grad is not None
+    assert module.residual.weight.grad.abs().sum() > 0
+    _randomise_residual(module)
+    changed = module.eval()(left, right, disparity, confidence)
+    assert not torch.allclose(changed, disparity)
+    assert bool((changed >= 0).all())  # never a negative disparity
+
+
+def test_acvnet_fast_applies_it_in_inference_only() -> None:
+    torch.manual_seed(1)
+    plain = acvnet_fast(max_disparity_px=64)
+    with_head = acvnet_fast(max_disparity_px=64, full_refinement=True)
+    state = with_head.state_dict()
+    plain.load_state_dict(without_full_refinement(state))
+    assert has_full_refinement(state) and not has_full_refinement(plain.state_dict())
+    assert plain.refine_full is None and with_head.refine_full is not None
+    assert with_head.refine_full is not None
+    _randomise_residual(with_head.refine_full)
+    left, right = torch.randn(1, 3, 64, 96), torch.randn(1, 3, 64, 96)
+    with torch.inference_mode():
+        base = run_network(plain.eval(), left, right)
+        refined = run_network(with_head.eval(), left, right)
+        assert with_head.refine_full is not None
+        expected = with_head.refine_full(left, right, base.disparity, base.confidence)
+    assert torch.allclose(refined.confidence, base.confidence)
+    assert not torch.allclose(refined.disparity, base.disparity)
+    assert torch.allclose(refined.disparity, expected, atol=1e-4)
+    # training outputs are the network's own: the module is trained on them, frozen
+    plain.train()
+    with_head.train()
+    torch.manual_seed(2)
+    a = plain(left, right)
+    torch.manual_seed(2)
+    b = with_head(left, right)
+    assert a.d is not None and b.d is not None
+    assert torch.allclose(a.d, b.d)
+
+
+def test_only_acvnet_fast_has_it() -> None:
+    with pytest.raises(InputError, match='acvnet_fast only'):
+        build_model('acvnet', full_refinement=True)
+
+
+def test_load_model_builds_it_when_the_weights_hold_it(tmp_path: Path) -> None:
+    torch.manual_seed(3)
+    model = build_model('acvnet_fast', max_disparity_px=64, full_refinement=True)
+    meta = WeightsMetadata(variant='acvnet_fast', max_disparity_px=64,
+                           training_data='test', version='t1')
+    with_file, without_file = tmp_path / 'with.safetensors', tmp_path / 'without.safetensors'
+    save_weights(with_file, model, meta)
+    save_weights(without_file, without_full_refinement(model.state_dict()), meta)
+    loaded, _ = load_model('acvnet_fast', with_file)
+    assert getattr(loaded, 'refine_full', None) is not None
+    assert any(k.startswith(FULL_REFINEMENT_PREFIX) for k in loaded.state_dict())
+    loaded_plain, _ = load_model('acvnet_fast', without_file)
+    assert getattr(loaded_plain, 'refine_full', None) is None
+
+
+def test_shipped_weights_hold_a_trained_refinement() -> None:
+    state, meta = load_weights(Path(tr.__file__).parent / 'data' / 'acvnet_fast.safetensors',
+                               variant='acvnet_fast')
+    assert has_full_refinement(state)
+    assert state[FULL_REFINEMENT_PREFIX + 'residual.weight'].abs().sum() > 0
+    assert meta is not None and '+fullres' in meta.version
+    recipe = json.loads(meta.extra['full_refinement_recipe'])
+    assert recipe['span_px'] == 6.0 and recipe['steps'] >= 1000
+    figures = json.loads(meta.extra['full_refinement_validation'])
+    assert figures['val_bad3'] < figures['val_bad3_network']
+
+
+def _cfg(run_dir: Path, **changes: object) -> tr.RefinementConfig:
+    base = dict(run_dir=str(run_dir), scenes=2, steps=4, crop=(64, 128), val_pairs=1,
+                validate_every=2, checkpoint_minutes=60.0)
+    base.update(changes)
+    return tr.RefinementConfig(**base)  # type: ignore[arg-type]
+
+
+@pytest.fixture(scope='module')
+def cached_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A run directory whose scene cache (2 scenes, 1 validation pair) is written."""
+    run_dir = tmp_path_factory.mktemp('refine') / 'run'
+    model = tr.load_network(None)
+    assert getattr(model, 'refine_full', None) is None  # the shipped one's is left out
+    tr.cache_scenes(_cfg(run_dir), model, quiet=True)
+    return run_dir
+
+
+def test_cache_holds_the_networks_output(cached_run: Path) -> None:
+    cache = cached_run / 'cache'
+    with np.load(cache / 'scenes_00000.npz') as archive:
+        assert archive['left'].shape == (2, 256, 512, 3) and archive['left'].dtype == np.uint8
+        assert archive['d'].dtype == np.float16 and archive['c'].dtype == np.uint8
+        d, g = archive['d'].astype(np.float32), archive['g'].astype(np.float32)
+    from acv_core.synthetic import SceneConfig, generate_pair, training_seed
+
+    pair = generate_pair(training_seed(777, 1), height=256, width=512, max_disparity_px=192.0,
+                         config=SceneConfig.training())
+    assert np.array_equal(g[1], pair.disparity.astype(np.float16).astype(np.float32))
+    assert 0 < float(np.abs(d - g).mean()) < 40  # a network's estimate, not the truth
+    assert (cache / 'validation.npz').is_file()
+
+
+def test_batches_are_seeded_crops() -> None:
+    rng = np.random.default_rng(0)
+    scenes = {
+        'left': rng.integers(0, 255, (3, 16, 24, 3), dtype=np.uint8),
+        'right': rng.integers(0, 255, (3, 16, 24, 3), dtype=np.uint8),
+        'd': rng.random((3, 16, 24)).astype(np.float16) * 10,
+        'c': rng.integers(0, 255, (3, 16, 24), dtype=np.uint8),
+        'g': rng.random((3, 16, 24)).astype(np.float16) * 10,
+    }
+    a = tr.refinement_batch(np.random.default_rng(4), scenes, 5, (8, 12))
+    b = tr.refinement_batch(np.random.default_rng(4), scenes, 5, (8, 12))
+    assert [t.shape for t in a] == [(5, 3, 8, 12)] * 2 + [(5, 8, 12)] * 3
+    for x, y in zip(a, b, strict=True):
+        assert torch.equal(x, y)
+    # every truth crop is a (possibly upside-down) window of a scene's truth
+    g = a[4].numpy()
+    for crop in g:
+        found = any(
+            np.array_equal(crop, w) or np.array_equal(crop[::-1], w)
+            for s in scenes['g'].astype(np.float32)
+            for y in range(9) for x in range(13) for w in [s[y:y + 8, x:x + 12]])
+        assert found
+
+
+def test_train_resume_and_export(cached_run: Path, tmp_path: Path,
+                                 monkeypatch: pytest.MonkeyPatch) -> None:
+    straight_dir, resumed_dir = tmp_path / 'straight', tmp_path / 'resumed'
+    for d in (straight_dir, resumed_dir):
+        shutil.copytree(cached_run / 'cache', d / 'cache')
+    straight = tr.train_refinement(_cfg(straight_dir), quiet=True)
+    assert straight['step'] == 4 and not straight['stopped']
+
+    batch = tr.refinement_batch
+    calls = {'n': 0}
+
+    def interrupting(*args: object, **kwargs: object):  # type: ignore[no-untyped-def]
+        calls['n'] += 1
+        if calls['n'] == 2:
+            signal.raise_signal(signal.SIGINT)  # Ctrl-C during step 2: it ends, then stops
+        return batch(*args, **kwargs)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(tr, 'refinement_batch', interrupting)
+    first = tr.train_refinement(_cfg(resumed_dir), quiet=True)
+    assert first['stopped'] and first['step'] == 2
+    monkeypatch.setattr(tr, 'refinement_batch', batch)
+    second = tr.train_refinement(_cfg(resumed_dir), quiet=True)
+    assert second['step'] == 4 and not second['stopped']
+    for key, value in straight['head'].state_dict().items():
+        assert torch.equal(value, second['head'].state_dict()[key]), key
+    assert second['val_epe'] == pytest.approx(straight['val_epe'])
+    rows = (resumed_dir / 'log.csv').read_text().splitlines()
+    assert rows[0].startswith('time,step,lr,loss')
+    assert [r.split(',')[1] for r in rows[1:]] == ['2', '4']
+
+    with pytest.raises(InputError, match='another configuration'):
+        tr.train_refinement(_cfg(resumed_dir, lr=5e-4), quiet=True)
+
+    out = tmp_path / 'w.safetensors'
+    version = tr.export_weights(_cfg(resumed_dir), second['head'], out, second)
+    model, meta = load_model('acvnet_fast', out)
+    assert meta is not None and meta.version == version and version.endswith('+fullres4')
+    recipe = json.loads(meta.extra['full_refinement_recipe'])
+    assert recipe['steps'] == 4 and recipe['scene_seed'] == 777
+    assert json.loads(meta.extra['full_refinement_validation'])['val_epe'] == pytest.approx(
+        second['val_epe'], abs=1e-4)
+    refine = getattr(model, 'refine_full', None)
+    assert refine is not None
+    for key, value in second['head'].state_dict().items():
+        assert torch.equal(refine.state_dict()[key], value)
+
+
+def test_cli_refuses_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    code = cli_main(['train-refinement', '--run-dir', str(tmp_path), '--out',
+                     str(tmp_path / 'w.pt')])
+    assert code == 2
+    assert '.safetensors' in capsys.readouterr().err
+    code = cli_main(['train-refinement', '--run-dir', str(tmp_path), '--out',
+                     str(tmp_path / 'w.safetensors'), '--crop', '512x512'])
+    assert code == 2
+    assert 'must fit' in capsys.readouterr().err
+
+
+def test_optimized_inference_keeps_its_output() -> None:
+    from acv_core.optimize import optimize_for_inference
+
+    torch.manual_seed(6)
+    model = acvnet_fast(max_disparity_px=64, full_refinement=True)
+    assert model.refine_full is not None
+    _randomise_residual(model.refine_full)
+    model.eval()
+    fast = optimize_for_inference(model)
+    left, right = torch.randn(1, 3, 64, 96), torch.randn(1, 3, 64, 96)
+    with torch.inference_mode():
+        a = run_network(model, left, right)
+        b = run_network(fast, left, right)
+    assert float((a.disparity - b.disparity).abs().max()) < 0.01  # as test_optimize
+    assert not torch.allclose(a.disparity, run_network(
+        acvnet_fast(max_disparity_px=64).eval(), left, right).disparity)
