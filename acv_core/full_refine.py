@@ -16,8 +16,8 @@ what the images say there:
 A 3x3 convolution to 16 channels, six residual blocks with dilations 1, 2, 4, 8, 16 and 1
 (receptive field about 130 px) and a 3x3 convolution give a residual ``r``;
 the output is ``relu(d + 4 r)`` px. The last convolution starts at zero, so an untrained
-module returns ``d`` unchanged. About 50 k parameters; at 256x512 it adds roughly a tenth
-of the network's CPU time.
+module returns ``d`` unchanged. 31,089 parameters; on a 2-core CPU it takes 8 % of a
+256x512 frame and 12 % of a 384x1248 one (``acv-stereo bench``, stage ``full_refinement``).
 
 It is trained on its own, the network frozen (:mod:`acv_core.train_refinement`): the
 loss is taken only where the truth lies within 6 px of ``d``, so it learns to make a
