@@ -89,6 +89,7 @@ class RefinementConfig:
     validate_every: int = 1000
     val_pairs: int = 16
     checkpoint_minutes: float = 5.0
+    init_refinement: bool = False
 
     def validate(self) -> None:
         if self.scenes < 1 or self.steps < 1 or self.batch_size < 1 or self.val_pairs < 1:
@@ -115,6 +116,20 @@ def _source(weights: str | None) -> Path | str:
     if source is None:
         raise InputError('no shipped acvnet_fast weights: give --weights')
     return source
+
+
+def _given_refinement(weights: str | None) -> dict[str, Tensor]:
+    """The full-resolution refinement ``weights`` hold (``--init-refinement``)."""
+    from acv_core.weights import FULL_REFINEMENT_PREFIX, load_weights
+
+    source = _source(weights)
+    state, _meta = load_weights(source, variant='acvnet_fast')
+    given = {k[len(FULL_REFINEMENT_PREFIX):]: v for k, v in state.items()
+             if k.startswith(FULL_REFINEMENT_PREFIX)}
+    if not given:
+        raise InputError(f'{source}: holds no full-resolution refinement to start from '
+                         '(--init-refinement)')
+    return given
 
 
 def load_network(weights: str | None) -> torch.nn.Module:
@@ -267,6 +282,8 @@ def train_refinement(cfg: RefinementConfig, *, quiet: bool = False) -> dict[str,
 
     torch.manual_seed(cfg.seed)
     head = FullResolutionRefinement()
+    if cfg.init_refinement:
+        head.load_state_dict(_given_refinement(cfg.weights))
     rng = np.random.default_rng(cfg.seed)
     optimizer = torch.optim.Adam(head.parameters(), lr=cfg.lr, betas=(0.9, 0.999))
     schedule = torch.optim.lr_scheduler.OneCycleLR(optimizer, max_lr=cfg.lr,
@@ -356,14 +373,25 @@ def export_weights(cfg: RefinementConfig, head: FullResolutionRefinement, out: P
     state = without_full_refinement(state)
     for key, value in head.state_dict().items():
         state[FULL_REFINEMENT_PREFIX + key] = value
-    recipe = {k: v for k, v in asdict(cfg).items() if k not in ('run_dir', 'weights')}
+    recipe: dict[str, Any] = {k: v for k, v in asdict(cfg).items()
+                              if k not in ('run_dir', 'weights')}
     extra = dict(meta.extra)
+    base_version, _, before = meta.version.partition('+fullres')
+    # A refinement replaced starts the count again; one continued (--init-refinement) adds to
+    # it, and the recipe it started from is kept beside the new one.
+    steps = cfg.steps
+    if cfg.init_refinement:
+        steps += int(before) if before.isdigit() else 0
+        recipe['init_refinement'] = meta.version
+        if 'full_refinement_recipe' in meta.extra:
+            extra['full_refinement_init_recipe'] = meta.extra['full_refinement_recipe']
+    else:
+        extra.pop('full_refinement_init_recipe', None)
     extra['full_refinement_recipe'] = json.dumps(recipe, sort_keys=True)
     extra['full_refinement_validation'] = json.dumps(
         {k: round(float(v), 4) for k, v in figures.items() if k.startswith('val_')},
         sort_keys=True)
-    base_version = meta.version.split('+fullres')[0]  # a refinement replaced, not stacked
-    version = f'{base_version}+fullres{cfg.steps}'
+    version = f'{base_version}+fullres{steps}'
     save_weights(out, state, WeightsMetadata(variant=meta.variant,
                                              max_disparity_px=meta.max_disparity_px,
                                              training_data=meta.training_data,
@@ -407,6 +435,9 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
                         help='synthetic-val pairs (default: %(default)s)')
     parser.add_argument('--checkpoint-minutes', type=float, default=d.checkpoint_minutes,
                         help='minutes between checkpoints (default: %(default)s)')
+    parser.add_argument('--init-refinement', action='store_true',
+                        help='start from the refinement --weights hold (a fine-tune; the '
+                             'version counts its steps too) instead of a new one')
     parser.add_argument('--threads', type=int, default=None, help='CPU threads')
     parser.add_argument('--quiet', action='store_true', help='no progress bars')
 
@@ -423,7 +454,7 @@ def run(args: argparse.Namespace) -> int:
         scene_seed=args.scene_seed, steps=args.steps, batch_size=args.batch_size,
         crop=tuple(args.crop), lr=args.lr, span_px=args.span, seed=args.seed,
         validate_every=args.validate_every, val_pairs=args.val_pairs,
-        checkpoint_minutes=args.checkpoint_minutes)
+        checkpoint_minutes=args.checkpoint_minutes, init_refinement=args.init_refinement)
     result = train_refinement(cfg, quiet=args.quiet)
     if result['stopped']:
         print(f'stopped at step {result["step"]} of {cfg.steps}; the same command resumes',

@@ -232,6 +232,31 @@ def test_train_resume_and_export(cached_run: Path, tmp_path: Path,
     for key, value in second['head'].state_dict().items():
         assert torch.equal(refine.state_dict()[key], value)
 
+    # --init-refinement: a fine-tune starts from the refinement the weights hold, and its
+    # version counts the steps before it.
+    tuned_dir = tmp_path / 'tuned'
+    shutil.copytree(cached_run / 'cache', tuned_dir / 'cache')
+    tuned_cfg = _cfg(tuned_dir, weights=str(out), init_refinement=True, steps=2, lr=1e-12)
+    tuned = tr.train_refinement(tuned_cfg, quiet=True)
+    for key, value in second['head'].state_dict().items():
+        if value.is_floating_point() and 'running' not in key:
+            torch.testing.assert_close(tuned['head'].state_dict()[key], value, rtol=0,
+                                       atol=1e-6, msg=key)
+    tuned_out = tmp_path / 'tuned.safetensors'
+    assert tr.export_weights(tuned_cfg, tuned['head'], tuned_out, tuned).endswith('+fullres6')
+    tuned_meta = load_weights(tuned_out, variant='acvnet_fast')[1]
+    assert tuned_meta is not None
+    assert json.loads(tuned_meta.extra['full_refinement_recipe'])['init_refinement'] == version
+    assert json.loads(tuned_meta.extra['full_refinement_init_recipe'])['steps'] == 4
+    plain_dir = tmp_path / 'plain'
+    shutil.copytree(cached_run / 'cache', plain_dir / 'cache')
+    plain_network = tmp_path / 'plain.safetensors'
+    save_weights(plain_network,
+                 without_full_refinement(load_weights(out, variant='acvnet_fast')[0]), tuned_meta)
+    with pytest.raises(InputError, match='holds no full-resolution refinement'):
+        tr.train_refinement(_cfg(plain_dir, weights=str(plain_network), init_refinement=True),
+                            quiet=True)
+
 
 def test_cli_refuses_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     code = cli_main(['train-refinement', '--run-dir', str(tmp_path), '--out',
