@@ -19,9 +19,10 @@ output, which does not change while it trains, so the network runs once per scen
    starts from ``torch.manual_seed(--seed)`` and the crops from ``default_rng(--seed)``.
 3. *Checkpoints and log.* ``last.pt`` (module, optimiser, schedule, random state, step) every
    ``--checkpoint-minutes`` and at the end or on Ctrl-C, loaded with ``weights_only=True``:
-   a resumed run goes on exactly. ``log.csv`` holds the running loss, and EPE / bad-1 / bad-3
-   on the validation pairs of the network and of the refined disparity every
-   ``--validate-every`` steps.
+   a resumed run goes on exactly. ``log.csv`` holds the running loss, and EPE, D1 and
+   bad-1/2/3 (:class:`~acv_core.metrics.MetricSums`, as ``acv-stereo eval``) on the
+   validation pairs of the network and of the refined disparity every ``--validate-every``
+   steps.
 4. *Weights.* ``--out`` gets the network's weights with the module's under ``refine_full.``
    and the network's metadata, its version suffixed ``+fullres<steps>`` and the recipe and
    validation figures added. Every loader builds the module when those keys are there.
@@ -49,7 +50,8 @@ from torch import Tensor
 
 from acv_core.errors import InputError
 from acv_core.full_refine import FullResolutionRefinement
-from acv_core.session import IMAGENET_MEAN, IMAGENET_STD
+from acv_core.metrics import METRIC_KEYS, MetricSums
+from acv_core.train import normalise_image
 
 __all__ = [
     'RefinementConfig',
@@ -68,10 +70,8 @@ CHECKPOINT_NAME = 'last.pt'
 LOG_NAME = 'log.csv'
 VAL_NAME = 'validation.npz'
 _FIELDS = ('left', 'right', 'd', 'c', 'g')
-_LOG_COLUMNS = ('time', 'step', 'lr', 'loss', 'val_epe_network', 'val_bad1_network',
-                'val_bad3_network', 'val_epe', 'val_bad1', 'val_bad3')
-_MEAN = np.asarray(IMAGENET_MEAN, np.float32).reshape(1, 3, 1, 1)
-_STD = np.asarray(IMAGENET_STD, np.float32).reshape(1, 3, 1, 1)
+_LOG_COLUMNS = ('time', 'step', 'lr', 'loss',
+                *(f'val_{m}_network' for m in METRIC_KEYS), *(f'val_{m}' for m in METRIC_KEYS))
 
 
 @dataclass(frozen=True)
@@ -105,8 +105,7 @@ class RefinementConfig:
 
 def _normalised(images: npt.NDArray[np.uint8]) -> Tensor:
     """uint8 (B, H, W, 3) -> normalised float32 (B, 3, H, W), as the network's input."""
-    x = np.ascontiguousarray(images).transpose(0, 3, 1, 2).astype(np.float32) / 255.0
-    return torch.from_numpy((x - _MEAN) / _STD)
+    return torch.stack([normalise_image(image) for image in images])
 
 
 def _source(weights: str | None) -> Path | str:
@@ -238,29 +237,24 @@ def refinement_batch(rng: np.random.Generator, scenes: dict[str, npt.NDArray[Any
             torch.from_numpy(np.ascontiguousarray(g)))
 
 
-def _validate(head: FullResolutionRefinement, val: dict[str, npt.NDArray[Any]],
-              max_disp: float) -> dict[str, float]:
-    sums = {'network': np.zeros(4), '': np.zeros(4)}  # error sum, >1, >3, pixels
+def _validate(head: FullResolutionRefinement, val: dict[str, npt.NDArray[Any]]
+              ) -> dict[str, float]:
+    """EPE, D1 and bad-N of the network and of the refined disparity, pooled over the
+    validation pairs (as ``acv-stereo eval`` scores them)."""
+    sums = {'_network': MetricSums(), '': MetricSums()}
     head.eval()
     with torch.inference_mode():
         for i in range(len(val['d'])):
             d = torch.from_numpy(val['d'][i:i + 1].astype(np.float32))
             c = torch.from_numpy(val['c'][i:i + 1].astype(np.float32) / 255.0)
             refined = head(_normalised(val['left'][i:i + 1]), _normalised(val['right'][i:i + 1]),
-                           d, c)[0].numpy()
-            g = val['g'][i].astype(np.float32)
-            mask = (g > 0) & (g < max_disp)
-            for key, pred in (('network', d[0].numpy()), ('', refined)):
-                err = np.abs(pred - g)[mask]
-                sums[key] += (err.sum(), (err > 1).sum(), (err > 3).sum(), err.size)
+                           d, c)
+            gt = val['g'][i].astype(np.float32)
+            sums['_network'].add(d[0].numpy(), gt)
+            sums[''].add(refined[0].numpy(), gt)
     head.train()
-    figures: dict[str, float] = {}
-    for key, (total, bad1, bad3, pixels) in sums.items():
-        suffix = f'_{key}' if key else ''
-        figures[f'val_epe{suffix}'] = float(total / pixels)
-        figures[f'val_bad1{suffix}'] = float(100.0 * bad1 / pixels)
-        figures[f'val_bad3{suffix}'] = float(100.0 * bad3 / pixels)
-    return figures
+    return {f'val_{metric}{suffix}': float(value)
+            for suffix, pooled in sums.items() for metric, value in pooled.metrics().items()}
 
 
 def _rng_state(rng: np.random.Generator) -> dict[str, Any]:
@@ -337,7 +331,7 @@ def train_refinement(cfg: RefinementConfig, *, quiet: bool = False) -> dict[str,
                 row: dict[str, Any] = {'time': round(time.time(), 1), 'step': step,
                                        'lr': schedule.get_last_lr()[0], 'loss': running}
                 if step % cfg.validate_every == 0 or step == cfg.steps:
-                    figures = _validate(head, val, max_disp)
+                    figures = _validate(head, val)
                     row.update(figures)
                     progress.write(f'step {step}: ' + ', '.join(
                         f'{k} {v:.3f}' for k, v in figures.items()))
@@ -351,7 +345,7 @@ def train_refinement(cfg: RefinementConfig, *, quiet: bool = False) -> dict[str,
     finally:
         signal.signal(signal.SIGINT, previous)
     if not figures:  # resumed after the last step
-        figures = _validate(head, val, max_disp)
+        figures = _validate(head, val)
     return {'step': step, 'stopped': step < cfg.steps, 'head': head, **figures}
 
 
