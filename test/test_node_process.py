@@ -222,7 +222,11 @@ def test_burst_at_30_hz_against_slow_inference(launch: Any, weights: Path) -> No
 def test_sigint_during_inference_exits_cleanly(launch: Any, weights: Path) -> None:
     node = launch(base_params(weights, diagnostics_period_seconds=0.1))
     peer = node.peer
-    left, right = textured_pair(H, W, 6)
+    # Large enough that one inference (about half a second on one thread) outlasts the status
+    # period and the signal's way: at 64x128 a fast machine could finish the pair between the
+    # status that showed it in progress and the SIGINT, leaving nothing in flight to drop.
+    # Not larger: best-effort images of 256x512 lose fragments over the default transports.
+    left, right = textured_pair(2 * H, 2 * W, 6)
 
     def busy() -> bool:
         status = peer.latest_status()
