@@ -8,7 +8,7 @@ output, which does not change while it trains, so the network runs once per scen
    ``SceneConfig.training()``, seeds ``training_seed(--scene-seed, i)``, 256x512, disparities
    below the network's maximum) go through the network at its maximum disparity, and the
    images, the disparity (float16), the confidence (uint8) and the truth (float16) are kept in
-   ``cache/scenes_NNNNN.npz`` shards of the run directory, 50 scenes each (38 MB). A stopped run
+   ``cache/scenes_NNNNN.npz`` shards of the run directory, 50 scenes each (72 MB). A stopped run
    keeps its finished shards. The 16 synthetic-val pairs are cached the same way.
 2. *Training.* Random ``--crop`` crops of ``--batch-size`` cached scenes, flipped
    upside down (both views; a rectified pair stays one) with probability 1/2, both views'
