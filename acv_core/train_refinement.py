@@ -134,15 +134,9 @@ def _given_refinement(weights: str | None) -> dict[str, Tensor]:
 def load_network(weights: str | None) -> torch.nn.Module:
     """ACVNet-Fast from ``weights`` (None: the shipped ones), in eval mode, without any
     full-resolution refinement they hold: the network a new one is trained for."""
-    from acv_core.models import build_model
-    from acv_core.weights import load_state_dict_strict, load_weights, without_full_refinement
+    from acv_core.weights import load_model
 
-    source = _source(weights)
-    state, meta = load_weights(source, variant='acvnet_fast')
-    max_disp = meta.max_disparity_px if meta is not None else 192
-    model = build_model('acvnet_fast', max_disparity_px=max_disp)
-    load_state_dict_strict(model, without_full_refinement(state), source=str(source))
-    return model.eval()
+    return load_model('acvnet_fast', weights, full_refinement=False)[0]
 
 
 def _network_outputs(model: torch.nn.Module, pairs: Iterator[Any]) -> dict[str, npt.NDArray[Any]]:

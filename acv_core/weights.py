@@ -411,8 +411,12 @@ def load_model(
     weights: str | os.PathLike[str] | None,
     *,
     max_disparity_px: int | None = None,
+    full_refinement: bool = True,
 ) -> tuple[nn.Module, WeightsMetadata | None]:
     """Build ``variant``, load ``weights`` strictly and return it in eval mode.
+
+    A full-resolution refinement the weights hold is built and loaded too, or, with
+    ``full_refinement=False``, left out (the network alone, as a new one is trained for).
 
     ``weights=None`` uses the shipped default weights of the variant, or raises
     :class:`WeightsError` when none are shipped. ``max_disparity_px=None`` takes the value
@@ -434,6 +438,8 @@ def load_model(
         max_disparity_px = (
             metadata.max_disparity_px if metadata is not None else DEFAULT_MAX_DISPARITY_PX
         )
+    if not full_refinement:
+        state = without_full_refinement(state)
     model = build_model(variant, max_disparity_px=max_disparity_px,
                         full_refinement=has_full_refinement(state))
     load_state_dict_strict(model, state, source=str(weights))

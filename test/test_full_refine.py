@@ -116,6 +116,9 @@ def test_load_model_builds_it_when_the_weights_hold_it(tmp_path: Path) -> None:
     assert any(k.startswith(FULL_REFINEMENT_PREFIX) for k in loaded.state_dict())
     loaded_plain, _ = load_model('acvnet_fast', without_file)
     assert getattr(loaded_plain, 'refine_full', None) is None
+    network_alone, _ = load_model('acvnet_fast', with_file, full_refinement=False)
+    assert getattr(network_alone, 'refine_full', None) is None
+    assert network_alone.state_dict().keys() == loaded_plain.state_dict().keys()
 
 
 def test_shipped_weights_hold_a_trained_refinement() -> None:
