@@ -66,7 +66,12 @@ from acv_core.models import VARIANTS, build_model, round_max_disparity, run_netw
 from acv_core.optimize import InferenceOptions
 from acv_core.session import PRECISIONS, StereoMatcher
 from acv_core.synthetic import SceneConfig, generate_pair
-from acv_core.weights import default_weights_path, has_full_refinement, load_weights
+from acv_core.weights import (
+    check_full_refinement_layout,
+    default_weights_path,
+    has_full_refinement,
+    load_weights,
+)
 
 __all__ = [
     'BENCH_SEED',
@@ -267,8 +272,11 @@ def _build(args: argparse.Namespace) -> _Setup:
     weights: Path | None = args.weights or default_weights_path(args.model)
     # The network is built here (at the benchmarked range); the weights say whether it has
     # the optional full-resolution refinement.
-    refined = weights is not None and has_full_refinement(load_weights(weights,
-                                                                       variant=args.model)[0])
+    refined = False
+    if weights is not None:
+        state = load_weights(weights, variant=args.model)[0]
+        check_full_refinement_layout(state, source=str(weights))
+        refined = has_full_refinement(state)
     model = build_model(args.model, max_disparity_px=max_disp, full_refinement=refined)
     optimize: bool | InferenceOptions = False
     if not args.no_optimize:

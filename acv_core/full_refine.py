@@ -13,18 +13,32 @@ what the images say there:
   averaged over 3x3 pixels;
 * ``d / 32`` and the network's confidence (1 each).
 
+It also proposes the disparities of the neighbours (propagation, as PatchMatch does): the
+17 candidates are ``d`` itself and ``d`` at the 8 neighbours 3 px and the 8 neighbours
+9 px away. Each candidate's photometric cost (as above, 17 channels) and its difference to
+``d`` (/32, 17 channels) are inputs too. Near a depth edge the network's disparity is
+smeared across it; a neighbour on the right side of the edge holds the right value, and its
+cost says so.
+
 A 3x3 convolution to 16 channels, six residual blocks with dilations 1, 2, 4, 8, 16 and 1
-(receptive field about 130 px) and a 3x3 convolution give a residual ``r``;
-the output is ``relu(d + 4 r)`` px. The last convolution starts at zero, so an untrained
-module returns ``d`` unchanged. 31,089 parameters; on a 2-core CPU it takes 8 % of a
-256x512 frame and 12 % of a 384x1248 one (``acv-stereo bench``, stage ``full_refinement``).
+(receptive field about 130 px), then two 3x3 convolutions: one gives a weight for each
+candidate (a softmax), the other a residual ``r``. The output is
+``relu(sum_k w_k d_k + 4 r)`` px. The residual starts at zero and the weights at 96 % on
+``d`` itself. 38,450 parameters; on a 2-core CPU it takes about 10 % of a 256x512 frame
+(``acv-stereo bench``, stage ``full_refinement``).
 
 It is trained on its own, the network frozen (:mod:`acv_core.train_refinement`): the
-loss is taken only where the truth lies within 6 px of ``d``, so it learns to make a
-good estimate precise and its edges sharp, not to guess where the network is far off.
+loss is taken only where the truth lies within 48 px of ``d``: far enough to cover a
+smeared edge, not so far that it learns to guess where the network has no idea.
+
+Weights of the first layout (without the candidates, version ``+fullres7000`` and before)
+do not load into this module; :func:`upgrade_state` turns them into a starting point for
+``acv-stereo train-refinement --init-refinement``.
 """
 
 from __future__ import annotations
+
+from collections.abc import Mapping
 
 import torch
 import torch.nn.functional as F
@@ -32,7 +46,10 @@ from torch import Tensor, nn
 
 __all__ = [
     'COST_SHIFTS_PX',
+    'PROPAGATION_OFFSETS_PX',
     'FullResolutionRefinement',
+    'is_first_layout',
+    'upgrade_state',
     'warp_to_left',
 ]
 
@@ -43,6 +60,16 @@ DISPARITY_SCALE_PX = 32.0
 RESIDUAL_SCALE_PX = DISPARITY_SCALE_PX / 8.0
 DILATIONS: tuple[int, ...] = (1, 2, 4, 8, 16, 1)
 CHANNELS = 16
+#: (dy, dx) of the candidate disparities, px: ``d`` itself, then the 8 neighbours at 3 px
+#: and the 8 at 9 px.
+PROPAGATION_OFFSETS_PX: tuple[tuple[int, int], ...] = ((0, 0), *(
+    (dy * radius, dx * radius) for radius in (3, 9) for dy in (-1, 0, 1) for dx in (-1, 0, 1)
+    if (dy, dx) != (0, 0)))
+#: Initial logit of ``d`` itself among the candidates (the others start at 0): 96 % weight.
+CENTRE_LOGIT = 6.0
+_REACH = max(max(abs(dy), abs(dx)) for dy, dx in PROPAGATION_OFFSETS_PX)
+#: Input channels of the first layout (no candidates), for :func:`upgrade_state`.
+_FIRST_LAYOUT_INPUTS = 3 + 3 + 3 + 1 + 1 + len(COST_SHIFTS_PX)
 _SLOPE = 0.2
 
 
@@ -74,6 +101,21 @@ class _ResidualBlock(nn.Module):
         return F.leaky_relu(x + self.bn2(self.conv2(y)), _SLOPE)
 
 
+def _candidates(disparity: Tensor) -> Tensor:
+    """(B, H, W) -> (B, K, H, W): ``disparity`` at each of :data:`PROPAGATION_OFFSETS_PX`,
+    edges repeated."""
+    height, width = disparity.shape[-2:]
+    padded = F.pad(disparity.unsqueeze(1), (_REACH,) * 4, mode='replicate')
+    return torch.cat([padded[..., _REACH + dy:_REACH + dy + height,
+                             _REACH + dx:_REACH + dx + width]
+                      for dy, dx in PROPAGATION_OFFSETS_PX], dim=1)
+
+
+def _cost(left: Tensor, right: Tensor, disparity: Tensor) -> Tensor:
+    """Mean absolute colour difference of ``left`` and ``right`` warped at ``disparity``."""
+    return (left - warp_to_left(right, disparity)).abs().mean(1, keepdim=True)
+
+
 class FullResolutionRefinement(nn.Module):
     """``forward(left, right, disparity, confidence) -> disparity``; see the module
     docstring. Images normalised (B, 3, H, W); disparity (px) and confidence (B, H, W)."""
@@ -81,7 +123,7 @@ class FullResolutionRefinement(nn.Module):
     def __init__(self, *, channels: int = CHANNELS,
                  dilations: tuple[int, ...] = DILATIONS) -> None:
         super().__init__()
-        inputs = 3 + 3 + 3 + 1 + 1 + len(COST_SHIFTS_PX)
+        inputs = _FIRST_LAYOUT_INPUTS + 2 * len(PROPAGATION_OFFSETS_PX)
         self.stem = nn.Sequential(
             nn.Conv2d(inputs, channels, 3, padding=1, bias=False),
             nn.BatchNorm2d(channels),
@@ -89,9 +131,8 @@ class FullResolutionRefinement(nn.Module):
         )
         self.blocks = nn.Sequential(*[_ResidualBlock(channels, d) for d in dilations])
         self.residual = nn.Conv2d(channels, 1, 3, padding=1)
-        nn.init.zeros_(self.residual.weight)  # untrained: the disparity passes unchanged
-        assert self.residual.bias is not None
-        nn.init.zeros_(self.residual.bias)
+        self.select = nn.Conv2d(channels, len(PROPAGATION_OFFSETS_PX), 3, padding=1)
+        _init_heads(self.residual, self.select)
 
     def forward(self, left: Tensor, right: Tensor, disparity: Tensor,
                 confidence: Tensor) -> Tensor:
@@ -99,11 +140,51 @@ class FullResolutionRefinement(nn.Module):
         left = left.float()
         right = right.float()
         warped = warp_to_left(right, disparity)
-        costs = torch.cat([(left - warp_to_left(right, disparity + s)).abs().mean(1, keepdim=True)
-                           for s in COST_SHIFTS_PX], dim=1)
-        costs = F.avg_pool2d(costs, 3, stride=1, padding=1, count_include_pad=False)
+        costs = [_cost(left, right, disparity + s) for s in COST_SHIFTS_PX]
+        candidates = _candidates(disparity)
+        costs += [_cost(left, right, candidates[:, k]) for k in range(candidates.shape[1])]
+        cost = F.avg_pool2d(torch.cat(costs, dim=1), 3, stride=1, padding=1,
+                            count_include_pad=False)
         x = torch.cat((left, warped, left - warped,
                        disparity.unsqueeze(1) / DISPARITY_SCALE_PX,
-                       confidence.float().unsqueeze(1), costs), dim=1)
-        residual = self.residual(self.blocks(self.stem(x))).squeeze(1).float()
-        return F.relu(disparity + residual * RESIDUAL_SCALE_PX)
+                       confidence.float().unsqueeze(1), cost,
+                       (candidates - disparity.unsqueeze(1)) / DISPARITY_SCALE_PX), dim=1)
+        features = self.blocks(self.stem(x))
+        weights = torch.softmax(self.select(features).float(), dim=1)
+        residual = self.residual(features).squeeze(1).float()
+        return F.relu((weights * candidates).sum(1) + residual * RESIDUAL_SCALE_PX)
+
+
+def _init_heads(residual: nn.Conv2d, select: nn.Conv2d) -> None:
+    """Zero residual; candidate weights 96 % on ``d`` itself (:data:`CENTRE_LOGIT`)."""
+    with torch.no_grad():
+        for conv in (residual, select):
+            nn.init.zeros_(conv.weight)
+            assert conv.bias is not None
+            nn.init.zeros_(conv.bias)
+        assert select.bias is not None
+        select.bias[0] = CENTRE_LOGIT
+
+
+def is_first_layout(state: Mapping[str, Tensor]) -> bool:
+    """Whether a refinement state dict (keys without ``refine_full.``) is of the first
+    layout, which had no candidate disparities."""
+    return 'select.weight' not in state and 'stem.0.weight' in state
+
+
+def upgrade_state(state: Mapping[str, Tensor]) -> dict[str, Tensor]:
+    """A first-layout state dict as one of this layout: the stem's new input channels and
+    the candidate weights start as a new module's do (zero, and 96 % on ``d``). The output
+    moves by about 4 % towards the neighbours' disparities until it is trained."""
+    if not is_first_layout(state):
+        raise ValueError('not a first-layout full-resolution refinement state dict')
+    fresh = FullResolutionRefinement().state_dict()
+    upgraded = dict(state)
+    stem = torch.zeros_like(fresh['stem.0.weight'])
+    stem[:, :_FIRST_LAYOUT_INPUTS] = state['stem.0.weight']
+    upgraded['stem.0.weight'] = stem
+    upgraded['select.weight'] = fresh['select.weight']
+    upgraded['select.bias'] = fresh['select.bias']
+    if upgraded.keys() != fresh.keys():
+        raise ValueError('not a first-layout full-resolution refinement state dict')
+    return upgraded

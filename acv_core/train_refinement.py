@@ -14,7 +14,8 @@ output, which does not change while it trains, so the network runs once per scen
    upside down (both views; a rectified pair stays one) with probability 1/2, both views'
    contrast scaled by a factor in [0.8, 1.2] and the right one's by another in [0.9, 1.1].
    Smooth-L1 loss on the pixels whose truth lies in (0, max disparity) and within ``--span``
-   px of the network's disparity: beyond that the truth is out of the module's sight. Adam
+   px of the network's disparity (48: a smeared depth edge is in, a pixel where the network
+   has no idea is not). Adam
    (0.9, 0.999), one-cycle learning rate (5 % warm-up to ``--lr``, cosine decay). The head
    starts from ``torch.manual_seed(--seed)`` and the crops from ``default_rng(--seed)``.
 3. *Checkpoints and log.* ``last.pt`` (module, optimiser, schedule, random state, step) every
@@ -49,7 +50,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from acv_core.errors import InputError
-from acv_core.full_refine import FullResolutionRefinement
+from acv_core.full_refine import FullResolutionRefinement, is_first_layout, upgrade_state
 from acv_core.metrics import METRIC_KEYS, MetricSums
 from acv_core.train import normalise_image
 
@@ -84,7 +85,7 @@ class RefinementConfig:
     batch_size: int = 4
     crop: tuple[int, int] = (128, 256)
     lr: float = 1e-3
-    span_px: float = 6.0
+    span_px: float = 48.0
     seed: int = 0
     validate_every: int = 1000
     val_pairs: int = 16
@@ -128,6 +129,11 @@ def _given_refinement(weights: str | None) -> dict[str, Tensor]:
     if not given:
         raise InputError(f'{source}: holds no full-resolution refinement to start from '
                          '(--init-refinement)')
+    if is_first_layout(given):
+        print(f'{source}: its full-resolution refinement is of the first layout; starting from '
+              'it with the candidate disparities added (acv_core.full_refine.upgrade_state)',
+              file=sys.stderr)
+        return upgrade_state(given)
     return given
 
 

@@ -42,6 +42,7 @@ __all__ = [
     'FULL_REFINEMENT_PREFIX',
     'SAFETENSORS_SUFFIX',
     'WeightsMetadata',
+    'check_full_refinement_layout',
     'check_state_dict',
     'default_weights_path',
     'has_full_refinement',
@@ -395,6 +396,21 @@ def has_full_refinement(state: Mapping[str, Tensor]) -> bool:
     return any(key.startswith(FULL_REFINEMENT_PREFIX) for key in state)
 
 
+def check_full_refinement_layout(state: Mapping[str, Tensor], *, source: str) -> None:
+    """Raise :class:`WeightsError` when ``state`` holds a full-resolution refinement of
+    the first layout (no candidate disparities), which this version cannot run."""
+    from acv_core.full_refine import is_first_layout
+
+    given = {k[len(FULL_REFINEMENT_PREFIX):]: v for k, v in state.items()
+             if k.startswith(FULL_REFINEMENT_PREFIX)}
+    if given and is_first_layout(given):
+        raise WeightsError(
+            f'{source}: its full-resolution refinement is of the first layout (no candidate '
+            'disparities); continue it into this one with acv-stereo train-refinement '
+            '--weights FILE --init-refinement, or leave it out (load_model(..., '
+            'full_refinement=False))')
+
+
 def without_full_refinement(state: Mapping[str, Tensor]) -> dict[str, Tensor]:
     """``state`` less the full-resolution refinement's entries."""
     return {k: v for k, v in state.items() if not k.startswith(FULL_REFINEMENT_PREFIX)}
@@ -440,6 +456,7 @@ def load_model(
         )
     if not full_refinement:
         state = without_full_refinement(state)
+    check_full_refinement_layout(state, source=str(weights))
     model = build_model(variant, max_disparity_px=max_disparity_px,
                         full_refinement=has_full_refinement(state))
     load_state_dict_strict(model, state, source=str(weights))

@@ -4,6 +4,7 @@ and ``acv-stereo train-refinement`` (cache, training, exact resume, exported wei
 from __future__ import annotations
 
 import json
+import math
 import shutil
 import signal
 from pathlib import Path
@@ -15,8 +16,14 @@ import torch
 from acv_core import train_refinement as tr
 from acv_core.acvnet_fast import acvnet_fast
 from acv_core.cli import main as cli_main
-from acv_core.errors import InputError
-from acv_core.full_refine import FullResolutionRefinement, warp_to_left
+from acv_core.errors import InputError, WeightsError
+from acv_core.full_refine import (
+    PROPAGATION_OFFSETS_PX,
+    FullResolutionRefinement,
+    is_first_layout,
+    upgrade_state,
+    warp_to_left,
+)
 from acv_core.models import build_model, run_network
 from acv_core.weights import (
     FULL_REFINEMENT_PREFIX,
@@ -50,18 +57,40 @@ def test_warp_to_left_moves_the_right_view_by_the_disparity() -> None:
     assert torch.allclose(half[..., 1:], right[..., 1:] - 0.5, atol=1e-4)
 
 
-def test_untrained_module_returns_the_disparity_and_trains() -> None:
+def _neighbour_mean(disparity: torch.Tensor) -> torch.Tensor:
+    """Mean of the 16 candidate neighbours (3 and 9 px away, edges repeated), by indexing."""
+    _, height, width = disparity.shape
+    total = torch.zeros_like(disparity)
+    for radius in (3, 9):
+        for dy in (-1, 0, 1):
+            for dx in (-1, 0, 1):
+                if (dy, dx) == (0, 0):
+                    continue
+                rows = (torch.arange(height) + dy * radius).clamp(0, height - 1)
+                cols = (torch.arange(width) + dx * radius).clamp(0, width - 1)
+                total += disparity[:, rows][:, :, cols]
+    return total / 16
+
+
+def test_untrained_module_blends_the_candidates_and_trains() -> None:
     torch.manual_seed(0)
     module = FullResolutionRefinement().train()
+    assert len(PROPAGATION_OFFSETS_PX) == 17 and PROPAGATION_OFFSETS_PX[0] == (0, 0)
     left, right = torch.randn(2, 3, 32, 48), torch.randn(2, 3, 32, 48)
     disparity = torch.rand(2, 32, 48) * 20
     confidence = torch.rand(2, 32, 48)
     out = module(left, right, disparity, confidence)
     assert out.shape == disparity.shape and out.dtype == torch.float32
-    assert torch.equal(out, disparity)  # zero-initialised residual
+    # zero residual; candidate weights e^6 / (e^6 + 16) on d itself, 1 / (e^6 + 16) on each
+    # of the 16 neighbours
+    centre = math.exp(6.0) / (math.exp(6.0) + 16)
+    expected = centre * disparity + (1 - centre) * _neighbour_mean(disparity)
+    assert torch.allclose(out, expected, atol=1e-4)
+    assert 0.96 < centre < 0.97
     out.sum().backward()
-    assert module.residual.weight.grad is not None
-    assert module.residual.weight.grad.abs().sum() > 0
+    for head in (module.residual, module.select):
+        assert head.weight.grad is not None
+        assert head.weight.grad.abs().sum() > 0
     _randomise_residual(module)
     changed = module.eval()(left, right, disparity, confidence)
     assert not torch.allclose(changed, disparity)
@@ -126,11 +155,50 @@ def test_shipped_weights_hold_a_trained_refinement() -> None:
                                variant='acvnet_fast')
     assert has_full_refinement(state)
     assert state[FULL_REFINEMENT_PREFIX + 'residual.weight'].abs().sum() > 0
+    assert state[FULL_REFINEMENT_PREFIX + 'select.weight'].abs().sum() > 0  # propagation learnt
     assert meta is not None and '+fullres' in meta.version
     recipe = json.loads(meta.extra['full_refinement_recipe'])
-    assert recipe['span_px'] == 6.0 and recipe['steps'] >= 1000
+    assert recipe['span_px'] == 48.0 and recipe['steps'] >= 1000 and recipe['init_refinement']
     figures = json.loads(meta.extra['full_refinement_validation'])
     assert figures['val_bad3'] < figures['val_bad3_network']
+
+
+def _first_layout(module: FullResolutionRefinement) -> dict[str, torch.Tensor]:
+    """``module``'s state as the first layout held it: no candidate inputs, no ``select``."""
+    state = {k: v.clone() for k, v in module.state_dict().items() if not k.startswith('select.')}
+    state['stem.0.weight'] = state['stem.0.weight'][:, :20].clone()
+    return state
+
+
+def test_first_layout_upgrades_to_a_starting_point_and_is_refused_by_loaders(
+        tmp_path: Path) -> None:
+    torch.manual_seed(4)
+    module = FullResolutionRefinement()
+    _randomise_residual(module)
+    old = _first_layout(module)
+    assert is_first_layout(old) and not is_first_layout(module.state_dict())
+    upgraded = upgrade_state(old)
+    assert upgraded.keys() == module.state_dict().keys()
+    assert torch.equal(upgraded['stem.0.weight'][:, :20], old['stem.0.weight'])
+    assert upgraded['stem.0.weight'][:, 20:].abs().sum() == 0  # the candidates' inputs
+    assert upgraded['select.bias'].tolist() == [6.0] + [0.0] * 16
+    assert torch.equal(upgraded['residual.weight'], old['residual.weight'])
+    with pytest.raises(ValueError, match='first-layout'):
+        upgrade_state(module.state_dict())
+
+    model = build_model('acvnet_fast', max_disparity_px=64)
+    state = dict(model.state_dict())
+    state.update({FULL_REFINEMENT_PREFIX + k: v for k, v in old.items()})
+    path = tmp_path / 'old.safetensors'
+    save_weights(path, state, WeightsMetadata(variant='acvnet_fast', max_disparity_px=64,
+                                              training_data='test', version='t+fullres10'))
+    with pytest.raises(WeightsError, match=r'first layout.*--init-refinement'):
+        load_model('acvnet_fast', path)
+    network_alone, _ = load_model('acvnet_fast', path, full_refinement=False)
+    assert getattr(network_alone, 'refine_full', None) is None
+    # train-refinement --init-refinement starts from the upgraded state
+    assert tr._given_refinement(str(path)).keys() == upgraded.keys()
+    assert torch.equal(tr._given_refinement(str(path))['select.bias'], upgraded['select.bias'])
 
 
 def _cfg(run_dir: Path, **changes: object) -> tr.RefinementConfig:
