@@ -24,12 +24,13 @@ A 3x3 convolution to 16 channels, six residual blocks with dilations 1, 2, 4, 8,
 (receptive field about 130 px), then two 3x3 convolutions: one gives a weight for each
 candidate (a softmax), the other a residual ``r``. The output is
 ``relu(sum_k w_k d_k + 4 r)`` px. The residual starts at zero and the weights at 96 % on
-``d`` itself. 38,450 parameters; on a 2-core CPU it takes about 10 % of a 256x512 frame
-(``acv-stereo bench``, stage ``full_refinement``).
+``d`` itself. 38,450 parameters; on a 2-core CPU it takes 14 % of a 256x512 frame and 16 %
+of a 384x1248 one (``acv-stereo bench``, stage ``full_refinement``).
 
 It is trained on its own, the network frozen (:mod:`acv_core.train_refinement`): the
-loss is taken only where the truth lies within 48 px of ``d``: far enough to cover a
-smeared edge, not so far that it learns to guess where the network has no idea.
+loss is taken only where the truth lies within ``--span`` px of ``d`` (48 by default: far
+enough to cover a smeared edge, not so far that it learns to guess where the network has no
+idea; the shipped module's last run used 12, which trades a little EPE for bad-3).
 
 Weights of the first layout (without the candidates, version ``+fullres7000`` and before)
 do not load into this module; :func:`upgrade_state` turns them into a starting point for

@@ -158,7 +158,8 @@ def test_shipped_weights_hold_a_trained_refinement() -> None:
     assert state[FULL_REFINEMENT_PREFIX + 'select.weight'].abs().sum() > 0  # propagation learnt
     assert meta is not None and '+fullres' in meta.version
     recipe = json.loads(meta.extra['full_refinement_recipe'])
-    assert recipe['span_px'] == 48.0 and recipe['steps'] >= 1000 and recipe['init_refinement']
+    assert recipe['span_px'] > 0 and recipe['steps'] >= 1000 and recipe['init_refinement']
+    assert 'full_refinement_init_recipe' in meta.extra  # continued from an earlier run
     figures = json.loads(meta.extra['full_refinement_validation'])
     assert figures['val_bad3'] < figures['val_bad3_network']
 
