@@ -120,12 +120,10 @@ def _source(weights: str | None) -> Path | str:
 
 def _given_refinement(weights: str | None) -> dict[str, Tensor]:
     """The full-resolution refinement ``weights`` hold (``--init-refinement``)."""
-    from acv_core.weights import FULL_REFINEMENT_PREFIX, load_weights
+    from acv_core.weights import full_refinement_state, load_weights
 
     source = _source(weights)
-    state, _meta = load_weights(source, variant='acvnet_fast')
-    given = {k[len(FULL_REFINEMENT_PREFIX):]: v for k, v in state.items()
-             if k.startswith(FULL_REFINEMENT_PREFIX)}
+    given = full_refinement_state(load_weights(source, variant='acvnet_fast')[0])
     if not given:
         raise InputError(f'{source}: holds no full-resolution refinement to start from '
                          '(--init-refinement)')

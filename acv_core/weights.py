@@ -45,6 +45,7 @@ __all__ = [
     'check_full_refinement_layout',
     'check_state_dict',
     'default_weights_path',
+    'full_refinement_state',
     'has_full_refinement',
     'load_model',
     'load_state_dict_strict',
@@ -401,14 +402,20 @@ def check_full_refinement_layout(state: Mapping[str, Tensor], *, source: str) ->
     the first layout (no candidate disparities), which this version cannot run."""
     from acv_core.full_refine import is_first_layout
 
-    given = {k[len(FULL_REFINEMENT_PREFIX):]: v for k, v in state.items()
-             if k.startswith(FULL_REFINEMENT_PREFIX)}
+    given = full_refinement_state(state)
     if given and is_first_layout(given):
         raise WeightsError(
             f'{source}: its full-resolution refinement is of the first layout (no candidate '
             'disparities); continue it into this one with acv-stereo train-refinement '
             '--weights FILE --init-refinement, or leave it out (load_model(..., '
             'full_refinement=False))')
+
+
+def full_refinement_state(state: Mapping[str, Tensor]) -> dict[str, Tensor]:
+    """The full-resolution refinement's entries of ``state``, keys without the prefix (empty
+    when it has none): what :class:`~acv_core.full_refine.FullResolutionRefinement` loads."""
+    return {k[len(FULL_REFINEMENT_PREFIX):]: v for k, v in state.items()
+            if k.startswith(FULL_REFINEMENT_PREFIX)}
 
 
 def without_full_refinement(state: Mapping[str, Tensor]) -> dict[str, Tensor]:
