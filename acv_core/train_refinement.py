@@ -52,7 +52,7 @@ from torch import Tensor
 from acv_core.errors import InputError
 from acv_core.full_refine import FullResolutionRefinement, is_first_layout, upgrade_state
 from acv_core.metrics import METRIC_KEYS, MetricSums
-from acv_core.train import normalise_image
+from acv_core.train import ADAM_BETAS, CHECKPOINT_NAME, LOG_NAME, normalise_image
 
 __all__ = [
     'RefinementConfig',
@@ -67,8 +67,6 @@ __all__ = [
 
 SHARD_SCENES = 50
 SCENE_SIZE = (256, 512)
-CHECKPOINT_NAME = 'last.pt'
-LOG_NAME = 'log.csv'
 VAL_NAME = 'validation.npz'
 _FIELDS = ('left', 'right', 'd', 'c', 'g')
 _LOG_COLUMNS = ('time', 'step', 'lr', 'loss',
@@ -277,7 +275,7 @@ def train_refinement(cfg: RefinementConfig, *, quiet: bool = False) -> dict[str,
     if cfg.init_refinement:
         head.load_state_dict(_given_refinement(cfg.weights))
     rng = np.random.default_rng(cfg.seed)
-    optimizer = torch.optim.Adam(head.parameters(), lr=cfg.lr, betas=(0.9, 0.999))
+    optimizer = torch.optim.Adam(head.parameters(), lr=cfg.lr, betas=ADAM_BETAS)
     schedule = torch.optim.lr_scheduler.OneCycleLR(optimizer, max_lr=cfg.lr,
                                                    total_steps=cfg.steps, pct_start=0.05)
     step, running = 0, math.nan
