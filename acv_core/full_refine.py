@@ -14,17 +14,17 @@ what the images say there:
 * ``d / 32`` and the network's confidence (1 each).
 
 It also proposes the disparities of the neighbours (propagation, as PatchMatch does): the
-17 candidates are ``d`` itself and ``d`` at the 8 neighbours 3 px and the 8 neighbours
-9 px away. Each candidate's photometric cost (as above, 17 channels) and its difference to
-``d`` (/32, 17 channels) are inputs too. Near a depth edge the network's disparity is
-smeared across it; a neighbour on the right side of the edge holds the right value, and its
-cost says so.
+25 candidates are ``d`` itself and ``d`` at the 8 neighbours 3 px, 9 px and 27 px away.
+Each candidate's photometric cost (as above, 25 channels) and its difference to ``d``
+(/32, 25 channels) are inputs too. Near a depth edge the network's disparity is smeared
+across it; a neighbour on the right side of the edge holds the right value, and its cost
+says so. The 27 px ring reaches past the widest smears and across a small object.
 
 A 3x3 convolution to 16 channels, six residual blocks with dilations 1, 2, 4, 8, 16 and 1
 (receptive field about 130 px), then two 3x3 convolutions: one gives a weight for each
 candidate (a softmax), the other a residual ``r``. The output is
-``relu(sum_k w_k d_k + 4 r)`` px. The residual starts at zero and the weights at 96 % on
-``d`` itself. 38,450 parameters; on a 2-core CPU it takes 14 % of a 256x512 frame and 16 %
+``relu(sum_k w_k d_k + 4 r)`` px. The residual starts at zero and the weights at 94 % on
+``d`` itself. 41,914 parameters; on a 2-core CPU it takes about 18 % of a 256x512 frame and 25 %
 of a 384x1248 one (``acv-stereo bench``, stage ``full_refinement``).
 
 It is trained on its own, the network frozen (:mod:`acv_core.train_refinement`): the
@@ -32,9 +32,10 @@ loss is taken only where the truth lies within ``--span`` px of ``d`` (48 by def
 enough to cover a smeared edge, not so far that it learns to guess where the network has no
 idea; the shipped module's last run used 12, which trades a little EPE for bad-3).
 
-Weights of the first layout (without the candidates, version ``+fullres7000`` and before)
-do not load into this module; :func:`upgrade_state` turns them into a starting point for
-``acv-stereo train-refinement --init-refinement``.
+Weights of earlier layouts do not load into this module: the first had no candidates
+(version ``+fullres7000`` and before), the second 17 (rings 3 and 9 px, ``+fullres13500``).
+:func:`upgrade_state` turns either into a starting point for ``acv-stereo train-refinement
+--init-refinement``.
 """
 
 from __future__ import annotations
@@ -48,8 +49,10 @@ from torch import Tensor, nn
 __all__ = [
     'COST_SHIFTS_PX',
     'PROPAGATION_OFFSETS_PX',
+    'PROPAGATION_RADII_PX',
     'FullResolutionRefinement',
-    'is_first_layout',
+    'candidate_count',
+    'is_current_layout',
     'upgrade_state',
     'warp_to_left',
 ]
@@ -61,15 +64,22 @@ DISPARITY_SCALE_PX = 32.0
 RESIDUAL_SCALE_PX = DISPARITY_SCALE_PX / 8.0
 DILATIONS: tuple[int, ...] = (1, 2, 4, 8, 16, 1)
 CHANNELS = 16
-#: (dy, dx) of the candidate disparities, px: ``d`` itself, then the 8 neighbours at 3 px
-#: and the 8 at 9 px.
+#: Distances (px) of the rings of 8 neighbours whose disparities are candidates. The second
+#: layout had the first two.
+PROPAGATION_RADII_PX: tuple[int, ...] = (3, 9, 27)
+#: (dy, dx) of the candidate disparities, px: ``d`` itself, then the 8 neighbours of each
+#: ring, ring by ring (so an earlier layout's candidates come first, in the same order).
 PROPAGATION_OFFSETS_PX: tuple[tuple[int, int], ...] = ((0, 0), *(
-    (dy * radius, dx * radius) for radius in (3, 9) for dy in (-1, 0, 1) for dx in (-1, 0, 1)
-    if (dy, dx) != (0, 0)))
-#: Initial logit of ``d`` itself among the candidates (the others start at 0): 96 % weight.
+    (dy * radius, dx * radius) for radius in PROPAGATION_RADII_PX for dy in (-1, 0, 1)
+    for dx in (-1, 0, 1) if (dy, dx) != (0, 0)))
+#: Initial logit of ``d`` itself among the candidates (the others start at 0): 94 % weight.
 CENTRE_LOGIT = 6.0
-_REACH = max(max(abs(dy), abs(dx)) for dy, dx in PROPAGATION_OFFSETS_PX)
-#: Input channels of the first layout (no candidates), for :func:`upgrade_state`.
+#: Initial logit of the candidates :func:`upgrade_state` adds to a trained module: low enough
+#: that its output hardly moves (each gets about 0.04 % of the weight where the trained module
+#: keeps ``d``), high enough to learn.
+ADDED_CANDIDATE_LOGIT = -2.0
+_REACH = max(PROPAGATION_RADII_PX)
+#: Input channels before the candidates' (the first layout's all), for :func:`upgrade_state`.
 _FIRST_LAYOUT_INPUTS = 3 + 3 + 3 + 1 + 1 + len(COST_SHIFTS_PX)
 _SLOPE = 0.2
 
@@ -157,7 +167,7 @@ class FullResolutionRefinement(nn.Module):
 
 
 def _init_heads(residual: nn.Conv2d, select: nn.Conv2d) -> None:
-    """Zero residual; candidate weights 96 % on ``d`` itself (:data:`CENTRE_LOGIT`)."""
+    """Zero residual; candidate weights 94 % on ``d`` itself (:data:`CENTRE_LOGIT`)."""
     with torch.no_grad():
         for conv in (residual, select):
             nn.init.zeros_(conv.weight)
@@ -167,25 +177,51 @@ def _init_heads(residual: nn.Conv2d, select: nn.Conv2d) -> None:
         select.bias[0] = CENTRE_LOGIT
 
 
-def is_first_layout(state: Mapping[str, Tensor]) -> bool:
-    """Whether a refinement state dict (keys without ``refine_full.``) is of the first
-    layout, which had no candidate disparities."""
-    return 'select.weight' not in state and 'stem.0.weight' in state
+def candidate_count(state: Mapping[str, Tensor]) -> int:
+    """How many candidate disparities a refinement state dict (keys without
+    ``refine_full.``) weighs: 0 for the first layout, 17 for the second, 25 for this one."""
+    select = state.get('select.weight')
+    return 0 if select is None else int(select.shape[0])
+
+
+def is_current_layout(state: Mapping[str, Tensor]) -> bool:
+    """Whether a refinement state dict is of this module's layout."""
+    return candidate_count(state) == len(PROPAGATION_OFFSETS_PX)
 
 
 def upgrade_state(state: Mapping[str, Tensor]) -> dict[str, Tensor]:
-    """A first-layout state dict as one of this layout: the stem's new input channels and
-    the candidate weights start as a new module's do (zero, and 96 % on ``d``). The output
-    moves by about 4 % towards the neighbours' disparities until it is trained."""
-    if not is_first_layout(state):
-        raise ValueError('not a first-layout full-resolution refinement state dict')
+    """A state dict of an earlier layout as one of this layout, to train on from.
+
+    The earlier layout's candidates are the first of this one's, in the same order; the stem
+    keeps their input columns (moved to where this layout has them), and the new candidates'
+    columns start at zero. ``select`` keeps its rows; a new row starts at zero weight and
+    :data:`ADDED_CANDIDATE_LOGIT` (from the first layout, which had none: as a new module's,
+    94 % on ``d``). The output moves a little towards the new candidates until trained.
+    """
+    earlier = candidate_count(state)
+    candidates = len(PROPAGATION_OFFSETS_PX)
     fresh = FullResolutionRefinement().state_dict()
+    stem_given = state.get('stem.0.weight')
+    if (earlier not in (0, 17) or stem_given is None
+            or stem_given.shape[1] != _FIRST_LAYOUT_INPUTS + 2 * earlier
+            or set(state) | {'select.weight', 'select.bias'} != set(fresh)):
+        raise ValueError('not a full-resolution refinement state dict of an earlier layout '
+                         '(0 or 17 candidate disparities)')
     upgraded = dict(state)
     stem = torch.zeros_like(fresh['stem.0.weight'])
-    stem[:, :_FIRST_LAYOUT_INPUTS] = state['stem.0.weight']
+    given_costs = _FIRST_LAYOUT_INPUTS + earlier
+    stem[:, :given_costs] = stem_given[:, :given_costs]
+    stem[:, _FIRST_LAYOUT_INPUTS + candidates:_FIRST_LAYOUT_INPUTS + candidates + earlier] = (
+        stem_given[:, given_costs:])
     upgraded['stem.0.weight'] = stem
-    upgraded['select.weight'] = fresh['select.weight']
-    upgraded['select.bias'] = fresh['select.bias']
-    if upgraded.keys() != fresh.keys():
-        raise ValueError('not a first-layout full-resolution refinement state dict')
+    if earlier == 0:
+        upgraded['select.weight'] = fresh['select.weight']
+        upgraded['select.bias'] = fresh['select.bias']
+    else:
+        weight = torch.zeros_like(fresh['select.weight'])
+        weight[:earlier] = state['select.weight']
+        bias = torch.full_like(fresh['select.bias'], ADDED_CANDIDATE_LOGIT)
+        bias[:earlier] = state['select.bias']
+        upgraded['select.weight'] = weight
+        upgraded['select.bias'] = bias
     return upgraded

@@ -50,7 +50,13 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from acv_core.errors import InputError
-from acv_core.full_refine import FullResolutionRefinement, is_first_layout, upgrade_state
+from acv_core.full_refine import (
+    PROPAGATION_OFFSETS_PX,
+    FullResolutionRefinement,
+    candidate_count,
+    is_current_layout,
+    upgrade_state,
+)
 from acv_core.metrics import METRIC_KEYS, MetricSums
 from acv_core.train import ADAM_BETAS, CHECKPOINT_NAME, LOG_NAME, normalise_image
 
@@ -125,9 +131,10 @@ def _given_refinement(weights: str | None) -> dict[str, Tensor]:
     if not given:
         raise InputError(f'{source}: holds no full-resolution refinement to start from '
                          '(--init-refinement)')
-    if is_first_layout(given):
-        print(f'{source}: its full-resolution refinement is of the first layout; starting from '
-              'it with the candidate disparities added (acv_core.full_refine.upgrade_state)',
+    if not is_current_layout(given):
+        print(f'{source}: its full-resolution refinement is of an earlier layout '
+              f'({candidate_count(given)} candidate disparities); starting from it with '
+              f'{len(PROPAGATION_OFFSETS_PX)} (acv_core.full_refine.upgrade_state)',
               file=sys.stderr)
         return upgrade_state(given)
     return given

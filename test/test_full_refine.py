@@ -18,9 +18,11 @@ from acv_core.acvnet_fast import acvnet_fast
 from acv_core.cli import main as cli_main
 from acv_core.errors import InputError, WeightsError
 from acv_core.full_refine import (
+    ADDED_CANDIDATE_LOGIT,
     PROPAGATION_OFFSETS_PX,
     FullResolutionRefinement,
-    is_first_layout,
+    candidate_count,
+    is_current_layout,
     upgrade_state,
     warp_to_left,
 )
@@ -58,10 +60,11 @@ def test_warp_to_left_moves_the_right_view_by_the_disparity() -> None:
 
 
 def _neighbour_mean(disparity: torch.Tensor) -> torch.Tensor:
-    """Mean of the 16 candidate neighbours (3 and 9 px away, edges repeated), by indexing."""
+    """Mean of the 24 candidate neighbours (3, 9 and 27 px away, edges repeated), by
+    indexing."""
     _, height, width = disparity.shape
     total = torch.zeros_like(disparity)
-    for radius in (3, 9):
+    for radius in (3, 9, 27):
         for dy in (-1, 0, 1):
             for dx in (-1, 0, 1):
                 if (dy, dx) == (0, 0):
@@ -69,24 +72,24 @@ def _neighbour_mean(disparity: torch.Tensor) -> torch.Tensor:
                 rows = (torch.arange(height) + dy * radius).clamp(0, height - 1)
                 cols = (torch.arange(width) + dx * radius).clamp(0, width - 1)
                 total += disparity[:, rows][:, :, cols]
-    return total / 16
+    return total / 24
 
 
 def test_untrained_module_blends_the_candidates_and_trains() -> None:
     torch.manual_seed(0)
     module = FullResolutionRefinement().train()
-    assert len(PROPAGATION_OFFSETS_PX) == 17 and PROPAGATION_OFFSETS_PX[0] == (0, 0)
+    assert len(PROPAGATION_OFFSETS_PX) == 25 and PROPAGATION_OFFSETS_PX[0] == (0, 0)
     left, right = torch.randn(2, 3, 32, 48), torch.randn(2, 3, 32, 48)
     disparity = torch.rand(2, 32, 48) * 20
     confidence = torch.rand(2, 32, 48)
     out = module(left, right, disparity, confidence)
     assert out.shape == disparity.shape and out.dtype == torch.float32
-    # zero residual; candidate weights e^6 / (e^6 + 16) on d itself, 1 / (e^6 + 16) on each
-    # of the 16 neighbours
-    centre = math.exp(6.0) / (math.exp(6.0) + 16)
+    # zero residual; candidate weights e^6 / (e^6 + 24) on d itself, 1 / (e^6 + 24) on each
+    # of the 24 neighbours
+    centre = math.exp(6.0) / (math.exp(6.0) + 24)
     expected = centre * disparity + (1 - centre) * _neighbour_mean(disparity)
     assert torch.allclose(out, expected, atol=1e-4)
-    assert 0.96 < centre < 0.97
+    assert 0.94 < centre < 0.95
     out.sum().backward()
     for head in (module.residual, module.select):
         assert head.weight.grad is not None
@@ -164,11 +167,29 @@ def test_shipped_weights_hold_a_trained_refinement() -> None:
     assert figures['val_bad3'] < figures['val_bad3_network']
 
 
-def _first_layout(module: FullResolutionRefinement) -> dict[str, torch.Tensor]:
-    """``module``'s state as the first layout held it: no candidate inputs, no ``select``."""
-    state = {k: v.clone() for k, v in module.state_dict().items() if not k.startswith('select.')}
-    state['stem.0.weight'] = state['stem.0.weight'][:, :20].clone()
+def _earlier_layout(module: FullResolutionRefinement, candidates: int
+                   ) -> dict[str, torch.Tensor]:
+    """``module``'s state as an earlier layout with the first ``candidates`` candidates held
+    it (0: the first layout, no ``select``; 17: the second); columns 0-19 are the inputs
+    before the candidates', then each candidate's cost, then each one's difference to d."""
+    state = {k: v.clone() for k, v in module.state_dict().items()}
+    stem = state['stem.0.weight']
+    state['stem.0.weight'] = torch.cat(
+        (stem[:, :20 + candidates], stem[:, 45:45 + candidates]), dim=1).clone()
+    if candidates == 0:
+        del state['select.weight'], state['select.bias']
+    else:
+        state['select.weight'] = state['select.weight'][:candidates].clone()
+        state['select.bias'] = state['select.bias'][:candidates].clone()
     return state
+
+
+def _save_with_refinement(path: Path, refinement: dict[str, torch.Tensor]) -> None:
+    model = build_model('acvnet_fast', max_disparity_px=64)
+    state = dict(model.state_dict())
+    state.update({FULL_REFINEMENT_PREFIX + k: v for k, v in refinement.items()})
+    save_weights(path, state, WeightsMetadata(variant='acvnet_fast', max_disparity_px=64,
+                                              training_data='test', version='t+fullres10'))
 
 
 def test_first_layout_upgrades_to_a_starting_point_and_is_refused_by_loaders(
@@ -176,30 +197,77 @@ def test_first_layout_upgrades_to_a_starting_point_and_is_refused_by_loaders(
     torch.manual_seed(4)
     module = FullResolutionRefinement()
     _randomise_residual(module)
-    old = _first_layout(module)
-    assert is_first_layout(old) and not is_first_layout(module.state_dict())
+    old = _earlier_layout(module, 0)
+    assert candidate_count(old) == 0 and not is_current_layout(old)
+    assert candidate_count(module.state_dict()) == 25 and is_current_layout(module.state_dict())
     upgraded = upgrade_state(old)
     assert upgraded.keys() == module.state_dict().keys()
     assert torch.equal(upgraded['stem.0.weight'][:, :20], old['stem.0.weight'])
     assert upgraded['stem.0.weight'][:, 20:].abs().sum() == 0  # the candidates' inputs
-    assert upgraded['select.bias'].tolist() == [6.0] + [0.0] * 16
+    assert upgraded['select.bias'].tolist() == [6.0] + [0.0] * 24
+    assert upgraded['select.weight'].abs().sum() == 0
     assert torch.equal(upgraded['residual.weight'], old['residual.weight'])
-    with pytest.raises(ValueError, match='first-layout'):
+    with pytest.raises(ValueError, match='earlier layout'):
         upgrade_state(module.state_dict())
+    with pytest.raises(ValueError, match='earlier layout'):
+        upgrade_state({k: v for k, v in old.items() if k != 'residual.bias'})
 
-    model = build_model('acvnet_fast', max_disparity_px=64)
-    state = dict(model.state_dict())
-    state.update({FULL_REFINEMENT_PREFIX + k: v for k, v in old.items()})
     path = tmp_path / 'old.safetensors'
-    save_weights(path, state, WeightsMetadata(variant='acvnet_fast', max_disparity_px=64,
-                                              training_data='test', version='t+fullres10'))
-    with pytest.raises(WeightsError, match=r'first layout.*--init-refinement'):
+    _save_with_refinement(path, old)
+    with pytest.raises(WeightsError, match=r'earlier layout \(0 candidate disparities, this '
+                       r'version has 25\).*--init-refinement'):
         load_model('acvnet_fast', path)
     network_alone, _ = load_model('acvnet_fast', path, full_refinement=False)
     assert getattr(network_alone, 'refine_full', None) is None
     # train-refinement --init-refinement starts from the upgraded state
     assert tr._given_refinement(str(path)).keys() == upgraded.keys()
     assert torch.equal(tr._given_refinement(str(path))['select.bias'], upgraded['select.bias'])
+
+
+def test_second_layout_keeps_its_candidates_and_adds_the_27_px_ring(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    torch.manual_seed(6)
+    module = FullResolutionRefinement()
+    for tensor in (module.stem[0].weight, module.select.weight, module.select.bias):
+        torch.nn.init.normal_(tensor, 0.0, 0.1)
+    old = _earlier_layout(module, 17)
+    assert candidate_count(old) == 17 and not is_current_layout(old)
+    upgraded = upgrade_state(old)
+    stem, given = upgraded['stem.0.weight'], old['stem.0.weight']
+    assert stem.shape == (16, 70, 3, 3) and given.shape == (16, 54, 3, 3)
+    assert torch.equal(stem[:, :37], given[:, :37])  # images, d, shift costs, 17 costs
+    assert stem[:, 37:45].abs().sum() == 0  # the 27 px ring's costs
+    assert torch.equal(stem[:, 45:62], given[:, 37:])  # 17 differences to d
+    assert stem[:, 62:].abs().sum() == 0  # the 27 px ring's differences
+    assert torch.equal(upgraded['select.weight'][:17], old['select.weight'])
+    assert upgraded['select.weight'][17:].abs().sum() == 0
+    assert torch.equal(upgraded['select.bias'][:17], old['select.bias'])
+    assert upgraded['select.bias'][17:].tolist() == [ADDED_CANDIDATE_LOGIT] * 8
+    # where the old module kept d, the upgraded one's output hardly moves
+    model = FullResolutionRefinement().eval()
+    model.load_state_dict(upgraded)
+    left, right = torch.randn(1, 3, 32, 64), torch.randn(1, 3, 32, 64)
+    disparity, confidence = torch.rand(1, 32, 64) * 20, torch.rand(1, 32, 64)
+    model.select.bias.data[0] = 6.0
+    model.select.weight.data.zero_()
+    out = model(left, right, disparity, confidence)
+    model.select.bias.data[17:] = -1e4  # no weight at all on the 27 px ring
+    without_ring = model(left, right, disparity, confidence)
+    ring_share = 8 * math.exp(ADDED_CANDIDATE_LOGIT) / (
+        math.exp(6.0) + upgraded['select.bias'][1:17].exp().sum().item()
+        + 8 * math.exp(ADDED_CANDIDATE_LOGIT))
+    assert ring_share < 0.005
+    assert (out - without_ring).abs().max() <= ring_share * 20 + 1e-4
+    assert not torch.allclose(out, without_ring)
+
+    path = tmp_path / 'second.safetensors'
+    _save_with_refinement(path, old)
+    with pytest.raises(WeightsError, match=r'earlier layout \(17 candidate disparities'):
+        load_model('acvnet_fast', path)
+    given_back = tr._given_refinement(str(path))
+    assert '17 candidate disparities' in capsys.readouterr().err
+    assert given_back.keys() == upgraded.keys()
+    assert all(torch.equal(given_back[k], upgraded[k]) for k in upgraded)
 
 
 def _cfg(run_dir: Path, **changes: object) -> tr.RefinementConfig:
