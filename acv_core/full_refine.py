@@ -48,6 +48,7 @@ from torch import Tensor, nn
 
 __all__ = [
     'COST_SHIFTS_PX',
+    'EARLIER_CANDIDATE_COUNTS',
     'PROPAGATION_OFFSETS_PX',
     'PROPAGATION_RADII_PX',
     'FullResolutionRefinement',
@@ -78,6 +79,9 @@ CENTRE_LOGIT = 6.0
 #: that its output hardly moves (each gets about 0.04 % of the weight where the trained module
 #: keeps ``d``), high enough to learn.
 ADDED_CANDIDATE_LOGIT = -2.0
+#: Candidate counts of the earlier layouts :func:`upgrade_state` continues: the first (none)
+#: and the second (rings 3 and 9 px).
+EARLIER_CANDIDATE_COUNTS: tuple[int, ...] = (0, 17)
 _REACH = max(PROPAGATION_RADII_PX)
 #: Input channels before the candidates' (the first layout's all), for :func:`upgrade_state`.
 _FIRST_LAYOUT_INPUTS = 3 + 3 + 3 + 1 + 1 + len(COST_SHIFTS_PX)
@@ -202,11 +206,12 @@ def upgrade_state(state: Mapping[str, Tensor]) -> dict[str, Tensor]:
     candidates = len(PROPAGATION_OFFSETS_PX)
     fresh = FullResolutionRefinement().state_dict()
     stem_given = state.get('stem.0.weight')
-    if (earlier not in (0, 17) or stem_given is None
+    if (earlier not in EARLIER_CANDIDATE_COUNTS or stem_given is None
             or stem_given.shape[1] != _FIRST_LAYOUT_INPUTS + 2 * earlier
             or set(state) | {'select.weight', 'select.bias'} != set(fresh)):
+        counts = ' or '.join(str(n) for n in EARLIER_CANDIDATE_COUNTS)
         raise ValueError('not a full-resolution refinement state dict of an earlier layout '
-                         '(0 or 17 candidate disparities)')
+                         f'({counts} candidate disparities)')
     upgraded = dict(state)
     stem = torch.zeros_like(fresh['stem.0.weight'])
     given_costs = _FIRST_LAYOUT_INPUTS + earlier

@@ -214,7 +214,7 @@ def test_first_layout_upgrades_to_a_starting_point_and_is_refused_by_loaders(
 
     path = tmp_path / 'old.safetensors'
     _save_with_refinement(path, old)
-    with pytest.raises(WeightsError, match=r'earlier layout \(0 candidate disparities, this '
+    with pytest.raises(WeightsError, match=r'another layout \(0 candidate disparities, this '
                        r'version has 25\).*--init-refinement'):
         load_model('acvnet_fast', path)
     network_alone, _ = load_model('acvnet_fast', path, full_refinement=False)
@@ -262,12 +262,26 @@ def test_second_layout_keeps_its_candidates_and_adds_the_27_px_ring(
 
     path = tmp_path / 'second.safetensors'
     _save_with_refinement(path, old)
-    with pytest.raises(WeightsError, match=r'earlier layout \(17 candidate disparities'):
+    with pytest.raises(WeightsError, match=r'another layout \(17 candidate disparities'):
         load_model('acvnet_fast', path)
     given_back = tr._given_refinement(str(path))
     assert '17 candidate disparities' in capsys.readouterr().err
     assert given_back.keys() == upgraded.keys()
     assert all(torch.equal(given_back[k], upgraded[k]) for k in upgraded)
+
+
+def test_a_layout_neither_earlier_nor_current_is_refused_in_one_line(tmp_path: Path) -> None:
+    state = _earlier_layout(FullResolutionRefinement(), 9)  # d and the 3 px ring only
+    path = tmp_path / 'other.safetensors'
+    _save_with_refinement(path, state)
+    with pytest.raises(WeightsError, match=r'another layout \(9 candidate disparities, this '
+                       r'version has 25\)'):
+        load_model('acvnet_fast', path)
+    with pytest.raises(InputError, match='9 candidate disparities, a layout this version '
+                       'neither runs nor continues'):
+        tr._given_refinement(str(path))
+    with pytest.raises(ValueError, match=r'\(0 or 17 candidate disparities\)'):
+        upgrade_state(state)
 
 
 def _cfg(run_dir: Path, **changes: object) -> tr.RefinementConfig:
