@@ -48,12 +48,14 @@ from acv_core.metrics import disparity_metrics, valid_mask
 
 __all__ = [
     'DATASET_NAMES',
+    'REGION_NAMES',
     'ConfidenceScore',
     'EvalPair',
     'MethodScore',
     'PairScore',
     'Prediction',
     'RangeScore',
+    'RegionScore',
     'comparison_picture',
     'configure_parser',
     'evaluate',
@@ -61,6 +63,7 @@ __all__ = [
     'format_confidence_table',
     'format_pair_table',
     'format_range_table',
+    'format_region_table',
     'format_table',
     'load_dataset',
     'number_list',
@@ -70,6 +73,7 @@ __all__ = [
     'range_bounds',
     'range_label',
     'ranges_json',
+    'region_labels',
     'run',
     'sgbm_disparity',
 ]
@@ -127,6 +131,16 @@ class RangeScore:
 
 
 @dataclass(frozen=True)
+class RegionScore:
+    """Metrics of one method on the pixels of one region of the ground truth
+    (:data:`REGION_NAMES`, :func:`region_labels`)."""
+
+    name: str
+    pixels: int
+    metrics: dict[str, float]
+
+
+@dataclass(frozen=True)
 class ConfidenceScore:
     """Metrics of one method on the scored pixels whose confidence is at least
     ``threshold``, and the share of the scored pixels that kept (``density``, %)."""
@@ -168,6 +182,7 @@ class MethodScore:
     ranges: tuple[RangeScore, ...] = ()
     pairs: tuple[PairScore, ...] = ()
     confidence: tuple[ConfidenceScore, ...] = ()
+    regions: tuple[RegionScore, ...] = ()
 
 
 # --------------------------------------------------------------------------------------
@@ -331,9 +346,66 @@ def load_dataset(name_or_dir: str | Path, *, pairs: int = 16, size: tuple[int, i
 Method = Callable[[EvalPair], 'npt.NDArray[np.float32] | Prediction']
 
 
+# --------------------------------------------------------------------------------------
+# Regions of the ground truth
+
+#: The regions :func:`region_labels` sorts the scored pixels into, in its label order. Each
+#: scored pixel is in exactly one: out of frame (its match lies left of the right image),
+#: occluded (hidden in the right view), and of the pixels visible in both views, those at
+#: depth edges, those on textured surfaces and the rest (flat).
+REGION_NAMES: tuple[str, ...] = ('out of frame', 'occluded', 'depth edges', 'textured', 'flat')
+#: Label of the pixels without valid ground truth.
+NO_REGION = 255
+#: A pixel is hidden in the right view when a pixel this much nearer (px) lands within
+#: half a pixel of it there.
+OCCLUSION_MARGIN_PX = 1.0
+#: Depth edge: the truth varies by more than ``EDGE_STEP_PX`` within the square window.
+EDGE_WINDOW_PX = 9
+EDGE_STEP_PX = 4.0
+#: Textured: the mean absolute horizontal Sobel (3x3) of the grey left image over the same
+#: window exceeds this many 8-bit levels.
+TEXTURE_LEVELS = 8.0
+
+
+def region_labels(left: Image, disparity: npt.ArrayLike) -> npt.NDArray[np.uint8]:
+    """Each pixel's index into :data:`REGION_NAMES` (:data:`NO_REGION` where the ground truth
+    ``disparity`` is unknown), from the left image and the left-view ground truth alone."""
+    gt = np.asarray(disparity, dtype=np.float32)
+    height, width = gt.shape
+    valid = valid_mask(gt)
+    labels = np.full(gt.shape, NO_REGION, dtype=np.uint8)
+    match_x = np.arange(width, dtype=np.float32)[None, :] - np.where(valid, gt, 0.0)
+    out_of_frame = valid & (match_x < 0)
+    target = np.rint(match_x)
+    lands = valid & (target >= 0) & (target < width)
+    # the largest disparity landing on each pixel of the right view, row by row
+    flat_target = (np.arange(height)[:, None] * width
+                   + np.where(lands, target, 0)).astype(np.int64)
+    nearest = np.full(height * width, -np.inf, dtype=np.float32)
+    np.maximum.at(nearest, flat_target[lands], gt[lands])
+    occluded = lands & (nearest[flat_target] > gt + OCCLUSION_MARGIN_PX)
+    window = np.ones((EDGE_WINDOW_PX, EDGE_WINDOW_PX), np.uint8)
+    highest = cv2.dilate(np.where(valid, gt, -1e9).astype(np.float32), window)
+    lowest = cv2.erode(np.where(valid, gt, 1e9).astype(np.float32), window)
+    edges = (highest - lowest) > EDGE_STEP_PX
+    grey = _to_uint8(left).astype(np.float32)
+    if grey.ndim == 3:
+        grey = grey.mean(axis=2)
+    sobel = np.abs(cv2.Sobel(grey, cv2.CV_32F, 1, 0, ksize=3))
+    textured = cv2.blur(sobel, (EDGE_WINDOW_PX, EDGE_WINDOW_PX)) > TEXTURE_LEVELS
+    visible = valid & ~out_of_frame & ~occluded
+    labels[visible] = REGION_NAMES.index('flat')
+    labels[visible & textured & ~edges] = REGION_NAMES.index('textured')
+    labels[visible & edges] = REGION_NAMES.index('depth edges')
+    labels[valid & occluded & ~out_of_frame] = REGION_NAMES.index('occluded')
+    labels[out_of_frame] = REGION_NAMES.index('out of frame')
+    return labels
+
+
 def evaluate(pairs: Sequence[EvalPair], methods: dict[str, Method], *,
              range_edges: Sequence[float] = (),
-             confidence_thresholds: Sequence[float] = ()) -> list[MethodScore]:
+             confidence_thresholds: Sequence[float] = (),
+             regions: bool = False) -> list[MethodScore]:
     """Score every method on the valid ground-truth pixels of all pairs together, and on
     each pair alone (:attr:`MethodScore.pairs`).
 
@@ -341,7 +413,8 @@ def evaluate(pairs: Sequence[EvalPair], methods: dict[str, Method], *,
     truth lies in ``(0, e1]``, ``(e1, e2]``, ... and ``(en, inf)``. ``confidence_thresholds``
     also scores each method that gives a confidence (a :class:`Prediction` with one) on the
     scored pixels whose confidence is at least each threshold: what a confidence threshold
-    keeps, and how good that is.
+    keeps, and how good that is. ``regions`` also scores each method in each region of the
+    ground truth (:func:`region_labels`).
     """
     if not pairs:
         raise InputError('no pairs to evaluate')
@@ -349,6 +422,10 @@ def evaluate(pairs: Sequence[EvalPair], methods: dict[str, Method], *,
     valid = int(valid_mask(gt).sum())
     inside = [(low, high, valid_mask(gt, (gt > low) & (gt <= high)))
               for low, high in range_bounds(range_edges)]
+    in_region: list[tuple[str, npt.NDArray[np.bool_]]] = []
+    if regions:
+        labels = np.concatenate([region_labels(p.left, p.disparity).ravel() for p in pairs])
+        in_region = [(name, labels == index) for index, name in enumerate(REGION_NAMES)]
     scores = []
     for name, method in methods.items():
         preds = []
@@ -392,8 +469,11 @@ def evaluate(pairs: Sequence[EvalPair], methods: dict[str, Method], *,
                 kept.append(ConfidenceScore(float(threshold), count,
                                             100.0 * count / valid if valid else math.nan,
                                             disparity_metrics(pred_all, gt, mask)))
+        by_region = tuple(RegionScore(region, int(mask.sum()),
+                                      disparity_metrics(pred_all, gt, mask))
+                          for region, mask in in_region)
         scores.append(MethodScore(name, metrics, elapsed_ms, valid, tuple(ranges), per_pair,
-                                  tuple(kept)))
+                                  tuple(kept), by_region))
     return scores
 
 
@@ -431,23 +511,38 @@ def ranges_json(ranges: Sequence[RangeScore]) -> list[dict[str, Any]]:
             for r in ranges]
 
 
+def _split_table(scores: Sequence[MethodScore], field: str, *, by: str, needs: str,
+                 label: Callable[[Any], str]) -> str:
+    """A Markdown table of EPE / bad-3 in each part of a split of the scored pixels (the
+    scores' ``field``), with each part's share of them; empty parts show -."""
+    if not scores or not getattr(scores[0], field):
+        raise InputError(f'no scores by {field[:-1]}: evaluate with {needs}')
+    parts: Sequence[RangeScore | RegionScore] = getattr(scores[0], field)
+    total = max(1, sum(p.pixels for p in parts))
+    lines = [f'EPE (px) / bad-3 (%) by {by}', '',
+             '| method | ' + ' | '.join(label(p) for p in parts) + ' |',
+             '|---|' + '---:|' * len(parts),
+             '| share of pixels | ' + ' | '.join(f'{100.0 * p.pixels / total:.1f} %'
+                                                for p in parts) + ' |']
+    for s in scores:
+        cells = [f'{p.metrics["epe"]:.2f} / {p.metrics["bad3"]:.1f}' if p.pixels else '-'
+                 for p in getattr(s, field)]
+        lines.append(f'| {s.method} | ' + ' | '.join(cells) + ' |')
+    return '\n'.join(lines)
+
+
 def format_range_table(scores: Sequence[MethodScore]) -> str:
     """A Markdown table of EPE / bad-3 by ground-truth disparity range (``evaluate`` with
     ``range_edges``), with each range's share of the scored pixels; empty ranges show -."""
-    if not scores or not scores[0].ranges:
-        raise InputError('no scores by range: evaluate with range_edges')
-    ranges = scores[0].ranges
-    total = max(1, sum(r.pixels for r in ranges))
-    lines = ['EPE (px) / bad-3 (%) by ground-truth disparity', '',
-             '| method | ' + ' | '.join(range_label(r.low, r.high) for r in ranges) + ' |',
-             '|---|' + '---:|' * len(ranges),
-             '| share of pixels | ' + ' | '.join(f'{100.0 * r.pixels / total:.1f} %'
-                                                for r in ranges) + ' |']
-    for s in scores:
-        cells = [f'{r.metrics["epe"]:.2f} / {r.metrics["bad3"]:.1f}' if r.pixels else '-'
-                 for r in s.ranges]
-        lines.append(f'| {s.method} | ' + ' | '.join(cells) + ' |')
-    return '\n'.join(lines)
+    return _split_table(scores, 'ranges', by='ground-truth disparity', needs='range_edges',
+                        label=lambda r: range_label(r.low, r.high))
+
+
+def format_region_table(scores: Sequence[MethodScore]) -> str:
+    """A Markdown table of EPE / bad-3 by region of the ground truth (``evaluate`` with
+    ``regions``), with each region's share of the scored pixels; empty regions show -."""
+    return _split_table(scores, 'regions', by='region of the ground truth',
+                        needs='regions=True', label=lambda r: r.name)
 
 
 def comparison_picture(pair: EvalPair, predictions: dict[str, npt.NDArray[np.float32]], *,
@@ -582,6 +677,9 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--ranges', type=parse_ranges, default=(), metavar='PX,PX,...',
                         help='also score each method by ground-truth disparity range, split '
                              'at these values (e.g. 24,48,96: 0-24, 24-48, 48-96, > 96 px)')
+    parser.add_argument('--regions', action='store_true',
+                        help='also score each method by region of the ground truth: out of '
+                             'frame, occluded, depth edges, textured and flat')
     parser.add_argument('--confidence', type=parse_thresholds, default=(), metavar='T,T,...',
                         help='also score the pixels whose confidence is at least each '
                              'threshold (and how many are kept), as confidence_threshold '
@@ -605,6 +703,9 @@ def _score_json(score: MethodScore, *, per_pair: bool = False) -> dict[str, Any]
                            'ms_per_pair': score.ms_per_pair}
     if score.ranges:
         out['ranges'] = ranges_json(score.ranges)
+    if score.regions:
+        out['regions'] = [{'name': r.name, 'pixels': r.pixels, **_finite(r.metrics)}
+                          for r in score.regions]
     if score.confidence:
         out['confidence'] = [{'threshold': c.threshold, 'pixels': c.pixels,
                               'density': c.density if math.isfinite(c.density) else None,
@@ -660,7 +761,8 @@ def run(args: argparse.Namespace) -> int:
         return call
 
     scores = evaluate(pairs, {name: remembered(name, m) for name, m in methods.items()},
-                      range_edges=args.ranges, confidence_thresholds=args.confidence)
+                      range_edges=args.ranges, confidence_thresholds=args.confidence,
+                      regions=args.regions)
     if args.picture is not None:
         picture = comparison_picture(pairs[0], {name.split(' (')[0]: first[name]
                                                 for name in methods})
@@ -675,6 +777,9 @@ def run(args: argparse.Namespace) -> int:
     if args.ranges:
         print()
         print(format_range_table(scores))
+    if args.regions:
+        print()
+        print(format_region_table(scores))
     if args.confidence:
         print()
         print(format_confidence_table(scores))

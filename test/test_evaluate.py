@@ -14,6 +14,8 @@ import pytest
 from acv_core.cli import main as cli_main
 from acv_core.errors import InputError
 from acv_core.evaluate import (
+    NO_REGION,
+    REGION_NAMES,
     EvalPair,
     Prediction,
     comparison_picture,
@@ -22,10 +24,12 @@ from acv_core.evaluate import (
     format_confidence_table,
     format_pair_table,
     format_range_table,
+    format_region_table,
     format_table,
     load_dataset,
     parse_ranges,
     parse_thresholds,
+    region_labels,
     sgbm_disparity,
 )
 from acv_core.io_utils import write_disparity, write_pfm
@@ -183,6 +187,59 @@ def test_evaluate_by_ground_truth_range() -> None:
         format_range_table(plain)
 
 
+def _square_scene() -> EvalPair:
+    """20x60: background at 10 px, a 10x15 square (rows 5-14, columns 30-44) at 20 px, one
+    unknown pixel; the left image is noise in columns 0-19 and grey elsewhere."""
+    gt = np.full((20, 60), 10.0, np.float32)
+    gt[5:15, 30:45] = 20.0
+    gt[19, 59] = 0.0
+    left = np.full((20, 60, 3), 128, np.uint8)
+    left[:, :20] = np.random.default_rng(0).integers(0, 256, (20, 20, 3), dtype=np.uint8)
+    return EvalPair('square', left, left.copy(), gt)
+
+
+def test_region_labels_of_a_square_in_front_of_a_wall() -> None:
+    pair = _square_scene()
+    labels = region_labels(pair.left, pair.disparity)
+    index = {name: REGION_NAMES.index(name) for name in REGION_NAMES}
+    counts = {name: int((labels == index[name]).sum()) for name in REGION_NAMES}
+    # x - 10 < 0: the first 10 columns match left of the right image
+    assert (labels[:, :10] == index['out of frame']).all() and counts['out of frame'] == 200
+    # the wall in the 10 columns left of the square lands where the square does
+    assert (labels[5:15, 20:30] == index['occluded']).all() and counts['occluded'] == 100
+    # within 4 px of the square's outline (rows 1-18, columns 26-48, less its 2x7 core),
+    # less the 40 occluded pixels among them
+    assert counts['depth edges'] == 18 * 23 - 2 * 7 - 40
+    assert (labels[9:11, 34:41] == index['flat']).all()
+    assert (labels[:, 10:20] == index['textured']).all()
+    assert (labels[:19, 50:] == index['flat']).all()
+    assert labels[19, 59] == NO_REGION and (labels != NO_REGION).sum() == 20 * 60 - 1
+    assert sum(counts.values()) == 20 * 60 - 1
+    assert counts['textured'] <= 20 * 15  # columns 10-24 at most: grey beyond the noise
+
+
+def test_evaluate_by_region() -> None:
+    pair = _square_scene()
+    textured = region_labels(pair.left, pair.disparity) == REGION_NAMES.index('textured')
+    scores = evaluate([pair], {'m': lambda p: p.disparity + 5.0 * textured}, regions=True)
+    regions = {r.name: r for r in scores[0].regions}
+    assert list(regions) == list(REGION_NAMES)
+    assert regions['textured'].metrics['bad3'] == 100.0
+    assert regions['textured'].metrics['epe'] == pytest.approx(5.0)
+    for name in ('out of frame', 'occluded', 'depth edges', 'flat'):
+        assert regions[name].metrics['bad3'] == 0.0 and regions[name].metrics['epe'] == 0.0
+    assert sum(r.pixels for r in regions.values()) == scores[0].pixels == 20 * 60 - 1
+    share = 100.0 * regions['occluded'].pixels / scores[0].pixels
+    table = format_region_table(scores)
+    assert ('| method | out of frame | occluded | depth edges | textured | flat |' in table)
+    assert f'| share of pixels | 16.7 % | {share:.1f} % |' in table
+    assert '| m | 0.00 / 0.0 | 0.00 / 0.0 | 0.00 / 0.0 | 5.00 / 100.0 | 0.00 / 0.0 |' in table
+    plain = evaluate([pair], {'m': lambda p: p.disparity})
+    assert plain[0].regions == ()
+    with pytest.raises(InputError, match='regions=True'):
+        format_region_table(plain)
+
+
 def test_evaluate_per_pair() -> None:
     def pair(name: str, gt: list[float]) -> EvalPair:
         image = np.zeros((1, len(gt), 3), np.uint8)
@@ -261,7 +318,7 @@ def test_eval_cli_prints_network_and_sgbm_rows(tmp_path: Path,
                      '--max-disparity', '64', '--weights', str(weights), '--device', 'cpu',
                      '--precision', 'fp32', '--threads', '1', '--json', str(out_json),
                      '--ranges', '8,24', '--picture', str(tmp_path / 'pic' / 'first.png'),
-                     '--per-pair', '--confidence', '0.5,1'])
+                     '--per-pair', '--confidence', '0.5,1', '--regions'])
     assert code == 0
     # left | network, SGBM | ground truth, each 64x128 (no shrinking below 1000 px a row).
     picture = cv2.imread(str(tmp_path / 'pic' / 'first.png'))
@@ -270,6 +327,7 @@ def test_eval_cli_prints_network_and_sgbm_rows(tmp_path: Path,
     assert '| acvnet_fast (test-random) |' in text
     assert '| OpenCV SGBM (3-way, filled) |' in text
     assert '| method | 0-8 px | 8-24 px | > 24 px |' in text
+    assert '| method | out of frame | occluded | depth edges | textured | flat |' in text
     assert ('| pair | scored pixels | acvnet_fast (test-random) | OpenCV SGBM (3-way, filled) |'
             in text)
     scores = json.loads(out_json.read_text())['scores']
@@ -278,6 +336,10 @@ def test_eval_cli_prints_network_and_sgbm_rows(tmp_path: Path,
         assert [(r['low_px'], r['high_px']) for r in ranges] == [(0, 8), (8, 24), (24, None)]
         pixels = [r['pixels'] for r in ranges]
         assert sum(pixels) == int(text.split(' scored pixels')[0].split()[-1]) and min(pixels) > 0
+        assert [r['name'] for r in score['regions']] == ['out of frame', 'occluded',
+                                                         'depth edges', 'textured', 'flat']
+        assert sum(r['pixels'] for r in score['regions']) == sum(pixels)
+        assert min(r['pixels'] for r in score['regions']) > 0
     assert [s['method'] for s in scores] == ['acvnet_fast (test-random)',
                                              'OpenCV SGBM (3-way, filled)']
     for score in scores:  # the pairs' pixels add up, and their bad-3 average the pooled
