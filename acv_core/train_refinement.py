@@ -51,7 +51,6 @@ from torch import Tensor
 
 from acv_core.errors import InputError
 from acv_core.full_refine import (
-    EARLIER_CANDIDATE_COUNTS,
     PROPAGATION_OFFSETS_PX,
     FullResolutionRefinement,
     candidate_count,
@@ -133,16 +132,18 @@ def _given_refinement(weights: str | None) -> dict[str, Tensor]:
         raise InputError(f'{source}: holds no full-resolution refinement to start from '
                          '(--init-refinement)')
     if not is_current_layout(given):
-        if candidate_count(given) not in EARLIER_CANDIDATE_COUNTS:
+        try:
+            upgraded = upgrade_state(given)
+        except ValueError as exc:
             raise InputError(f'{source}: its full-resolution refinement has '
                              f'{candidate_count(given)} candidate disparities, a layout this '
                              f'version neither runs nor continues (it has '
-                             f'{len(PROPAGATION_OFFSETS_PX)})')
+                             f'{len(PROPAGATION_OFFSETS_PX)}): {exc}') from None
         print(f'{source}: its full-resolution refinement is of an earlier layout '
               f'({candidate_count(given)} candidate disparities); starting from it with '
               f'{len(PROPAGATION_OFFSETS_PX)} (acv_core.full_refine.upgrade_state)',
               file=sys.stderr)
-        return upgrade_state(given)
+        return upgraded
     return given
 
 
