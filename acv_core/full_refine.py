@@ -20,11 +20,18 @@ Each candidate's photometric cost (as above, 25 channels) and its difference to 
 across it; a neighbour on the right side of the edge holds the right value, and its cost
 says so. The 27 px ring reaches past the widest smears and across a small object.
 
+Each of the 34 warped views (9 shifts, 25 candidates) is also compared with the left image
+by zero-mean normalised cross-correlation over 7x7 windows of grey (34 channels). The mean
+absolute difference above is thrown off by a gain or an offset between the cameras, and on
+real pairs it is. On the Middlebury pair, the best of -4..4 px around ``d`` (steps of 1/4 px)
+by the difference alone puts 75 % of the textured pixels within 1 px of the truth, the
+network 88 % and the correlation alone 92 %.
+
 A 3x3 convolution to 16 channels, six residual blocks with dilations 1, 2, 4, 8, 16 and 1
 (receptive field about 130 px), then two 3x3 convolutions: one gives a weight for each
 candidate (a softmax), the other a residual ``r``. The output is
 ``relu(sum_k w_k d_k + 4 r)`` px. The residual starts at zero and the weights at 94 % on
-``d`` itself. 41,914 parameters; on a 2-core CPU it takes about 18 % of a 256x512 frame and 25 %
+``d`` itself. 46,810 parameters; on a 2-core CPU it takes about 18 % of a 256x512 frame and 25 %
 of a 384x1248 one (``acv-stereo bench``, stage ``full_refinement``).
 
 It is trained on its own, the network frozen (:mod:`acv_core.train_refinement`): the
@@ -33,9 +40,9 @@ enough to cover a smeared edge, not so far that it learns to guess where the net
 idea; the shipped module's last run used 12, which trades a little EPE for bad-3).
 
 Weights of earlier layouts do not load into this module: the first had no candidates
-(version ``+fullres7000`` and before), the second 17 (rings 3 and 9 px, ``+fullres13500``).
-:func:`upgrade_state` turns either into a starting point for ``acv-stereo train-refinement
---init-refinement``.
+(version ``+fullres7000`` and before), the second 17 (rings 3 and 9 px, ``+fullres13500``),
+the third these 25 without the correlations (``+fullres17000``). :func:`upgrade_state` turns
+any of them into a starting point for ``acv-stereo train-refinement --init-refinement``.
 """
 
 from __future__ import annotations
@@ -48,14 +55,20 @@ from torch import Tensor, nn
 
 __all__ = [
     'COST_SHIFTS_PX',
-    'EARLIER_CANDIDATE_COUNTS',
+    'CORRELATION_VARIANCE_FLOOR',
+    'CORRELATION_WINDOW_PX',
+    'CURRENT_LAYOUT',
+    'EARLIER_LAYOUTS',
     'PROPAGATION_OFFSETS_PX',
     'PROPAGATION_RADII_PX',
     'FullResolutionRefinement',
     'candidate_count',
+    'describe_layout',
     'is_current_layout',
+    'layout_of',
     'upgrade_state',
     'warp_to_left',
+    'window_correlation',
 ]
 
 #: Offsets (px) about the disparity at which the photometric cost is sampled.
@@ -79,12 +92,20 @@ CENTRE_LOGIT = 6.0
 #: that its output hardly moves (each gets about 0.04 % of the weight where the trained module
 #: keeps ``d``), high enough to learn.
 ADDED_CANDIDATE_LOGIT = -2.0
-#: Candidate counts of the earlier layouts :func:`upgrade_state` continues: the first (none)
-#: and the second (rings 3 and 9 px).
-EARLIER_CANDIDATE_COUNTS: tuple[int, ...] = (0, 17)
+#: Side (px) of the windows of the normalised cross-correlation inputs.
+CORRELATION_WINDOW_PX = 7
+#: Added to each window's grey variance (normalised units squared; one grey level is about
+#: 0.017 units, so this is about 0.6 grey levels squared): a flat window correlates near 0.
+CORRELATION_VARIANCE_FLOOR = 1e-4
+#: The earlier layouts :func:`upgrade_state` continues, as (candidate disparities, window
+#: correlations): the first (no candidates), the second (rings 3 and 9 px) and the third
+#: (rings 3, 9 and 27 px, no correlations).
+EARLIER_LAYOUTS: tuple[tuple[int, bool], ...] = ((0, False), (17, False), (25, False))
 _REACH = max(PROPAGATION_RADII_PX)
 #: Input channels before the candidates' (the first layout's all), for :func:`upgrade_state`.
 _FIRST_LAYOUT_INPUTS = 3 + 3 + 3 + 1 + 1 + len(COST_SHIFTS_PX)
+#: Correlation inputs: one per cost shift and one per candidate.
+_CORRELATIONS = len(COST_SHIFTS_PX) + len(PROPAGATION_OFFSETS_PX)
 _SLOPE = 0.2
 
 
@@ -126,9 +147,31 @@ def _candidates(disparity: Tensor) -> Tensor:
                       for dy, dx in PROPAGATION_OFFSETS_PX], dim=1)
 
 
-def _cost(left: Tensor, right: Tensor, disparity: Tensor) -> Tensor:
-    """Mean absolute colour difference of ``left`` and ``right`` warped at ``disparity``."""
-    return (left - warp_to_left(right, disparity)).abs().mean(1, keepdim=True)
+def _box_mean(x: Tensor) -> Tensor:
+    """Mean over the :data:`CORRELATION_WINDOW_PX` square about each pixel, of the pixels
+    inside the image: a row pass and a column pass of depthwise convolutions (faster than
+    pooling on a CPU), divided by how many pixels each window holds."""
+    size, half = CORRELATION_WINDOW_PX, CORRELATION_WINDOW_PX // 2
+
+    def window_sum(y: Tensor) -> Tensor:
+        kernel = y.new_ones(y.shape[1], 1, 1, size)
+        y = F.conv2d(y, kernel, padding=(0, half), groups=y.shape[1])
+        return F.conv2d(y, kernel.transpose(2, 3), padding=(half, 0), groups=y.shape[1])
+
+    return window_sum(x) / window_sum(x.new_ones(1, 1, *x.shape[-2:]))
+
+
+def window_correlation(grey: Tensor, warped: Tensor) -> Tensor:
+    """Zero-mean normalised cross-correlation of ``grey`` (B, 1, H, W) with each channel of
+    ``warped`` (B, K, H, W) over :data:`CORRELATION_WINDOW_PX` square windows: (B, K, H, W)
+    in [-1, 1], 1 where the two agree up to a gain and an offset, near 0 where either window
+    is flat (:data:`CORRELATION_VARIANCE_FLOOR`)."""
+    mean_grey, mean_warped = _box_mean(grey), _box_mean(warped)
+    variance_grey = (_box_mean(grey * grey) - mean_grey * mean_grey).clamp_min(0.0)
+    variance_warped = (_box_mean(warped * warped) - mean_warped * mean_warped).clamp_min(0.0)
+    covariance = _box_mean(grey * warped) - mean_grey * mean_warped
+    return covariance / torch.sqrt((variance_grey + CORRELATION_VARIANCE_FLOOR)
+                                   * (variance_warped + CORRELATION_VARIANCE_FLOOR))
 
 
 class FullResolutionRefinement(nn.Module):
@@ -138,7 +181,7 @@ class FullResolutionRefinement(nn.Module):
     def __init__(self, *, channels: int = CHANNELS,
                  dilations: tuple[int, ...] = DILATIONS) -> None:
         super().__init__()
-        inputs = _FIRST_LAYOUT_INPUTS + 2 * len(PROPAGATION_OFFSETS_PX)
+        inputs = _FIRST_LAYOUT_INPUTS + 2 * len(PROPAGATION_OFFSETS_PX) + _CORRELATIONS
         self.stem = nn.Sequential(
             nn.Conv2d(inputs, channels, 3, padding=1, bias=False),
             nn.BatchNorm2d(channels),
@@ -155,15 +198,20 @@ class FullResolutionRefinement(nn.Module):
         left = left.float()
         right = right.float()
         warped = warp_to_left(right, disparity)
-        costs = [_cost(left, right, disparity + s) for s in COST_SHIFTS_PX]
         candidates = _candidates(disparity)
-        costs += [_cost(left, right, candidates[:, k]) for k in range(candidates.shape[1])]
+        costs, greys = [], []
+        for sampled in [disparity + s for s in COST_SHIFTS_PX] + list(candidates.unbind(1)):
+            warped_k = warp_to_left(right, sampled)
+            costs.append((left - warped_k).abs().mean(1, keepdim=True))
+            greys.append(warped_k.mean(1, keepdim=True))
         cost = F.avg_pool2d(torch.cat(costs, dim=1), 3, stride=1, padding=1,
                             count_include_pad=False)
+        correlation = window_correlation(left.mean(1, keepdim=True), torch.cat(greys, dim=1))
         x = torch.cat((left, warped, left - warped,
                        disparity.unsqueeze(1) / DISPARITY_SCALE_PX,
                        confidence.float().unsqueeze(1), cost,
-                       (candidates - disparity.unsqueeze(1)) / DISPARITY_SCALE_PX), dim=1)
+                       (candidates - disparity.unsqueeze(1)) / DISPARITY_SCALE_PX,
+                       correlation), dim=1)
         features = self.blocks(self.stem(x))
         weights = torch.softmax(self.select(features).float(), dim=1)
         residual = self.residual(features).squeeze(1).float()
@@ -183,14 +231,41 @@ def _init_heads(residual: nn.Conv2d, select: nn.Conv2d) -> None:
 
 def candidate_count(state: Mapping[str, Tensor]) -> int:
     """How many candidate disparities a refinement state dict (keys without
-    ``refine_full.``) weighs: 0 for the first layout, 17 for the second, 25 for this one."""
+    ``refine_full.``) weighs: 0 for the first layout, 17 for the second, 25 since."""
     select = state.get('select.weight')
     return 0 if select is None else int(select.shape[0])
 
 
+def layout_of(state: Mapping[str, Tensor]) -> tuple[int, bool] | None:
+    """A refinement state dict's layout as (candidate disparities, window correlations), as
+    :data:`EARLIER_LAYOUTS`; None when its stem fits neither."""
+    stem = state.get('stem.0.weight')
+    if stem is None or stem.ndim != 4:
+        return None
+    candidates = candidate_count(state)
+    extra = int(stem.shape[1]) - _FIRST_LAYOUT_INPUTS - 2 * candidates
+    if extra == 0:
+        return candidates, False
+    if extra == len(COST_SHIFTS_PX) + candidates:
+        return candidates, True
+    return None
+
+
+def describe_layout(state: Mapping[str, Tensor]) -> str:
+    """The layout of a refinement state dict in words, for messages."""
+    layout = layout_of(state)
+    if layout is None:
+        return f'{candidate_count(state)} candidate disparities, inputs of no known layout'
+    return f'{layout[0]} candidate disparities, {"with" if layout[1] else "no"} window correlations'
+
+
+#: This version's layout in words.
+CURRENT_LAYOUT = f'{len(PROPAGATION_OFFSETS_PX)} candidate disparities, with window correlations'
+
+
 def is_current_layout(state: Mapping[str, Tensor]) -> bool:
     """Whether a refinement state dict is of this module's layout."""
-    return candidate_count(state) == len(PROPAGATION_OFFSETS_PX)
+    return layout_of(state) == (len(PROPAGATION_OFFSETS_PX), True)
 
 
 def upgrade_state(state: Mapping[str, Tensor]) -> dict[str, Tensor]:
@@ -202,16 +277,17 @@ def upgrade_state(state: Mapping[str, Tensor]) -> dict[str, Tensor]:
     :data:`ADDED_CANDIDATE_LOGIT` (from the first layout, which had none: as a new module's,
     94 % on ``d``). The output moves a little towards the new candidates until trained.
     """
-    earlier = candidate_count(state)
+    layout = layout_of(state)
     candidates = len(PROPAGATION_OFFSETS_PX)
     fresh = FullResolutionRefinement().state_dict()
-    stem_given = state.get('stem.0.weight')
-    if (earlier not in EARLIER_CANDIDATE_COUNTS or stem_given is None
-            or stem_given.shape[1] != _FIRST_LAYOUT_INPUTS + 2 * earlier
+    if (layout not in EARLIER_LAYOUTS
             or set(state) | {'select.weight', 'select.bias'} != set(fresh)):
-        counts = ' or '.join(str(n) for n in EARLIER_CANDIDATE_COUNTS)
+        counts = ', '.join(str(n) for n, _ in EARLIER_LAYOUTS[:-1])
         raise ValueError('not a full-resolution refinement state dict of an earlier layout '
-                         f'({counts} candidate disparities)')
+                         f'({counts} or {EARLIER_LAYOUTS[-1][0]} candidate disparities, no '
+                         'window correlations)')
+    earlier = layout[0]
+    stem_given = state['stem.0.weight']
     upgraded = dict(state)
     stem = torch.zeros_like(fresh['stem.0.weight'])
     given_costs = _FIRST_LAYOUT_INPUTS + earlier

@@ -51,9 +51,9 @@ from torch import Tensor
 
 from acv_core.errors import InputError
 from acv_core.full_refine import (
-    PROPAGATION_OFFSETS_PX,
+    CURRENT_LAYOUT,
     FullResolutionRefinement,
-    candidate_count,
+    describe_layout,
     is_current_layout,
     upgrade_state,
 )
@@ -136,12 +136,11 @@ def _given_refinement(weights: str | None) -> dict[str, Tensor]:
             upgraded = upgrade_state(given)
         except ValueError as exc:
             raise InputError(f'{source}: its full-resolution refinement has '
-                             f'{candidate_count(given)} candidate disparities, a layout this '
-                             f'version neither runs nor continues (it has '
-                             f'{len(PROPAGATION_OFFSETS_PX)}): {exc}') from None
+                             f'{describe_layout(given)}, a layout this version neither runs '
+                             f'nor continues (it has {CURRENT_LAYOUT}): {exc}') from None
         print(f'{source}: its full-resolution refinement is of an earlier layout '
-              f'({candidate_count(given)} candidate disparities); starting from it with '
-              f'{len(PROPAGATION_OFFSETS_PX)} (acv_core.full_refine.upgrade_state)',
+              f'({describe_layout(given)}); starting from it with {CURRENT_LAYOUT} '
+              '(acv_core.full_refine.upgrade_state)',
               file=sys.stderr)
         return upgraded
     return given

@@ -399,16 +399,15 @@ def has_full_refinement(state: Mapping[str, Tensor]) -> bool:
 
 def check_full_refinement_layout(state: Mapping[str, Tensor], *, source: str) -> None:
     """Raise :class:`WeightsError` when ``state`` holds a full-resolution refinement of
-    another layout (another number of candidate disparities), which this version cannot
+    another layout (other candidate disparities or inputs), which this version cannot
     run."""
-    from acv_core.full_refine import PROPAGATION_OFFSETS_PX, candidate_count, is_current_layout
+    from acv_core.full_refine import CURRENT_LAYOUT, describe_layout, is_current_layout
 
     given = full_refinement_state(state)
     if given and not is_current_layout(given):
         raise WeightsError(
             f'{source}: its full-resolution refinement is of another layout '
-            f'({candidate_count(given)} candidate disparities, this version has '
-            f'{len(PROPAGATION_OFFSETS_PX)}); continue an earlier one into this one with '
+            f'({describe_layout(given)}; this version has {CURRENT_LAYOUT}); continue an earlier one into this one with '
             'acv-stereo train-refinement --weights FILE --init-refinement, or leave it out '
             '(load_model(..., full_refinement=False))')
 

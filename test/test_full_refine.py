@@ -19,12 +19,17 @@ from acv_core.cli import main as cli_main
 from acv_core.errors import InputError, WeightsError
 from acv_core.full_refine import (
     ADDED_CANDIDATE_LOGIT,
+    CORRELATION_VARIANCE_FLOOR,
+    CORRELATION_WINDOW_PX,
     PROPAGATION_OFFSETS_PX,
     FullResolutionRefinement,
     candidate_count,
+    describe_layout,
     is_current_layout,
+    layout_of,
     upgrade_state,
     warp_to_left,
+    window_correlation,
 )
 from acv_core.models import build_model, run_network
 from acv_core.weights import (
@@ -170,8 +175,9 @@ def test_shipped_weights_hold_a_trained_refinement() -> None:
 def _earlier_layout(module: FullResolutionRefinement, candidates: int
                    ) -> dict[str, torch.Tensor]:
     """``module``'s state as an earlier layout with the first ``candidates`` candidates held
-    it (0: the first layout, no ``select``; 17: the second); columns 0-19 are the inputs
-    before the candidates', then each candidate's cost, then each one's difference to d."""
+    it (0: the first layout, no ``select``; 17: the second; 25: the third), without window
+    correlations; columns 0-19 are the inputs before the candidates', then each candidate's
+    cost, then each one's difference to d."""
     state = {k: v.clone() for k, v in module.state_dict().items()}
     stem = state['stem.0.weight']
     state['stem.0.weight'] = torch.cat(
@@ -214,8 +220,9 @@ def test_first_layout_upgrades_to_a_starting_point_and_is_refused_by_loaders(
 
     path = tmp_path / 'old.safetensors'
     _save_with_refinement(path, old)
-    with pytest.raises(WeightsError, match=r'another layout \(0 candidate disparities, this '
-                       r'version has 25\).*--init-refinement'):
+    with pytest.raises(WeightsError, match=r'another layout \(0 candidate disparities, no '
+                       r'window correlations; this version has 25 candidate disparities, '
+                       r'with window correlations\).*--init-refinement'):
         load_model('acvnet_fast', path)
     network_alone, _ = load_model('acvnet_fast', path, full_refinement=False)
     assert getattr(network_alone, 'refine_full', None) is None
@@ -234,11 +241,11 @@ def test_second_layout_keeps_its_candidates_and_adds_the_27_px_ring(
     assert candidate_count(old) == 17 and not is_current_layout(old)
     upgraded = upgrade_state(old)
     stem, given = upgraded['stem.0.weight'], old['stem.0.weight']
-    assert stem.shape == (16, 70, 3, 3) and given.shape == (16, 54, 3, 3)
+    assert stem.shape == (16, 104, 3, 3) and given.shape == (16, 54, 3, 3)
     assert torch.equal(stem[:, :37], given[:, :37])  # images, d, shift costs, 17 costs
     assert stem[:, 37:45].abs().sum() == 0  # the 27 px ring's costs
     assert torch.equal(stem[:, 45:62], given[:, 37:])  # 17 differences to d
-    assert stem[:, 62:].abs().sum() == 0  # the 27 px ring's differences
+    assert stem[:, 62:].abs().sum() == 0  # the 27 px ring's differences, the correlations
     assert torch.equal(upgraded['select.weight'][:17], old['select.weight'])
     assert upgraded['select.weight'][17:].abs().sum() == 0
     assert torch.equal(upgraded['select.bias'][:17], old['select.bias'])
@@ -270,17 +277,85 @@ def test_second_layout_keeps_its_candidates_and_adds_the_27_px_ring(
     assert all(torch.equal(given_back[k], upgraded[k]) for k in upgraded)
 
 
+def _correlation_by_loops(grey: np.ndarray, warped: np.ndarray, y: int, x: int) -> float:
+    """The normalised cross-correlation of one window, the pixels inside the image."""
+    half = CORRELATION_WINDOW_PX // 2
+    rows = slice(max(y - half, 0), y + half + 1)
+    cols = slice(max(x - half, 0), x + half + 1)
+    a, b = grey[rows, cols].astype(np.float64), warped[rows, cols].astype(np.float64)
+    covariance = ((a - a.mean()) * (b - b.mean())).mean()
+    return float(covariance / math.sqrt((a.var() + CORRELATION_VARIANCE_FLOOR)
+                                        * (b.var() + CORRELATION_VARIANCE_FLOOR)))
+
+
+def test_window_correlation_ignores_gain_and_offset_and_is_near_zero_on_flat_windows() -> None:
+    torch.manual_seed(7)
+    grey = torch.randn(1, 1, 12, 20)
+    flat = torch.full((1, 1, 12, 20), 0.3)
+    warped = torch.cat((2.5 * grey + 0.7, -grey, torch.randn(1, 1, 12, 20), flat), dim=1)
+    out = window_correlation(grey, warped)
+    assert out.shape == (1, 4, 12, 20)
+    assert torch.allclose(out[:, 0], torch.ones(1, 12, 20), atol=1e-3)  # gain and offset
+    assert torch.allclose(out[:, 1], -torch.ones(1, 12, 20), atol=1e-3)
+    assert out[:, 2].abs().mean() < 0.4
+    assert out[:, 3].abs().max() < 1e-3  # nothing to correlate in a flat window
+    g, w = grey[0, 0].numpy(), warped[0, 2].numpy()
+    for y, x in ((0, 0), (5, 9), (11, 19), (2, 17)):  # corners and edges: fewer pixels
+        assert out[0, 2, y, x].item() == pytest.approx(_correlation_by_loops(g, w, y, x),
+                                                       abs=1e-4)
+
+
+def test_third_layout_upgrades_with_its_output_unchanged(tmp_path: Path) -> None:
+    torch.manual_seed(8)
+    module = FullResolutionRefinement().eval()
+    for tensor in (module.stem[0].weight, module.select.weight, module.select.bias,
+                   module.residual.weight):
+        torch.nn.init.normal_(tensor, 0.0, 0.1)
+    old = _earlier_layout(module, 25)
+    assert layout_of(old) == (25, False) and not is_current_layout(old)
+    assert layout_of(module.state_dict()) == (25, True) and is_current_layout(module.state_dict())
+    assert describe_layout(old) == '25 candidate disparities, no window correlations'
+    upgraded = upgrade_state(old)
+    stem = upgraded['stem.0.weight']
+    assert torch.equal(stem[:, :70], old['stem.0.weight'])
+    assert stem[:, 70:].abs().sum() == 0  # 9 shift and 25 candidate correlations
+    assert torch.equal(upgraded['select.weight'], old['select.weight'])
+    assert torch.equal(upgraded['select.bias'], old['select.bias'])
+    # the output is the third layout's: its inputs and weights, the correlations weighed 0
+    module.load_state_dict(upgraded)
+    left, right = torch.randn(1, 3, 24, 40), torch.randn(1, 3, 24, 40)
+    disparity, confidence = torch.rand(1, 24, 40) * 12, torch.rand(1, 24, 40)
+    out = module(left, right, disparity, confidence)
+    module.stem[0].weight.data[:, 70:] = 0.1
+    assert not torch.allclose(module(left, right, disparity, confidence), out)
+    module.load_state_dict(upgraded)
+    assert torch.equal(module(left, right, disparity, confidence), out)
+    path = tmp_path / 'third.safetensors'
+    _save_with_refinement(path, old)
+    with pytest.raises(WeightsError, match=r'another layout \(25 candidate disparities, no '
+                       r'window correlations; this version has 25 candidate disparities, '
+                       r'with window correlations\)'):
+        load_model('acvnet_fast', path)
+    assert torch.equal(tr._given_refinement(str(path))['stem.0.weight'], stem)
+
+
 def test_a_layout_neither_earlier_nor_current_is_refused_in_one_line(tmp_path: Path) -> None:
     state = _earlier_layout(FullResolutionRefinement(), 9)  # d and the 3 px ring only
     path = tmp_path / 'other.safetensors'
     _save_with_refinement(path, state)
-    with pytest.raises(WeightsError, match=r'another layout \(9 candidate disparities, this '
-                       r'version has 25\)'):
+    with pytest.raises(WeightsError, match=r'another layout \(9 candidate disparities, no '
+                       r'window correlations; this version has 25'):
         load_model('acvnet_fast', path)
-    with pytest.raises(InputError, match='9 candidate disparities, a layout this version '
-                       'neither runs nor continues'):
+    with pytest.raises(InputError, match='9 candidate disparities, no window correlations, a '
+                       'layout this version neither runs nor continues'):
         tr._given_refinement(str(path))
-    with pytest.raises(ValueError, match=r'\(0 or 17 candidate disparities\)'):
+    with pytest.raises(ValueError, match=r'\(0, 17 or 25 candidate disparities, no window '
+                       r'correlations\)'):
+        upgrade_state(state)
+    state['stem.0.weight'] = state['stem.0.weight'][:, :30]
+    assert layout_of(state) is None
+    assert describe_layout(state) == '9 candidate disparities, inputs of no known layout'
+    with pytest.raises(ValueError, match='earlier layout'):
         upgrade_state(state)
 
 
