@@ -41,8 +41,9 @@ idea; the shipped module's last run used 12, which trades a little EPE for bad-3
 
 Weights of earlier layouts do not load into this module: the first had no candidates
 (version ``+fullres7000`` and before), the second 17 (rings 3 and 9 px, ``+fullres13500``),
-the third these 25 without the correlations (``+fullres17000``). :func:`upgrade_state` turns
-any of them into a starting point for ``acv-stereo train-refinement --init-refinement``.
+the third these 25 without the correlations (``+fullres17000``, ``+fullres19000``).
+:func:`upgrade_state` turns any of them into a starting point for ``acv-stereo
+train-refinement --init-refinement``.
 """
 
 from __future__ import annotations
@@ -54,9 +55,9 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 __all__ = [
-    'COST_SHIFTS_PX',
     'CORRELATION_VARIANCE_FLOOR',
     'CORRELATION_WINDOW_PX',
+    'COST_SHIFTS_PX',
     'CURRENT_LAYOUT',
     'EARLIER_LAYOUTS',
     'PROPAGATION_OFFSETS_PX',
@@ -147,31 +148,46 @@ def _candidates(disparity: Tensor) -> Tensor:
                       for dy, dx in PROPAGATION_OFFSETS_PX], dim=1)
 
 
-def _box_mean(x: Tensor) -> Tensor:
-    """Mean over the :data:`CORRELATION_WINDOW_PX` square about each pixel, of the pixels
-    inside the image: a row pass and a column pass of depthwise convolutions (faster than
-    pooling on a CPU), divided by how many pixels each window holds."""
+def _window_sum(x: Tensor) -> Tensor:
+    """Sum over the :data:`CORRELATION_WINDOW_PX` square about each pixel, zeros outside the
+    image: shifted slices added along the rows, then along the columns (on a CPU faster than
+    pooling or depthwise convolutions, and as exact)."""
     size, half = CORRELATION_WINDOW_PX, CORRELATION_WINDOW_PX // 2
-
-    def window_sum(y: Tensor) -> Tensor:
-        kernel = y.new_ones(y.shape[1], 1, 1, size)
-        y = F.conv2d(y, kernel, padding=(0, half), groups=y.shape[1])
-        return F.conv2d(y, kernel.transpose(2, 3), padding=(half, 0), groups=y.shape[1])
-
-    return window_sum(x) / window_sum(x.new_ones(1, 1, *x.shape[-2:]))
+    height, width = x.shape[-2:]
+    padded = F.pad(x, (half, half))
+    rows = padded[..., :width].clone()
+    for shift in range(1, size):
+        rows += padded[..., shift:shift + width]
+    padded = F.pad(rows, (0, 0, half, half))
+    total = padded[..., :height, :].clone()
+    for shift in range(1, size):
+        total += padded[..., shift:shift + height, :]
+    return total
 
 
 def window_correlation(grey: Tensor, warped: Tensor) -> Tensor:
     """Zero-mean normalised cross-correlation of ``grey`` (B, 1, H, W) with each channel of
-    ``warped`` (B, K, H, W) over :data:`CORRELATION_WINDOW_PX` square windows: (B, K, H, W)
-    in [-1, 1], 1 where the two agree up to a gain and an offset, near 0 where either window
-    is flat (:data:`CORRELATION_VARIANCE_FLOOR`)."""
-    mean_grey, mean_warped = _box_mean(grey), _box_mean(warped)
-    variance_grey = (_box_mean(grey * grey) - mean_grey * mean_grey).clamp_min(0.0)
-    variance_warped = (_box_mean(warped * warped) - mean_warped * mean_warped).clamp_min(0.0)
-    covariance = _box_mean(grey * warped) - mean_grey * mean_warped
-    return covariance / torch.sqrt((variance_grey + CORRELATION_VARIANCE_FLOOR)
-                                   * (variance_warped + CORRELATION_VARIANCE_FLOOR))
+    ``warped`` (B, K, H, W) over :data:`CORRELATION_WINDOW_PX` square windows (of the pixels
+    inside the image): (B, K, H, W) in [-1, 1], 1 where the two agree up to a gain and an
+    offset, near 0 where either window is flat (:data:`CORRELATION_VARIANCE_FLOOR`)."""
+    return _correlate(_grey_windows(grey), grey, warped)
+
+
+def _grey_windows(grey: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """What :func:`_correlate` needs of the left grey image, computed once a frame: 1 / the
+    pixels in each window, each window's mean, and its variance plus the floor."""
+    inverse_count = 1.0 / _window_sum(grey.new_ones(1, 1, *grey.shape[-2:]))
+    mean = _window_sum(grey) * inverse_count
+    variance = (_window_sum(grey * grey) * inverse_count - mean * mean).clamp_min(0.0)
+    return inverse_count, mean, variance + CORRELATION_VARIANCE_FLOOR
+
+
+def _correlate(windows: tuple[Tensor, Tensor, Tensor], grey: Tensor, warped: Tensor) -> Tensor:
+    inverse_count, mean_grey, spread_grey = windows
+    mean = _window_sum(warped) * inverse_count
+    variance = (_window_sum(warped * warped) * inverse_count - mean * mean).clamp_min(0.0)
+    covariance = _window_sum(grey * warped) * inverse_count - mean_grey * mean
+    return covariance * torch.rsqrt(spread_grey * (variance + CORRELATION_VARIANCE_FLOOR))
 
 
 class FullResolutionRefinement(nn.Module):
@@ -199,14 +215,17 @@ class FullResolutionRefinement(nn.Module):
         right = right.float()
         warped = warp_to_left(right, disparity)
         candidates = _candidates(disparity)
-        costs, greys = [], []
+        grey = left.mean(1, keepdim=True)
+        windows = _grey_windows(grey)
+        costs, correlations = [], []
+        # one warped view at a time: its correlation's temporaries stay in the CPU's cache
         for sampled in [disparity + s for s in COST_SHIFTS_PX] + list(candidates.unbind(1)):
             warped_k = warp_to_left(right, sampled)
             costs.append((left - warped_k).abs().mean(1, keepdim=True))
-            greys.append(warped_k.mean(1, keepdim=True))
+            correlations.append(_correlate(windows, grey, warped_k.mean(1, keepdim=True)))
         cost = F.avg_pool2d(torch.cat(costs, dim=1), 3, stride=1, padding=1,
                             count_include_pad=False)
-        correlation = window_correlation(left.mean(1, keepdim=True), torch.cat(greys, dim=1))
+        correlation = torch.cat(correlations, dim=1)
         x = torch.cat((left, warped, left - warped,
                        disparity.unsqueeze(1) / DISPARITY_SCALE_PX,
                        confidence.float().unsqueeze(1), cost,
@@ -256,7 +275,8 @@ def describe_layout(state: Mapping[str, Tensor]) -> str:
     layout = layout_of(state)
     if layout is None:
         return f'{candidate_count(state)} candidate disparities, inputs of no known layout'
-    return f'{layout[0]} candidate disparities, {"with" if layout[1] else "no"} window correlations'
+    correlations = 'with' if layout[1] else 'no'
+    return f'{layout[0]} candidate disparities, {correlations} window correlations'
 
 
 #: This version's layout in words.

@@ -407,9 +407,9 @@ def check_full_refinement_layout(state: Mapping[str, Tensor], *, source: str) ->
     if given and not is_current_layout(given):
         raise WeightsError(
             f'{source}: its full-resolution refinement is of another layout '
-            f'({describe_layout(given)}; this version has {CURRENT_LAYOUT}); continue an earlier one into this one with '
-            'acv-stereo train-refinement --weights FILE --init-refinement, or leave it out '
-            '(load_model(..., full_refinement=False))')
+            f'({describe_layout(given)}; this version has {CURRENT_LAYOUT}); continue an '
+            'earlier one into this one with acv-stereo train-refinement --weights FILE '
+            '--init-refinement, or leave it out (load_model(..., full_refinement=False))')
 
 
 def full_refinement_state(state: Mapping[str, Tensor]) -> dict[str, Tensor]:

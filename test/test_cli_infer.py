@@ -305,4 +305,4 @@ def test_info_counts_a_shipped_refinement(capsys: pytest.CaptureFixture[str]) ->
     fast = json.loads(capsys.readouterr().out)['variants']['acvnet_fast']
     assert fast['full_refinement_parameters'] == count_parameters(FullResolutionRefinement())
     assert main(['info']) == 0
-    assert 'with the full-resolution refinement: 41,914 parameters more' in capsys.readouterr().out
+    assert 'with the full-resolution refinement: 46,810 parameters more' in capsys.readouterr().out
