@@ -31,7 +31,7 @@ A 3x3 convolution to 16 channels, six residual blocks with dilations 1, 2, 4, 8,
 (receptive field about 130 px), then two 3x3 convolutions: one gives a weight for each
 candidate (a softmax), the other a residual ``r``. The output is
 ``relu(sum_k w_k d_k + 4 r)`` px. The residual starts at zero and the weights at 94 % on
-``d`` itself. 46,810 parameters; on a 2-core CPU it takes about 18 % of a 256x512 frame and 25 %
+``d`` itself. 46,810 parameters; on a 2-core CPU it takes about 25 % of a 256x512 frame and 26 %
 of a 384x1248 one (``acv-stereo bench``, stage ``full_refinement``).
 
 It is trained on its own, the network frozen (:mod:`acv_core.train_refinement`): the
@@ -293,9 +293,10 @@ def upgrade_state(state: Mapping[str, Tensor]) -> dict[str, Tensor]:
 
     The earlier layout's candidates are the first of this one's, in the same order; the stem
     keeps their input columns (moved to where this layout has them), and the new candidates'
-    columns start at zero. ``select`` keeps its rows; a new row starts at zero weight and
-    :data:`ADDED_CANDIDATE_LOGIT` (from the first layout, which had none: as a new module's,
-    94 % on ``d``). The output moves a little towards the new candidates until trained.
+    columns and the correlations' (the last 34) start at zero. ``select`` keeps its rows; a new
+    row starts at zero weight and :data:`ADDED_CANDIDATE_LOGIT` (from the first layout, which
+    had none: as a new module's, 94 % on ``d``). The output moves a little towards the new
+    candidates until trained.
     """
     layout = layout_of(state)
     candidates = len(PROPAGATION_OFFSETS_PX)
