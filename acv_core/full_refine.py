@@ -217,12 +217,25 @@ class FullResolutionRefinement(nn.Module):
         candidates = _candidates(disparity)
         grey = left.mean(1, keepdim=True)
         windows = _grey_windows(grey)
+
+        def compare(view: Tensor) -> tuple[Tensor, Tensor]:
+            return ((left - view).abs().mean(1, keepdim=True),
+                    _correlate(windows, grey, view.mean(1, keepdim=True)))
+
+        at_d = compare(warped)
+        # the disparities compared: the shifts about d, then the candidates; None is d itself
+        # (the 0 px shift and the first candidate), compared once
+        samples: list[Tensor | None] = [None if s == 0 else disparity + s
+                                        for s in COST_SHIFTS_PX]
+        samples += [None if offset == (0, 0) else candidates[:, k]
+                    for k, offset in enumerate(PROPAGATION_OFFSETS_PX)]
         costs, correlations = [], []
         # one warped view at a time: its correlation's temporaries stay in the CPU's cache
-        for sampled in [disparity + s for s in COST_SHIFTS_PX] + list(candidates.unbind(1)):
-            warped_k = warp_to_left(right, sampled)
-            costs.append((left - warped_k).abs().mean(1, keepdim=True))
-            correlations.append(_correlate(windows, grey, warped_k.mean(1, keepdim=True)))
+        for sampled in samples:
+            cost_k, correlation_k = (at_d if sampled is None
+                                     else compare(warp_to_left(right, sampled)))
+            costs.append(cost_k)
+            correlations.append(correlation_k)
         cost = F.avg_pool2d(torch.cat(costs, dim=1), 3, stride=1, padding=1,
                             count_include_pad=False)
         correlation = torch.cat(correlations, dim=1)
