@@ -200,6 +200,17 @@ def _save_with_refinement(path: Path, refinement: dict[str, torch.Tensor]) -> No
                                               training_data='test', version='t+fullres10'))
 
 
+def _refused_by_load_model(tmp_path: Path, refinement: dict[str, torch.Tensor],
+                           match: str) -> Path:
+    """Weights holding ``refinement``: ``load_model`` refuses them with a WeightsError
+    matching ``match``. Returns their path."""
+    path = tmp_path / 'refinement.safetensors'
+    _save_with_refinement(path, refinement)
+    with pytest.raises(WeightsError, match=match):
+        load_model('acvnet_fast', path)
+    return path
+
+
 def test_first_layout_upgrades_to_a_starting_point_and_is_refused_by_loaders(
         tmp_path: Path) -> None:
     torch.manual_seed(4)
@@ -220,12 +231,10 @@ def test_first_layout_upgrades_to_a_starting_point_and_is_refused_by_loaders(
     with pytest.raises(ValueError, match='earlier layout'):
         upgrade_state({k: v for k, v in old.items() if k != 'residual.bias'})
 
-    path = tmp_path / 'old.safetensors'
-    _save_with_refinement(path, old)
-    with pytest.raises(WeightsError, match=r'another layout \(0 candidate disparities, no '
-                       r'window correlations; this version has 25 candidate disparities, '
-                       r'with window correlations\).*--init-refinement'):
-        load_model('acvnet_fast', path)
+    path = _refused_by_load_model(
+        tmp_path, old, r'another layout \(0 candidate disparities, no '
+        r'window correlations; this version has 25 candidate disparities, '
+        r'with window correlations\).*--init-refinement')
     network_alone, _ = load_model('acvnet_fast', path, full_refinement=False)
     assert getattr(network_alone, 'refine_full', None) is None
     # train-refinement --init-refinement starts from the upgraded state
@@ -269,10 +278,8 @@ def test_second_layout_keeps_its_candidates_and_adds_the_27_px_ring(
     assert (out - without_ring).abs().max() <= ring_share * 20 + 1e-4
     assert not torch.allclose(out, without_ring)
 
-    path = tmp_path / 'second.safetensors'
-    _save_with_refinement(path, old)
-    with pytest.raises(WeightsError, match=r'another layout \(17 candidate disparities'):
-        load_model('acvnet_fast', path)
+    path = _refused_by_load_model(
+        tmp_path, old, r'another layout \(17 candidate disparities')
     given_back = tr._given_refinement(str(path))
     assert '17 candidate disparities' in capsys.readouterr().err
     assert given_back.keys() == upgraded.keys()
@@ -332,22 +339,18 @@ def test_third_layout_upgrades_with_its_output_unchanged(tmp_path: Path) -> None
     assert not torch.allclose(module(left, right, disparity, confidence), out)
     module.load_state_dict(upgraded)
     assert torch.equal(module(left, right, disparity, confidence), out)
-    path = tmp_path / 'third.safetensors'
-    _save_with_refinement(path, old)
-    with pytest.raises(WeightsError, match=r'another layout \(25 candidate disparities, no '
-                       r'window correlations; this version has 25 candidate disparities, '
-                       r'with window correlations\)'):
-        load_model('acvnet_fast', path)
+    path = _refused_by_load_model(
+        tmp_path, old, r'another layout \(25 candidate disparities, no '
+        r'window correlations; this version has 25 candidate disparities, '
+        r'with window correlations\)')
     assert torch.equal(tr._given_refinement(str(path))['stem.0.weight'], stem)
 
 
 def test_a_layout_neither_earlier_nor_current_is_refused_in_one_line(tmp_path: Path) -> None:
     state = _earlier_layout(FullResolutionRefinement(), 9)  # d and the 3 px ring only
-    path = tmp_path / 'other.safetensors'
-    _save_with_refinement(path, state)
-    with pytest.raises(WeightsError, match=r'another layout \(9 candidate disparities, no '
-                       r'window correlations; this version has 25'):
-        load_model('acvnet_fast', path)
+    path = _refused_by_load_model(
+        tmp_path, state, r'another layout \(9 candidate disparities, no '
+        r'window correlations; this version has 25')
     with pytest.raises(InputError, match='9 candidate disparities, no window correlations, a '
                        'layout this version neither runs nor continues'):
         tr._given_refinement(str(path))
