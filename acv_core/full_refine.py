@@ -25,7 +25,7 @@ by zero-mean normalised cross-correlation over 7x7 windows of grey (34 channels)
 absolute difference above is thrown off by a gain or an offset between the cameras, and on
 real pairs it is. On the Middlebury pair, the best of -4..4 px around ``d`` (steps of 1/4 px)
 by the difference alone puts 75 % of the textured pixels within 1 px of the truth, the
-network 88 % and the correlation alone 92 %.
+network 88 %, and a 5x5 or 9x9 correlation alone 91-92 % (7x7 lies between them).
 
 A 3x3 convolution to 16 channels, six residual blocks with dilations 1, 2, 4, 8, 16 and 1
 (receptive field about 130 px), then two 3x3 convolutions: one gives a weight for each
