@@ -283,17 +283,22 @@ def layout_of(state: Mapping[str, Tensor]) -> tuple[int, bool] | None:
     return None
 
 
+def _layout_words(candidates: int, correlations: bool) -> str:
+    """A layout, as (candidate disparities, window correlations), in words."""
+    return (f'{candidates} candidate disparities, {"with" if correlations else "no"} '
+            'window correlations')
+
+
 def describe_layout(state: Mapping[str, Tensor]) -> str:
     """The layout of a refinement state dict in words, for messages."""
     layout = layout_of(state)
     if layout is None:
         return f'{candidate_count(state)} candidate disparities, inputs of no known layout'
-    correlations = 'with' if layout[1] else 'no'
-    return f'{layout[0]} candidate disparities, {correlations} window correlations'
+    return _layout_words(*layout)
 
 
 #: This version's layout in words.
-CURRENT_LAYOUT = f'{len(PROPAGATION_OFFSETS_PX)} candidate disparities, with window correlations'
+CURRENT_LAYOUT = _layout_words(len(PROPAGATION_OFFSETS_PX), True)
 
 
 def is_current_layout(state: Mapping[str, Tensor]) -> bool:
