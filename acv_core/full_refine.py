@@ -297,13 +297,14 @@ def describe_layout(state: Mapping[str, Tensor]) -> str:
     return _layout_words(*layout)
 
 
-#: This version's layout in words.
-CURRENT_LAYOUT = _layout_words(len(PROPAGATION_OFFSETS_PX), True)
+#: This version's layout, as :data:`EARLIER_LAYOUTS`, and in words.
+_LAYOUT = (len(PROPAGATION_OFFSETS_PX), True)
+CURRENT_LAYOUT = _layout_words(*_LAYOUT)
 
 
 def is_current_layout(state: Mapping[str, Tensor]) -> bool:
     """Whether a refinement state dict is of this module's layout."""
-    return layout_of(state) == (len(PROPAGATION_OFFSETS_PX), True)
+    return layout_of(state) == _LAYOUT
 
 
 def upgrade_state(state: Mapping[str, Tensor]) -> dict[str, Tensor]:
