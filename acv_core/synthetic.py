@@ -25,6 +25,8 @@ fixes the pair.
 :meth:`SceneConfig.validation` differ on purpose (other photographs, object counts, sizes,
 texture mix and photometrics), and :func:`validation_set` uses seeds that training never
 draws (:func:`training_seed` stays below :data:`VALIDATION_SEED_BASE`).
+:meth:`SceneConfig.photographic` is a training distribution whose good matches are as
+trustworthy as a photograph's (mostly photograph crops, milder camera differences).
 """
 
 from __future__ import annotations
@@ -39,6 +41,7 @@ from numpy.typing import NDArray
 
 from acv_core.errors import InputError
 from acv_core.textures import (
+    PHOTOGRAPHIC_PHOTOS,
     TEXTURE_KINDS,
     TRAINING_PHOTOS,
     VALIDATION_PHOTOS,
@@ -132,6 +135,27 @@ class SceneConfig:
     def training(cls) -> SceneConfig:
         """The distribution used for training."""
         return cls()
+
+    @classmethod
+    def photographic(cls) -> SceneConfig:
+        """Training scenes that match like photographs: mostly crops of the richer training
+        photographs, few stripes, repetitive patterns or textureless patches, and two cameras
+        that differ less. Where the generator's hardest textures teach that a good match
+        means little, these teach where it means much (``acv-stereo train-refinement
+        --photographic-scenes``)."""
+        return replace(
+            cls(),
+            texture_weights=(0.8, 0.12, 0.02, 0.03, 0.03),
+            highlight_probability=0.08,
+            photos=PHOTOGRAPHIC_PHOTOS,
+            view_gain=0.02,
+            channel_gain=0.008,
+            view_gamma=0.015,
+            view_vignetting=0.03,
+            blur_sigma_px=(0.0, 0.8),
+            view_blur_px=0.1,
+            noise_std=(0.0, 0.01),
+        )
 
     @classmethod
     def validation(cls) -> SceneConfig:

@@ -27,6 +27,7 @@ from acv_core.errors import InputError
 from acv_core.io_utils import read_image
 
 __all__ = [
+    'PHOTOGRAPHIC_PHOTOS',
     'TEXTURE_KINDS',
     'TRAINING_PHOTOS',
     'VALIDATION_PHOTOS',
@@ -50,6 +51,11 @@ TEXTURE_KINDS: tuple[str, ...] = ('natural', 'noise', 'stripes', 'pattern', 'fla
 TRAINING_PHOTOS: tuple[str, ...] = (
     'astronaut', 'brick', 'camera', 'cell', 'coffee', 'coins', 'color', 'grass', 'gravel',
     'hubble_deep_field', 'ihc', 'moon', 'page', 'retina', 'text',
+)
+#: The training photographs with texture almost everywhere (no mostly dark, smooth, printed or
+#: flat-patch ones): the textures of :meth:`acv_core.synthetic.SceneConfig.photographic`.
+PHOTOGRAPHIC_PHOTOS: tuple[str, ...] = (
+    'astronaut', 'brick', 'camera', 'coffee', 'coins', 'grass', 'gravel', 'ihc', 'retina',
 )
 #: Photographs held out for the validation scenes (never seen in training).
 VALIDATION_PHOTOS: tuple[str, ...] = ('chelsea', 'rocket', 'clock_motion')

@@ -9,7 +9,10 @@ output, which does not change while it trains, so the network runs once per scen
    below the network's maximum) go through the network at its maximum disparity, and the
    images, the disparity (float16), the confidence (uint8) and the truth (float16) are kept in
    ``cache/scenes_NNNNN.npz`` shards of the run directory, 50 scenes each (72 MB). A stopped run
-   keeps its finished shards. The 16 synthetic-val pairs are cached the same way.
+   keeps its finished shards. ``--photographic-scenes`` more scenes of
+   ``SceneConfig.photographic()`` (seeds ``training_seed(--scene-seed, 2**31 + i)``) go to
+   ``cache/photographic_NNNNN.npz`` and join the training scenes. The 16 synthetic-val pairs
+   are cached the same way.
 2. *Training.* Random ``--crop`` crops of ``--batch-size`` cached scenes, flipped
    upside down (both views; a rectified pair stays one) with probability 1/2, both views'
    contrast scaled by a factor in [0.8, 1.2] and the right one's by another in [0.9, 1.1].
@@ -72,6 +75,7 @@ __all__ = [
 ]
 
 SHARD_SCENES = 50
+PHOTOGRAPHIC_INDEX_BASE = 2**31  # photographic scene i has training_seed(seed, base + i)
 SCENE_SIZE = (256, 512)
 VAL_NAME = 'validation.npz'
 _FIELDS = ('left', 'right', 'd', 'c', 'g')
@@ -84,6 +88,7 @@ class RefinementConfig:
     run_dir: str
     weights: str | None = None
     scenes: int = 800
+    photographic_scenes: int = 0
     scene_seed: int = 777
     steps: int = 4000
     batch_size: int = 4
@@ -99,6 +104,9 @@ class RefinementConfig:
     def validate(self) -> None:
         if self.scenes < 1 or self.steps < 1 or self.batch_size < 1 or self.val_pairs < 1:
             raise InputError('--scenes, --steps, --batch-size and --val-pairs must be >= 1')
+        if self.photographic_scenes < 0:
+            raise InputError(f'--photographic-scenes must be >= 0, got '
+                             f'{self.photographic_scenes}')
         if not (0 < self.crop[0] <= SCENE_SIZE[0] and 0 < self.crop[1] <= SCENE_SIZE[1]):
             raise InputError(f'--crop must fit in {SCENE_SIZE[0]}x{SCENE_SIZE[1]}, got '
                              f'{self.crop[0]}x{self.crop[1]}')
@@ -170,34 +178,53 @@ def _network_outputs(model: torch.nn.Module, pairs: Iterator[Any]) -> dict[str, 
     return {k: np.stack(v) for k, v in out.items()}
 
 
+def _shard_sets(cfg: RefinementConfig) -> list[tuple[str, Any, int, int]]:
+    """(shard file prefix, scene distribution, scene count, first seed index) of each kind of
+    training scene."""
+    from acv_core.synthetic import SceneConfig
+
+    sets = [('scenes', SceneConfig.training(), cfg.scenes, 0)]
+    if cfg.photographic_scenes:
+        sets.append(('photographic', SceneConfig.photographic(), cfg.photographic_scenes,
+                     PHOTOGRAPHIC_INDEX_BASE))
+    return sets
+
+
+def _shard_paths(cache: Path, prefix: str, count: int) -> list[Path]:
+    return [cache / f'{prefix}_{s:05d}.npz' for s in range(math.ceil(count / SHARD_SCENES))]
+
+
 def cache_scenes(cfg: RefinementConfig, model: torch.nn.Module, *, quiet: bool = False) -> None:
     """Write the missing scene shards and the validation cache (module docstring, 1)."""
     from tqdm import tqdm
 
-    from acv_core.synthetic import SceneConfig, generate_pair, training_seed, validation_set
+    from acv_core.synthetic import generate_pair, training_seed, validation_set
 
     cache = Path(cfg.run_dir) / 'cache'
     cache.mkdir(parents=True, exist_ok=True)
     max_disp = float(getattr(model, 'max_disparity_px', 192))
-    scene_cfg = SceneConfig.training()
-    shards = math.ceil(cfg.scenes / SHARD_SCENES)
-    missing = [s for s in range(shards) if not (cache / f'scenes_{s:05d}.npz').is_file()]
-    with tqdm(total=cfg.scenes, initial=(shards - len(missing)) * SHARD_SCENES, unit='scene',
-              disable=quiet, desc='scenes') as progress:
-        for shard in missing:
-            first, last = shard * SHARD_SCENES, min(cfg.scenes, (shard + 1) * SHARD_SCENES)
+    for prefix, scene_cfg, count, base in _shard_sets(cfg):
+        paths = _shard_paths(cache, prefix, count)
+        missing = [s for s, path in enumerate(paths) if not path.is_file()]
+        done = sum(min(SHARD_SCENES, count - s * SHARD_SCENES)
+                   for s in range(len(paths)) if s not in missing)
+        with tqdm(total=count, initial=done, unit='scene', disable=quiet,
+                  desc=prefix) as progress:
+            for shard in missing:
+                first, last = shard * SHARD_SCENES, min(count, (shard + 1) * SHARD_SCENES)
 
-            def pairs(first: int = first, last: int = last) -> Iterator[Any]:
-                for i in range(first, last):
-                    yield generate_pair(training_seed(cfg.scene_seed, i), height=SCENE_SIZE[0],
-                                        width=SCENE_SIZE[1], max_disparity_px=max_disp,
-                                        config=scene_cfg)
-                    progress.update(1)
+                def pairs(first: int = first, last: int = last, scene_cfg: Any = scene_cfg,
+                          base: int = base) -> Iterator[Any]:
+                    for i in range(first, last):
+                        yield generate_pair(training_seed(cfg.scene_seed, base + i),
+                                            height=SCENE_SIZE[0], width=SCENE_SIZE[1],
+                                            max_disparity_px=max_disp, config=scene_cfg)
+                        progress.update(1)
 
-            arrays = _network_outputs(model, pairs())
-            tmp = cache / f'scenes_{shard:05d}.tmp.npz'
-            np.savez(tmp, **cast(dict[str, Any], arrays))
-            tmp.replace(cache / f'scenes_{shard:05d}.npz')
+                arrays = _network_outputs(model, pairs())
+                tmp = cache / f'{prefix}_{shard:05d}.tmp.npz'
+                np.savez(tmp, **cast(dict[str, Any], arrays))
+                tmp.replace(paths[shard])
     val_file = cache / VAL_NAME
     if not val_file.is_file():
         arrays = _network_outputs(model, iter(validation_set(cfg.val_pairs)))
@@ -209,13 +236,16 @@ def cache_scenes(cfg: RefinementConfig, model: torch.nn.Module, *, quiet: bool =
 def _load_cache(cfg: RefinementConfig) -> tuple[dict[str, npt.NDArray[Any]],
                                                 dict[str, npt.NDArray[Any]]]:
     cache = Path(cfg.run_dir) / 'cache'
-    shards = [cache / f'scenes_{s:05d}.npz' for s in range(math.ceil(cfg.scenes / SHARD_SCENES))]
     parts: dict[str, list[npt.NDArray[Any]]] = {k: [] for k in _FIELDS}
-    for shard in shards:
-        with np.load(shard) as archive:
-            for k in _FIELDS:
-                parts[k].append(archive[k])
-    scenes = {k: np.concatenate(v)[:cfg.scenes] for k, v in parts.items()}
+    for prefix, _, count, _ in _shard_sets(cfg):
+        kind: dict[str, list[npt.NDArray[Any]]] = {k: [] for k in _FIELDS}
+        for shard in _shard_paths(cache, prefix, count):
+            with np.load(shard) as archive:
+                for k in _FIELDS:
+                    kind[k].append(archive[k])
+        for k in _FIELDS:
+            parts[k].append(np.concatenate(kind[k])[:count])
+    scenes = {k: np.concatenate(v) for k, v in parts.items()}
     with np.load(cache / VAL_NAME) as archive:
         val = {k: archive[k][:cfg.val_pairs] for k in _FIELDS}
     return scenes, val
@@ -420,6 +450,10 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--scenes', type=int, default=d.scenes,
                         help='training scenes, each run through the network once '
                              '(default: %(default)s)')
+    parser.add_argument('--photographic-scenes', type=int, default=d.photographic_scenes,
+                        metavar='N',
+                        help='N more training scenes that match like photographs '
+                             '(SceneConfig.photographic; default: %(default)s)')
     parser.add_argument('--scene-seed', type=int, default=d.scene_seed,
                         help='seed of the training scenes (default: %(default)s)')
     parser.add_argument('--steps', type=int, default=d.steps, help='optimizer steps')
@@ -454,7 +488,8 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f'--out: expected a .safetensors file, got {args.out}')
     cfg = RefinementConfig(
         run_dir=str(args.run_dir), weights=args.weights, scenes=args.scenes,
-        scene_seed=args.scene_seed, steps=args.steps, batch_size=args.batch_size,
+        photographic_scenes=args.photographic_scenes, scene_seed=args.scene_seed,
+        steps=args.steps, batch_size=args.batch_size,
         crop=tuple(args.crop), lr=args.lr, span_px=args.span, seed=args.seed,
         validate_every=args.validate_every, val_pairs=args.val_pairs,
         checkpoint_minutes=args.checkpoint_minutes, init_refinement=args.init_refinement)

@@ -377,7 +377,7 @@ def cached_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
     run_dir = tmp_path_factory.mktemp('refine') / 'run'
     model = tr.load_network(None)
     assert getattr(model, 'refine_full', None) is None  # the shipped one's is left out
-    tr.cache_scenes(_cfg(run_dir), model, quiet=True)
+    tr.cache_scenes(_cfg(run_dir, photographic_scenes=1), model, quiet=True)
     return run_dir
 
 
@@ -394,6 +394,26 @@ def test_cache_holds_the_networks_output(cached_run: Path) -> None:
     assert np.array_equal(g[1], pair.disparity.astype(np.float16).astype(np.float32))
     assert 0 < float(np.abs(d - g).mean()) < 40  # a network's estimate, not the truth
     assert (cache / 'validation.npz').is_file()
+
+
+def test_photographic_scenes_have_their_own_shards_and_join_the_training_scenes(
+        cached_run: Path) -> None:
+    from acv_core.synthetic import SceneConfig, generate_pair, training_seed
+
+    with np.load(cached_run / 'cache' / 'photographic_00000.npz') as archive:
+        assert archive['g'].shape == (1, 256, 512)
+        truth = archive['g'][0]
+    pair = generate_pair(training_seed(777, tr.PHOTOGRAPHIC_INDEX_BASE), height=256, width=512,
+                         max_disparity_px=192.0, config=SceneConfig.photographic())
+    assert np.array_equal(truth, pair.disparity.astype(np.float16))
+    scenes, _ = tr._load_cache(_cfg(cached_run, photographic_scenes=1))
+    assert scenes['g'].shape == (3, 256, 512)
+    assert np.array_equal(scenes['g'][2], truth)
+    alone, _ = tr._load_cache(_cfg(cached_run))
+    assert alone['g'].shape == (2, 256, 512)
+    assert np.array_equal(alone['g'], scenes['g'][:2])
+    with pytest.raises(InputError, match='--photographic-scenes must be >= 0'):
+        _cfg(cached_run, photographic_scenes=-1).validate()
 
 
 def test_batches_are_seeded_crops() -> None:

@@ -17,7 +17,7 @@ from acv_core.synthetic import (
     training_seed,
     validation_set,
 )
-from acv_core.textures import TEXTURE_KINDS, render_texture
+from acv_core.textures import TEXTURE_KINDS, load_photos, render_texture
 
 H, W, MAX_D = 96, 160, 48.0
 
@@ -105,6 +105,20 @@ def test_validation_set_is_fixed_and_disjoint_from_training_seeds() -> None:
     assert len(set(seeds)) == len(seeds)
     assert SceneConfig.validation() != SceneConfig.training()
     assert set(SceneConfig.validation().photos).isdisjoint(SceneConfig.training().photos)
+
+
+def test_photographic_scenes_use_rich_training_photographs_and_milder_cameras() -> None:
+    photographic, training = SceneConfig.photographic(), SceneConfig.training()
+    photographic.validate()
+    assert set(photographic.photos) < set(training.photos)
+    assert len(load_photos(photographic.photos)) == len(photographic.photos)
+    natural = TEXTURE_KINDS.index('natural')
+    share = photographic.texture_weights[natural] / sum(photographic.texture_weights)
+    assert share >= 0.75 > training.texture_weights[natural] / sum(training.texture_weights)
+    for field in ('view_gain', 'channel_gain', 'view_gamma', 'view_blur_px'):
+        assert getattr(photographic, field) < getattr(training, field), field
+    pair = generate_pair(3, height=64, width=128, max_disparity_px=24, config=photographic)
+    assert pair.disparity.min() > 0 and pair.left.std() > 5
 
 
 @pytest.mark.parametrize('kind', TEXTURE_KINDS)
