@@ -12,7 +12,9 @@ output, which does not change while it trains, so the network runs once per scen
    keeps its finished shards. ``--photographic-scenes`` more scenes of
    ``SceneConfig.photographic()`` (seeds ``training_seed(--scene-seed, 2**31 + i)``) go to
    ``cache/photographic_NNNNN.npz`` and join the training scenes. The 16 synthetic-val pairs
-   are cached the same way.
+   are cached the same way. ``cache/manifest.json`` records the network (a SHA-256 of its
+   tensors), the scene size, range and seed and each scene distribution; a cache made with
+   other ones is refused.
 2. *Training.* Random ``--crop`` crops of ``--batch-size`` cached scenes, flipped
    upside down (both views; a rectified pair stays one) with probability 1/2, both views'
    contrast scaled by a factor in [0.8, 1.2] and the right one's by another in [0.9, 1.1].
@@ -36,6 +38,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import hashlib
 import json
 import math
 import signal
@@ -78,6 +81,7 @@ SHARD_SCENES = 50
 PHOTOGRAPHIC_INDEX_BASE = 2**31  # photographic scene i has training_seed(seed, base + i)
 SCENE_SIZE = (256, 512)
 VAL_NAME = 'validation.npz'
+MANIFEST_NAME = 'manifest.json'
 _FIELDS = ('left', 'right', 'd', 'c', 'g')
 _LOG_COLUMNS = ('time', 'step', 'lr', 'loss',
                 *(f'val_{m}_network' for m in METRIC_KEYS), *(f'val_{m}' for m in METRIC_KEYS))
@@ -194,6 +198,48 @@ def _shard_paths(cache: Path, prefix: str, count: int) -> list[Path]:
     return [cache / f'{prefix}_{s:05d}.npz' for s in range(math.ceil(count / SHARD_SCENES))]
 
 
+def _network_digest(model: torch.nn.Module) -> str:
+    """SHA-256 of the network's tensors (names and values): which network a cache is of."""
+    digest = hashlib.sha256()
+    for key, value in sorted(model.state_dict().items()):
+        digest.update(key.encode())
+        digest.update(value.detach().cpu().float().contiguous().numpy().tobytes())
+    return digest.hexdigest()
+
+
+def _check_manifest(cfg: RefinementConfig, cache: Path, model: torch.nn.Module,
+                    max_disp: float) -> None:
+    """Refuse a cache written for another network, scene size, range, seed or scene
+    distribution; record what this run adds (``cache/manifest.json``)."""
+    wanted: dict[str, Any] = {
+        'network': _network_digest(model), 'scene_size': list(SCENE_SIZE),
+        'max_disparity_px': max_disp, 'scene_seed': cfg.scene_seed,
+        'distributions': {prefix: asdict(scene_cfg)
+                          for prefix, scene_cfg, _, _ in _shard_sets(cfg)}}
+    wanted = json.loads(json.dumps(wanted))  # tuples as lists, as read back
+    path = cache / MANIFEST_NAME
+    if path.is_file():
+        found = json.loads(path.read_text())
+    elif any(cache.glob('*.npz')):
+        raise InputError(f'{cache}: holds cached scenes but no {MANIFEST_NAME}, so what they '
+                         'were made with is unknown; delete it or use a new --run-dir')
+    else:
+        found = {**wanted, 'distributions': {}}
+    for key in ('network', 'scene_size', 'max_disparity_px', 'scene_seed'):
+        if found.get(key) != wanted[key]:
+            raise InputError(f'{cache}: made for a different {key.replace("_", " ")} than '
+                             'this run; delete it or use a new --run-dir')
+    for prefix, scene_cfg in wanted['distributions'].items():
+        if found['distributions'].get(prefix, scene_cfg) != scene_cfg:
+            raise InputError(f'{cache}: its {prefix} scenes come from another scene '
+                             'distribution (acv_core.synthetic changed); delete it or use a '
+                             'new --run-dir')
+    found['distributions'] = {**found['distributions'], **wanted['distributions']}
+    tmp = path.with_suffix('.tmp')
+    tmp.write_text(json.dumps(found, indent=1, sort_keys=True) + '\n')
+    tmp.replace(path)
+
+
 def cache_scenes(cfg: RefinementConfig, model: torch.nn.Module, *, quiet: bool = False) -> None:
     """Write the missing scene shards and the validation cache (module docstring, 1)."""
     from tqdm import tqdm
@@ -203,6 +249,7 @@ def cache_scenes(cfg: RefinementConfig, model: torch.nn.Module, *, quiet: bool =
     cache = Path(cfg.run_dir) / 'cache'
     cache.mkdir(parents=True, exist_ok=True)
     max_disp = float(getattr(model, 'max_disparity_px', 192))
+    _check_manifest(cfg, cache, model, max_disp)
     for prefix, scene_cfg, count, base in _shard_sets(cfg):
         paths = _shard_paths(cache, prefix, count)
         missing = [s for s, path in enumerate(paths) if not path.is_file()]
@@ -226,6 +273,10 @@ def cache_scenes(cfg: RefinementConfig, model: torch.nn.Module, *, quiet: bool =
                 np.savez(tmp, **cast(dict[str, Any], arrays))
                 tmp.replace(paths[shard])
     val_file = cache / VAL_NAME
+    if val_file.is_file():
+        with np.load(val_file) as archive:
+            if len(archive['g']) < cfg.val_pairs:
+                val_file.unlink()  # fewer than asked for: write it again
     if not val_file.is_file():
         arrays = _network_outputs(model, iter(validation_set(cfg.val_pairs)))
         tmp = cache / 'validation.tmp.npz'

@@ -416,6 +416,44 @@ def test_photographic_scenes_have_their_own_shards_and_join_the_training_scenes(
         _cfg(cached_run, photographic_scenes=-1).validate()
 
 
+def test_a_cache_of_another_network_or_distribution_is_refused(cached_run: Path,
+                                                                tmp_path: Path) -> None:
+    manifest = json.loads((cached_run / 'cache' / tr.MANIFEST_NAME).read_text())
+    model = tr.load_network(None)
+    assert manifest['network'] == tr._network_digest(model)
+    assert set(manifest['distributions']) == {'scenes', 'photographic'}
+    assert manifest['distributions']['scenes']['objects'] == [6, 22]
+    run_dir = tmp_path / 'run'
+    shutil.copytree(cached_run / 'cache', run_dir / 'cache')
+    tr.cache_scenes(_cfg(run_dir), model, quiet=True)  # all there: nothing to do, no error
+    path = run_dir / 'cache' / tr.MANIFEST_NAME
+    for change, message in (
+            (lambda m: m.update(network='0' * 64), 'different network'),
+            (lambda m: m.update(scene_seed=778), 'different scene seed'),
+            (lambda m: m['distributions']['photographic'].update(objects=[1, 2]),
+             'photographic scenes come from another scene distribution')):
+        changed = json.loads(json.dumps(manifest))
+        change(changed)
+        path.write_text(json.dumps(changed))
+        with pytest.raises(InputError, match=message):
+            tr.cache_scenes(_cfg(run_dir, photographic_scenes=1), model, quiet=True)
+    path.unlink()
+    with pytest.raises(InputError, match=r'no manifest\.json'):
+        tr.cache_scenes(_cfg(run_dir), model, quiet=True)
+    other = model.state_dict()
+    first = next(iter(other))
+    other[first] = other[first] + 1
+    assert tr._network_digest(_Holder(other)) != manifest['network']  # type: ignore[arg-type]
+
+
+class _Holder:
+    def __init__(self, state: dict[str, torch.Tensor]) -> None:
+        self._state = state
+
+    def state_dict(self) -> dict[str, torch.Tensor]:
+        return self._state
+
+
 def test_batches_are_seeded_crops() -> None:
     rng = np.random.default_rng(0)
     scenes = {
