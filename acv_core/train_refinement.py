@@ -13,8 +13,8 @@ output, which does not change while it trains, so the network runs once per scen
    ``SceneConfig.photographic()`` (seeds ``training_seed(--scene-seed, 2**31 + i)``) go to
    ``cache/photographic_NNNNN.npz`` and join the training scenes. The 16 synthetic-val pairs
    are cached the same way. ``cache/manifest.json`` records the network (a SHA-256 of its
-   tensors), the scene size, range and seed and each scene distribution; a cache made with
-   other ones is refused.
+   tensors), the scene size, range and seed and each scene distribution, the validation one
+   included; a cache made with other ones is refused.
 2. *Training.* Random ``--crop`` crops of ``--batch-size`` cached scenes, flipped
    upside down (both views; a rectified pair stays one) with probability 1/2, both views'
    contrast scaled by a factor in [0.8, 1.2] and the right one's by another in [0.9, 1.1].
@@ -210,10 +210,14 @@ def _network_digest(model: torch.nn.Module) -> str:
 def _check_manifest(cfg: RefinementConfig, cache: Path, model: torch.nn.Module,
                     max_disp: float) -> None:
     """Refuse a cache written for another network, scene size, range, seed or scene
-    distribution; record what this run adds (``cache/manifest.json``)."""
+    distribution (training or validation); record what this run adds
+    (``cache/manifest.json``)."""
+    from acv_core.synthetic import SceneConfig
+
     wanted: dict[str, Any] = {
         'network': _network_digest(model), 'scene_size': list(SCENE_SIZE),
         'max_disparity_px': max_disp, 'scene_seed': cfg.scene_seed,
+        'validation_distribution': asdict(SceneConfig.validation()),
         'distributions': {prefix: asdict(scene_cfg)
                           for prefix, scene_cfg, _, _ in _shard_sets(cfg)}}
     wanted = json.loads(json.dumps(wanted))  # tuples as lists, as read back
@@ -225,7 +229,8 @@ def _check_manifest(cfg: RefinementConfig, cache: Path, model: torch.nn.Module,
                          'were made with is unknown; delete it or use a new --run-dir')
     else:
         found = {**wanted, 'distributions': {}}
-    for key in ('network', 'scene_size', 'max_disparity_px', 'scene_seed'):
+    for key in ('network', 'scene_size', 'max_disparity_px', 'scene_seed',
+                'validation_distribution'):
         if found.get(key) != wanted[key]:
             raise InputError(f'{cache}: made for a different {key.replace("_", " ")} than '
                              'this run; delete it or use a new --run-dir')

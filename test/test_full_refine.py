@@ -430,6 +430,8 @@ def test_a_cache_of_another_network_or_distribution_is_refused(cached_run: Path,
     for change, message in (
             (lambda m: m.update(network='0' * 64), 'different network'),
             (lambda m: m.update(scene_seed=778), 'different scene seed'),
+            (lambda m: m['validation_distribution'].update(gain=[1, 1]),
+             'different validation distribution'),
             (lambda m: m['distributions']['photographic'].update(objects=[1, 2]),
              'photographic scenes come from another scene distribution')):
         changed = json.loads(json.dumps(manifest))
