@@ -274,7 +274,7 @@ def cache_scenes(cfg: RefinementConfig, model: torch.nn.Module, *, quiet: bool =
                         progress.update(1)
 
                 arrays = _network_outputs(model, pairs())
-                tmp = cache / f'{prefix}_{shard:05d}.tmp.npz'
+                tmp = paths[shard].with_suffix('.tmp.npz')
                 np.savez(tmp, **cast(dict[str, Any], arrays))
                 tmp.replace(paths[shard])
     val_file = cache / VAL_NAME
