@@ -97,6 +97,7 @@ __all__ = [
     'SyntheticStereoDataset',
     'TrainConfig',
     'bf16_volume_is_safe',
+    'changed_fields',
     'configure_parser',
     'learning_rate',
     'lineage_of',
@@ -110,6 +111,14 @@ __all__ = [
     'stereo_loss',
     'train',
 ]
+
+def changed_fields(stored: Mapping[str, Any], current: Mapping[str, Any],
+                   default: Mapping[str, Any]) -> list[str]:
+    """The fields of ``current`` (a run's settings) that a checkpoint's ``stored`` ones hold
+    otherwise, in ``current``'s order; a field the checkpoint predates counts as ``default``'s.
+    """
+    return [k for k, value in current.items() if stored.get(k, default[k]) != value]
+
 
 #: Training stages: (attention_only, freeze_attention) flags of the network.
 STAGE_FLAGS: Mapping[str, tuple[bool, bool]] = {
@@ -230,9 +239,7 @@ class TrainConfig:
     def differs_from(self, stored: Mapping[str, Any]) -> list[str]:
         """The identity fields in which a checkpoint's stored identity differs from this
         run's; a field the checkpoint predates counts as its default."""
-        mine = self.identity()
-        default = TrainConfig(run_dir='').identity()
-        return [k for k in _IDENTITY_FIELDS if stored.get(k, default[k]) != mine[k]]
+        return changed_fields(stored, self.identity(), TrainConfig(run_dir='').identity())
 
     def validate(self) -> None:
         if not self.stages:

@@ -25,7 +25,9 @@ output, which does not change while it trains, so the network runs once per scen
    starts from ``torch.manual_seed(--seed)`` and the crops from ``default_rng(--seed)``.
 3. *Checkpoints and log.* ``last.pt`` (module, optimiser, schedule, random state, step) every
    ``--checkpoint-minutes`` and at the end or on Ctrl-C, loaded with ``weights_only=True``:
-   a resumed run goes on exactly. ``log.csv`` holds the running loss, and EPE, D1 and
+   a resumed run goes on exactly. One with other settings is refused, naming them (a setting
+   the checkpoint predates counts as its default; the run directory may move and
+   ``--checkpoint-minutes`` change). ``log.csv`` holds the running loss, and EPE, D1 and
    bad-1/2/3 (:class:`~acv_core.metrics.MetricSums`, as ``acv-stereo eval``) on the
    validation pairs of the network and of the refined disparity every ``--validate-every``
    steps.
@@ -64,7 +66,13 @@ from acv_core.full_refine import (
     upgrade_state,
 )
 from acv_core.metrics import METRIC_KEYS, MetricSums
-from acv_core.train import ADAM_BETAS, CHECKPOINT_NAME, LOG_NAME, normalise_image
+from acv_core.train import (
+    ADAM_BETAS,
+    CHECKPOINT_NAME,
+    LOG_NAME,
+    changed_fields,
+    normalise_image,
+)
 
 __all__ = [
     'RefinementConfig',
@@ -87,6 +95,10 @@ _LOG_COLUMNS = ('time', 'step', 'lr', 'loss',
                 *(f'val_{m}_network' for m in METRIC_KEYS), *(f'val_{m}' for m in METRIC_KEYS))
 
 
+#: RefinementConfig fields a resumed run may change.
+_NOT_IDENTITY = ('run_dir', 'checkpoint_minutes')
+
+
 @dataclass(frozen=True)
 class RefinementConfig:
     run_dir: str
@@ -104,6 +116,12 @@ class RefinementConfig:
     val_pairs: int = 16
     checkpoint_minutes: float = 5.0
     init_refinement: bool = False
+
+    def identity(self) -> dict[str, Any]:
+        """The settings a resumed run must share (all but where it runs and how often it
+        checkpoints), as plain JSON types."""
+        plain = json.loads(json.dumps(asdict(self)))
+        return {k: v for k, v in plain.items() if k not in _NOT_IDENTITY}
 
     def validate(self) -> None:
         if self.scenes < 1 or self.steps < 1 or self.batch_size < 1 or self.val_pairs < 1:
@@ -381,8 +399,11 @@ def train_refinement(cfg: RefinementConfig, *, quiet: bool = False) -> dict[str,
     ckpt = run_dir / CHECKPOINT_NAME
     if ckpt.is_file():
         state = torch.load(ckpt, map_location='cpu', weights_only=True)
-        if state['config'] != json.dumps(asdict(cfg), sort_keys=True):
-            raise InputError(f'{ckpt}: written for another configuration; use a new --run-dir')
+        diff = changed_fields(json.loads(state['config']), cfg.identity(),
+                              RefinementConfig(run_dir='').identity())
+        if diff:
+            raise InputError(f'{ckpt}: the run there differs in {", ".join(diff)}; use another '
+                             '--run-dir or the same settings')
         head.load_state_dict(state['head'])
         optimizer.load_state_dict(state['optimizer'])
         schedule.load_state_dict(state['schedule'])

@@ -510,8 +510,23 @@ def test_train_resume_and_export(cached_run: Path, tmp_path: Path,
     assert rows[0].startswith('time,step,lr,loss')
     assert [r.split(',')[1] for r in rows[1:]] == ['2', '4']
 
-    with pytest.raises(InputError, match='another configuration'):
-        tr.train_refinement(_cfg(resumed_dir, lr=5e-4), quiet=True)
+    with pytest.raises(InputError, match=r'differs in lr, span_px; use another --run-dir'):
+        tr.train_refinement(_cfg(resumed_dir, lr=5e-4, span_px=12.0), quiet=True)
+    # the run directory may move and the checkpoint interval change; a checkpoint written
+    # before a setting existed resumes as if it had the default
+    moved = tmp_path / 'moved'
+    shutil.copytree(resumed_dir, moved)
+    ckpt = moved / tr.CHECKPOINT_NAME
+    state = torch.load(ckpt, weights_only=True)
+    older = json.loads(state['config'])
+    del older['photographic_scenes']
+    state['config'] = json.dumps(older)
+    torch.save(state, ckpt)
+    again = tr.train_refinement(_cfg(moved, checkpoint_minutes=1.0), quiet=True)
+    assert again['step'] == 4 and not again['stopped']
+    assert again['val_epe'] == pytest.approx(second['val_epe'])
+    with pytest.raises(InputError, match=r'differs in photographic_scenes;'):
+        tr.train_refinement(_cfg(moved, photographic_scenes=1), quiet=True)
 
     out = tmp_path / 'w.safetensors'
     version = tr.export_weights(_cfg(resumed_dir), second['head'], out, second)
