@@ -173,10 +173,25 @@ def window_correlation(grey: Tensor, warped: Tensor) -> Tensor:
     return _correlate(_grey_windows(grey), grey, warped)
 
 
+def _window_counts(like: Tensor) -> Tensor:
+    """(1, 1, H, W): how many pixels of ``like``'s H x W image each window of
+    :func:`_window_sum` holds, as the product of the rows and the columns it spans (what
+    :func:`_window_sum` of ones gives, without summing an image)."""
+    half = CORRELATION_WINDOW_PX // 2
+
+    def spanned(size: int) -> Tensor:
+        index = torch.arange(size, dtype=like.dtype, device=like.device)
+        return (index + half).clamp_max(size - 1) - (index - half).clamp_min(0) + 1
+
+    height, width = like.shape[-2:]
+    return (spanned(height)[:, None] * spanned(width)[None, :]).view(1, 1, height, width)
+
+
 def _grey_windows(grey: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     """What :func:`_correlate` needs of the left grey image, computed once a frame: 1 / the
-    pixels in each window, each window's mean, and its variance plus the floor."""
-    inverse_count = 1.0 / _window_sum(grey.new_ones(1, 1, *grey.shape[-2:]))
+    pixels in each window (:func:`_window_counts`), each window's mean, and its variance plus
+    the floor."""
+    inverse_count = 1.0 / _window_counts(grey)
     mean = _window_sum(grey) * inverse_count
     variance = (_window_sum(grey * grey) * inverse_count - mean * mean).clamp_min(0.0)
     return inverse_count, mean, variance + CORRELATION_VARIANCE_FLOOR

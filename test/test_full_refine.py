@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 import torch
 
+from acv_core import full_refine
 from acv_core import train_refinement as tr
 from acv_core.acvnet_fast import acvnet_fast
 from acv_core.cli import main as cli_main
@@ -312,6 +313,9 @@ def test_window_correlation_ignores_gain_and_offset_and_is_near_zero_on_flat_win
     for y, x in ((0, 0), (5, 9), (11, 19), (2, 17)):  # corners and edges: fewer pixels
         assert out[0, 2, y, x].item() == pytest.approx(_correlation_by_loops(g, w, y, x),
                                                        abs=1e-4)
+    for height, width in ((12, 20), (2, 5), (7, 7), (1, 9)):  # images narrower than a window too
+        counts = full_refine._window_counts(torch.zeros(1, 1, height, width))
+        assert torch.equal(counts, full_refine._window_sum(torch.ones(1, 1, height, width)))
 
 
 def test_third_layout_upgrades_with_its_output_unchanged(tmp_path: Path) -> None:
