@@ -112,6 +112,7 @@ __all__ = [
     'train',
 ]
 
+
 def changed_fields(stored: Mapping[str, Any], current: Mapping[str, Any],
                    default: Mapping[str, Any]) -> list[str]:
     """The fields of ``current`` (a run's settings) that a checkpoint's ``stored`` ones hold
