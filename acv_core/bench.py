@@ -69,6 +69,7 @@ from acv_core.synthetic import SceneConfig, generate_pair
 from acv_core.weights import (
     check_full_refinement_layout,
     default_weights_path,
+    fit_full_refinement,
     has_full_refinement,
     load_weights,
 )
@@ -278,6 +279,8 @@ def _build(args: argparse.Namespace) -> _Setup:
         check_full_refinement_layout(state, source=str(weights))
         refined = has_full_refinement(state)
     model = build_model(args.model, max_disparity_px=max_disp, full_refinement=refined)
+    if refined:
+        fit_full_refinement(model, state)
     optimize: bool | InferenceOptions = False
     if not args.no_optimize:
         optimize = InferenceOptions(channels_last=not args.no_channels_last, compile=args.compile)

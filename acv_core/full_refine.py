@@ -27,11 +27,18 @@ real pairs it is. On the Middlebury pair, the best of -4..4 px around ``d`` (ste
 by the difference alone puts 75 % of the textured pixels within 1 px of the truth, the
 network 88 %, and a 5x5 or 9x9 correlation alone 91-92 % (7x7 lies between them).
 
+With ``wide_correlations=True`` the correlations of 10 more views, the right image warped at
+``d + s`` for ``s`` in -12, -10, -8, -6, -5, 5, 6, 8, 10 and 12 px
+(:data:`WIDE_SHIFTS_PX`), are inputs too (the last 10 channels). On the Middlebury pair most
+of the network's misses are 3-12 px off, beyond the cost's reach; these let the module see
+where a better match lies and take a candidate there. The layout is told by the weights
+(:func:`layout_of`), and every loader builds the module to fit (:func:`refinement_for`).
+
 A 3x3 convolution to 16 channels, six residual blocks with dilations 1, 2, 4, 8, 16 and 1
 (receptive field about 130 px), then two 3x3 convolutions: one gives a weight for each
 candidate (a softmax), the other a residual ``r``. The output is
 ``relu(sum_k w_k d_k + 4 r)`` px. The residual starts at zero and the weights at 94 % on
-``d`` itself. 46,810 parameters; on a 2-core CPU it takes about 25 % of a 256x512 frame and 26 %
+``d`` itself. 46,810 parameters (48,250 with the wide correlations); on a 2-core CPU it takes about 25 % of a 256x512 frame and 26 %
 of a 384x1248 one (``acv-stereo bench``, stage ``full_refinement``).
 
 It is trained on its own, the network frozen (:mod:`acv_core.train_refinement`): the
@@ -42,13 +49,15 @@ idea; the shipped module's last run used 12, which trades a little EPE for bad-3
 Weights of earlier layouts do not load into this module: the first had no candidates
 (version ``+fullres7000`` and before), the second 17 (rings 3 and 9 px, ``+fullres13500``),
 the third these 25 without the correlations (``+fullres17000``, ``+fullres19000``).
-:func:`upgrade_state` turns any of them into a starting point for ``acv-stereo
-train-refinement --init-refinement``.
+:func:`upgrade_state` turns any of them, and the layout without the wide correlations,
+into a starting point for ``acv-stereo train-refinement --init-refinement`` (with
+``--wide-correlations`` for the wide layout).
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping
+from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
@@ -58,15 +67,22 @@ __all__ = [
     'CORRELATION_VARIANCE_FLOOR',
     'CORRELATION_WINDOW_PX',
     'COST_SHIFTS_PX',
-    'CURRENT_LAYOUT',
     'EARLIER_LAYOUTS',
+    'LAYOUT',
     'PROPAGATION_OFFSETS_PX',
     'PROPAGATION_RADII_PX',
+    'RUNNABLE_LAYOUTS',
+    'RUNNABLE_WORDS',
+    'WIDE_LAYOUT',
+    'WIDE_SHIFTS_PX',
     'FullResolutionRefinement',
+    'Layout',
     'candidate_count',
     'describe_layout',
-    'is_current_layout',
+    'is_runnable_layout',
     'layout_of',
+    'layout_words',
+    'refinement_for',
     'upgrade_state',
     'warp_to_left',
     'window_correlation',
@@ -98,10 +114,25 @@ CORRELATION_WINDOW_PX = 7
 #: Added to each window's grey variance (normalised units squared; one grey level is about
 #: 0.017 units, so this is about 0.6 grey levels squared): a flat window correlates near 0.
 CORRELATION_VARIANCE_FLOOR = 1e-4
-#: The earlier layouts :func:`upgrade_state` continues, as (candidate disparities, window
-#: correlations): the first (no candidates), the second (rings 3 and 9 px) and the third
-#: (rings 3, 9 and 27 px, no correlations).
-EARLIER_LAYOUTS: tuple[tuple[int, bool], ...] = ((0, False), (17, False), (25, False))
+#: Offsets (px) about the disparity of the wide window correlations (``wide_correlations``):
+#: beyond the cost's -4..4 px, where most of the network's misses on real pairs lie.
+WIDE_SHIFTS_PX: tuple[float, ...] = (-12.0, -10.0, -8.0, -6.0, -5.0, 5.0, 6.0, 8.0, 10.0, 12.0)
+
+
+class Layout(NamedTuple):
+    """The inputs a refinement state dict was made for."""
+
+    #: Candidate disparities (0: none, the first layout).
+    candidates: int
+    #: The window correlations of the 9 shifts and the candidates.
+    correlations: bool
+    #: The window correlations at :data:`WIDE_SHIFTS_PX`.
+    wide: bool = False
+
+
+#: The earlier layouts :func:`upgrade_state` continues: the first (no candidates), the second
+#: (rings 3 and 9 px) and the third (rings 3, 9 and 27 px, no correlations).
+EARLIER_LAYOUTS: tuple[Layout, ...] = (Layout(0, False), Layout(17, False), Layout(25, False))
 _REACH = max(PROPAGATION_RADII_PX)
 #: Input channels before the candidates' (the first layout's all), for :func:`upgrade_state`.
 _FIRST_LAYOUT_INPUTS = 3 + 3 + 3 + 1 + 1 + len(COST_SHIFTS_PX)
@@ -209,10 +240,14 @@ class FullResolutionRefinement(nn.Module):
     """``forward(left, right, disparity, confidence) -> disparity``; see the module
     docstring. Images normalised (B, 3, H, W); disparity (px) and confidence (B, H, W)."""
 
-    def __init__(self, *, channels: int = CHANNELS,
+    def __init__(self, *, wide_correlations: bool = False, channels: int = CHANNELS,
                  dilations: tuple[int, ...] = DILATIONS) -> None:
         super().__init__()
-        inputs = _FIRST_LAYOUT_INPUTS + 2 * len(PROPAGATION_OFFSETS_PX) + _CORRELATIONS
+        #: Whether the window correlations at :data:`WIDE_SHIFTS_PX` are inputs too (the
+        #: stem's last columns).
+        self.wide_correlations = wide_correlations
+        inputs = (_FIRST_LAYOUT_INPUTS + 2 * len(PROPAGATION_OFFSETS_PX) + _CORRELATIONS
+                  + (len(WIDE_SHIFTS_PX) if wide_correlations else 0))
         self.stem = nn.Sequential(
             nn.Conv2d(inputs, channels, 3, padding=1, bias=False),
             nn.BatchNorm2d(channels),
@@ -251,6 +286,10 @@ class FullResolutionRefinement(nn.Module):
                                      else compare(warp_to_left(right, sampled)))
             costs.append(cost_k)
             correlations.append(correlation_k)
+        if self.wide_correlations:  # correlations only: the cost is for the module's reach
+            correlations += [_correlate(windows, grey,
+                                        warp_to_left(right, disparity + s).mean(1, keepdim=True))
+                             for s in WIDE_SHIFTS_PX]
         cost = F.avg_pool2d(torch.cat(costs, dim=1), 3, stride=1, padding=1,
                             count_include_pad=False)
         correlation = torch.cat(correlations, dim=1)
@@ -283,25 +322,28 @@ def candidate_count(state: Mapping[str, Tensor]) -> int:
     return 0 if select is None else int(select.shape[0])
 
 
-def layout_of(state: Mapping[str, Tensor]) -> tuple[int, bool] | None:
-    """A refinement state dict's layout as (candidate disparities, window correlations), as
-    :data:`EARLIER_LAYOUTS`; None when its stem fits neither."""
+def layout_of(state: Mapping[str, Tensor]) -> Layout | None:
+    """A refinement state dict's layout; None when its stem fits none."""
     stem = state.get('stem.0.weight')
     if stem is None or stem.ndim != 4:
         return None
     candidates = candidate_count(state)
     extra = int(stem.shape[1]) - _FIRST_LAYOUT_INPUTS - 2 * candidates
+    correlations = len(COST_SHIFTS_PX) + candidates
     if extra == 0:
-        return candidates, False
-    if extra == len(COST_SHIFTS_PX) + candidates:
-        return candidates, True
+        return Layout(candidates, False)
+    if extra == correlations:
+        return Layout(candidates, True)
+    if extra == correlations + len(WIDE_SHIFTS_PX):
+        return Layout(candidates, True, True)
     return None
 
 
-def _layout_words(candidates: int, correlations: bool) -> str:
-    """A layout, as (candidate disparities, window correlations), in words."""
-    return (f'{candidates} candidate disparities, {"with" if correlations else "no"} '
-            'window correlations')
+def layout_words(layout: Layout) -> str:
+    """A layout in words."""
+    words = (f'{layout.candidates} candidate disparities, '
+             f'{"with" if layout.correlations else "no"} window correlations')
+    return words + (' and wide ones' if layout.wide else '')
 
 
 def describe_layout(state: Mapping[str, Tensor]) -> str:
@@ -309,46 +351,68 @@ def describe_layout(state: Mapping[str, Tensor]) -> str:
     layout = layout_of(state)
     if layout is None:
         return f'{candidate_count(state)} candidate disparities, inputs of no known layout'
-    return _layout_words(*layout)
+    return layout_words(layout)
 
 
-#: This version's layout, as :data:`EARLIER_LAYOUTS`, and in words.
-_LAYOUT = (len(PROPAGATION_OFFSETS_PX), True)
-CURRENT_LAYOUT = _layout_words(*_LAYOUT)
+#: The layouts this module runs: :data:`LAYOUT` (``FullResolutionRefinement()``) and
+#: :data:`WIDE_LAYOUT` (``FullResolutionRefinement(wide_correlations=True)``); in words.
+LAYOUT = Layout(len(PROPAGATION_OFFSETS_PX), True)
+WIDE_LAYOUT = Layout(len(PROPAGATION_OFFSETS_PX), True, True)
+RUNNABLE_LAYOUTS: tuple[Layout, ...] = (LAYOUT, WIDE_LAYOUT)
+RUNNABLE_WORDS = ' or '.join(layout_words(layout) for layout in RUNNABLE_LAYOUTS)
 
 
-def is_current_layout(state: Mapping[str, Tensor]) -> bool:
-    """Whether a refinement state dict is of this module's layout."""
-    return layout_of(state) == _LAYOUT
+def is_runnable_layout(state: Mapping[str, Tensor]) -> bool:
+    """Whether this module runs a refinement state dict (one of :data:`RUNNABLE_LAYOUTS`)."""
+    return layout_of(state) in RUNNABLE_LAYOUTS
 
 
-def upgrade_state(state: Mapping[str, Tensor]) -> dict[str, Tensor]:
-    """A state dict of an earlier layout as one of this layout, to train on from.
+def refinement_for(state: Mapping[str, Tensor]) -> FullResolutionRefinement:
+    """A new module of the layout of ``state`` (not loaded); ValueError for a layout this
+    version does not run."""
+    layout = layout_of(state)
+    if layout not in RUNNABLE_LAYOUTS:
+        raise ValueError(f'a full-resolution refinement of another layout '
+                         f'({describe_layout(state)}); this version runs {RUNNABLE_WORDS}')
+    return FullResolutionRefinement(wide_correlations=layout.wide)
+
+
+def upgrade_state(state: Mapping[str, Tensor], to: Layout = LAYOUT) -> dict[str, Tensor]:
+    """A state dict of an earlier layout, or of :data:`LAYOUT` when ``to`` is
+    :data:`WIDE_LAYOUT`, as one of layout ``to``, to train on from.
 
     The earlier layout's candidates are the first of this one's, in the same order; the stem
-    keeps their input columns (moved to where this layout has them), and the new candidates'
-    columns and the correlations' (the last 34) start at zero. ``select`` keeps its rows; a new
-    row starts at zero weight and :data:`ADDED_CANDIDATE_LOGIT` (from the first layout, which
-    had none: as a new module's, 94 % on ``d``). The output moves a little towards the new
-    candidates until trained.
+    keeps their input columns (moved to where this layout has them), and the inputs it did
+    not have (new candidates' columns, the correlations', the wide correlations', last) start
+    at zero. ``select`` keeps its rows; a new row starts at zero weight and
+    :data:`ADDED_CANDIDATE_LOGIT` (from the first layout, which had none: as a new module's,
+    94 % on ``d``). The output moves a little towards new candidates until trained; with
+    only inputs added, it stays as it was.
     """
+    if to not in RUNNABLE_LAYOUTS:
+        raise ValueError(f'not a layout this version runs: {to}')
     layout = layout_of(state)
     candidates = len(PROPAGATION_OFFSETS_PX)
-    fresh = FullResolutionRefinement().state_dict()
-    if (layout not in EARLIER_LAYOUTS
+    fresh = FullResolutionRefinement(wide_correlations=to.wide).state_dict()
+    sources = EARLIER_LAYOUTS + ((LAYOUT,) if to.wide else ())
+    if (layout not in sources
             or set(state) | {'select.weight', 'select.bias'} != set(fresh)):
-        counts = ', '.join(str(n) for n, _ in EARLIER_LAYOUTS[:-1])
+        counts = ', '.join(str(n) for n, *_ in EARLIER_LAYOUTS[:-1])
+        also = f', or {layout_words(LAYOUT)}' if to.wide else ''
         raise ValueError('not a full-resolution refinement state dict of an earlier layout '
                          f'({counts} or {EARLIER_LAYOUTS[-1][0]} candidate disparities, no '
-                         'window correlations)')
-    earlier = layout[0]
+                         f'window correlations{also})')
+    earlier = layout.candidates
     stem_given = state['stem.0.weight']
     upgraded = dict(state)
     stem = torch.zeros_like(fresh['stem.0.weight'])
     given_costs = _FIRST_LAYOUT_INPUTS + earlier
     stem[:, :given_costs] = stem_given[:, :given_costs]
-    stem[:, _FIRST_LAYOUT_INPUTS + candidates:_FIRST_LAYOUT_INPUTS + candidates + earlier] = (
-        stem_given[:, given_costs:])
+    differences = _FIRST_LAYOUT_INPUTS + candidates
+    stem[:, differences:differences + earlier] = stem_given[:, given_costs:given_costs + earlier]
+    if layout.correlations:
+        start = differences + candidates
+        stem[:, start:start + _CORRELATIONS] = stem_given[:, start:start + _CORRELATIONS]
     upgraded['stem.0.weight'] = stem
     if earlier == 0:
         upgraded['select.weight'] = fresh['select.weight']

@@ -59,10 +59,13 @@ from torch import Tensor
 
 from acv_core.errors import InputError
 from acv_core.full_refine import (
-    CURRENT_LAYOUT,
+    LAYOUT,
+    WIDE_LAYOUT,
     FullResolutionRefinement,
+    Layout,
     describe_layout,
-    is_current_layout,
+    layout_of,
+    layout_words,
     upgrade_state,
 )
 from acv_core.metrics import METRIC_KEYS, MetricSums
@@ -116,6 +119,12 @@ class RefinementConfig:
     val_pairs: int = 16
     checkpoint_minutes: float = 5.0
     init_refinement: bool = False
+    wide_correlations: bool = False
+
+    @property
+    def layout(self) -> Layout:
+        """The layout of the module trained."""
+        return WIDE_LAYOUT if self.wide_correlations else LAYOUT
 
     def identity(self) -> dict[str, Any]:
         """The settings a resumed run must share (all but where it runs and how often it
@@ -152,8 +161,9 @@ def _source(weights: str | None) -> Path | str:
     return source
 
 
-def _given_refinement(weights: str | None) -> dict[str, Tensor]:
-    """The full-resolution refinement ``weights`` hold (``--init-refinement``)."""
+def _given_refinement(weights: str | None, to: Layout = LAYOUT) -> dict[str, Tensor]:
+    """The full-resolution refinement ``weights`` hold (``--init-refinement``), as one of
+    layout ``to`` (:func:`~acv_core.full_refine.upgrade_state` when it is of an earlier one)."""
     from acv_core.weights import full_refinement_state, load_weights
 
     source = _source(weights)
@@ -161,19 +171,22 @@ def _given_refinement(weights: str | None) -> dict[str, Tensor]:
     if not given:
         raise InputError(f'{source}: holds no full-resolution refinement to start from '
                          '(--init-refinement)')
-    if not is_current_layout(given):
-        try:
-            upgraded = upgrade_state(given)
-        except ValueError as exc:
-            raise InputError(f'{source}: its full-resolution refinement has '
-                             f'{describe_layout(given)}, a layout this version neither runs '
-                             f'nor continues (it has {CURRENT_LAYOUT}): {exc}') from None
-        print(f'{source}: its full-resolution refinement is of an earlier layout '
-              f'({describe_layout(given)}); starting from it with {CURRENT_LAYOUT} '
-              '(acv_core.full_refine.upgrade_state)',
-              file=sys.stderr)
-        return upgraded
-    return given
+    if layout_of(given) == WIDE_LAYOUT and to != WIDE_LAYOUT:
+        raise InputError(f'{source}: its full-resolution refinement has '
+                         f'{describe_layout(given)}; continue it with --wide-correlations')
+    if layout_of(given) == to:
+        return given
+    try:
+        upgraded = upgrade_state(given, to)
+    except ValueError as exc:
+        raise InputError(f'{source}: its full-resolution refinement has '
+                         f'{describe_layout(given)}, a layout this version neither runs '
+                         f'nor continues into {layout_words(to)}: {exc}') from None
+    print(f'{source}: its full-resolution refinement is of an earlier layout '
+          f'({describe_layout(given)}); starting from it with {layout_words(to)} '
+          '(acv_core.full_refine.upgrade_state)',
+          file=sys.stderr)
+    return upgraded
 
 
 def load_network(weights: str | None) -> torch.nn.Module:
@@ -388,9 +401,9 @@ def train_refinement(cfg: RefinementConfig, *, quiet: bool = False) -> dict[str,
     scenes, val = _load_cache(cfg)
 
     torch.manual_seed(cfg.seed)
-    head = FullResolutionRefinement()
+    head = FullResolutionRefinement(wide_correlations=cfg.wide_correlations)
     if cfg.init_refinement:
-        head.load_state_dict(_given_refinement(cfg.weights))
+        head.load_state_dict(_given_refinement(cfg.weights, cfg.layout))
     rng = np.random.default_rng(cfg.seed)
     optimizer = torch.optim.Adam(head.parameters(), lr=cfg.lr, betas=ADAM_BETAS)
     schedule = torch.optim.lr_scheduler.OneCycleLR(optimizer, max_lr=cfg.lr,
@@ -552,6 +565,10 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--init-refinement', action='store_true',
                         help='start from the refinement --weights hold (a fine-tune; the '
                              'version counts its steps too) instead of a new one')
+    parser.add_argument('--wide-correlations', action='store_true',
+                        help='window correlations at d +-5 to +-12 px as inputs too '
+                             '(acv_core.full_refine.WIDE_SHIFTS_PX); from --init-refinement '
+                             'weights without them, their inputs start at zero')
     parser.add_argument('--threads', type=int, default=None, help='CPU threads')
     parser.add_argument('--quiet', action='store_true', help='no progress bars')
 
@@ -569,7 +586,8 @@ def run(args: argparse.Namespace) -> int:
         steps=args.steps, batch_size=args.batch_size,
         crop=tuple(args.crop), lr=args.lr, span_px=args.span, seed=args.seed,
         validate_every=args.validate_every, val_pairs=args.val_pairs,
-        checkpoint_minutes=args.checkpoint_minutes, init_refinement=args.init_refinement)
+        checkpoint_minutes=args.checkpoint_minutes, init_refinement=args.init_refinement,
+        wide_correlations=args.wide_correlations)
     result = train_refinement(cfg, quiet=args.quiet)
     if result['stopped']:
         print(f'stopped at step {result["step"]} of {cfg.steps}; the same command resumes',

@@ -45,6 +45,7 @@ __all__ = [
     'check_full_refinement_layout',
     'check_state_dict',
     'default_weights_path',
+    'fit_full_refinement',
     'full_refinement_state',
     'has_full_refinement',
     'load_model',
@@ -398,18 +399,28 @@ def has_full_refinement(state: Mapping[str, Tensor]) -> bool:
 
 
 def check_full_refinement_layout(state: Mapping[str, Tensor], *, source: str) -> None:
-    """Raise :class:`WeightsError` when ``state`` holds a full-resolution refinement of
-    another layout (other candidate disparities or inputs), which this version cannot
-    run."""
-    from acv_core.full_refine import CURRENT_LAYOUT, describe_layout, is_current_layout
+    """Raise :class:`WeightsError` when ``state`` holds a full-resolution refinement of a
+    layout this version does not run (other candidate disparities or inputs)."""
+    from acv_core.full_refine import RUNNABLE_WORDS, describe_layout, is_runnable_layout
 
     given = full_refinement_state(state)
-    if given and not is_current_layout(given):
+    if given and not is_runnable_layout(given):
         raise WeightsError(
             f'{source}: its full-resolution refinement is of another layout '
-            f'({describe_layout(given)}; this version has {CURRENT_LAYOUT}); continue an '
+            f'({describe_layout(given)}; this version runs {RUNNABLE_WORDS}); continue an '
             'earlier one into this one with acv-stereo train-refinement --weights FILE '
             '--init-refinement, or leave it out (load_model(..., full_refinement=False))')
+
+
+def fit_full_refinement(model: nn.Module, state: Mapping[str, Tensor]) -> None:
+    """Give ``model`` (built with ``full_refinement=True``) a full-resolution refinement of
+    the layout ``state`` holds (checked by :func:`check_full_refinement_layout`), so that
+    ``state`` loads into it."""
+    from acv_core.full_refine import refinement_for
+
+    given = full_refinement_state(state)
+    if given and getattr(model, 'refine_full', None) is not None:
+        model.refine_full = refinement_for(given)
 
 
 def full_refinement_state(state: Mapping[str, Tensor]) -> dict[str, Tensor]:
@@ -467,6 +478,7 @@ def load_model(
     check_full_refinement_layout(state, source=str(weights))
     model = build_model(variant, max_disparity_px=max_disparity_px,
                         full_refinement=has_full_refinement(state))
+    fit_full_refinement(model, state)
     load_state_dict_strict(model, state, source=str(weights))
     model.eval()
     return model, metadata

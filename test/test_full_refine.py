@@ -23,10 +23,12 @@ from acv_core.full_refine import (
     CORRELATION_VARIANCE_FLOOR,
     CORRELATION_WINDOW_PX,
     PROPAGATION_OFFSETS_PX,
+    WIDE_LAYOUT,
+    WIDE_SHIFTS_PX,
     FullResolutionRefinement,
     candidate_count,
     describe_layout,
-    is_current_layout,
+    is_runnable_layout,
     layout_of,
     upgrade_state,
     warp_to_left,
@@ -218,8 +220,8 @@ def test_first_layout_upgrades_to_a_starting_point_and_is_refused_by_loaders(
     module = FullResolutionRefinement()
     _randomise_residual(module)
     old = _earlier_layout(module, 0)
-    assert candidate_count(old) == 0 and not is_current_layout(old)
-    assert candidate_count(module.state_dict()) == 25 and is_current_layout(module.state_dict())
+    assert candidate_count(old) == 0 and not is_runnable_layout(old)
+    assert candidate_count(module.state_dict()) == 25 and is_runnable_layout(module.state_dict())
     upgraded = upgrade_state(old)
     assert upgraded.keys() == module.state_dict().keys()
     assert torch.equal(upgraded['stem.0.weight'][:, :20], old['stem.0.weight'])
@@ -234,8 +236,9 @@ def test_first_layout_upgrades_to_a_starting_point_and_is_refused_by_loaders(
 
     path = _refused_by_load_model(
         tmp_path, old, r'another layout \(0 candidate disparities, no '
-        r'window correlations; this version has 25 candidate disparities, '
-        r'with window correlations\).*--init-refinement')
+        r'window correlations; this version runs 25 candidate disparities, '
+        r'with window correlations or 25 candidate disparities, with window correlations and '
+        r'wide ones\).*--init-refinement')
     network_alone, _ = load_model('acvnet_fast', path, full_refinement=False)
     assert getattr(network_alone, 'refine_full', None) is None
     # train-refinement --init-refinement starts from the upgraded state
@@ -250,7 +253,7 @@ def test_second_layout_keeps_its_candidates_and_adds_the_27_px_ring(
     for tensor in (module.stem[0].weight, module.select.weight, module.select.bias):
         torch.nn.init.normal_(tensor, 0.0, 0.1)
     old = _earlier_layout(module, 17)
-    assert candidate_count(old) == 17 and not is_current_layout(old)
+    assert candidate_count(old) == 17 and not is_runnable_layout(old)
     upgraded = upgrade_state(old)
     stem, given = upgraded['stem.0.weight'], old['stem.0.weight']
     assert stem.shape == (16, 104, 3, 3) and given.shape == (16, 54, 3, 3)
@@ -325,8 +328,9 @@ def test_third_layout_upgrades_with_its_output_unchanged(tmp_path: Path) -> None
                    module.residual.weight):
         torch.nn.init.normal_(tensor, 0.0, 0.1)
     old = _earlier_layout(module, 25)
-    assert layout_of(old) == (25, False) and not is_current_layout(old)
-    assert layout_of(module.state_dict()) == (25, True) and is_current_layout(module.state_dict())
+    assert layout_of(old) == (25, False, False) and not is_runnable_layout(old)
+    current = module.state_dict()
+    assert layout_of(current) == (25, True, False) and is_runnable_layout(current)
     assert describe_layout(old) == '25 candidate disparities, no window correlations'
     upgraded = upgrade_state(old)
     stem = upgraded['stem.0.weight']
@@ -345,16 +349,85 @@ def test_third_layout_upgrades_with_its_output_unchanged(tmp_path: Path) -> None
     assert torch.equal(module(left, right, disparity, confidence), out)
     path = _refused_by_load_model(
         tmp_path, old, r'another layout \(25 candidate disparities, no '
-        r'window correlations; this version has 25 candidate disparities, '
-        r'with window correlations\)')
+        r'window correlations; this version runs 25 candidate disparities, '
+        r'with window correlations or 25 candidate disparities, with window correlations and '
+        r'wide ones\)')
     assert torch.equal(tr._given_refinement(str(path))['stem.0.weight'], stem)
+
+
+def _stem_input(module: FullResolutionRefinement,
+                *inputs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """What ``module``'s stem sees, and its output."""
+    seen: dict[str, torch.Tensor] = {}
+    handle = module.stem[0].register_forward_pre_hook(
+        lambda _module, args: seen.update(x=args[0]))
+    try:
+        out = module(*inputs)
+    finally:
+        handle.remove()
+    return seen['x'], out
+
+
+def test_wide_correlations_are_the_last_inputs_and_continue_the_current_layout(
+        tmp_path: Path) -> None:
+    torch.manual_seed(9)
+    narrow = FullResolutionRefinement().eval()
+    for tensor in (narrow.stem[0].weight, narrow.select.weight, narrow.select.bias,
+                   narrow.residual.weight):
+        torch.nn.init.normal_(tensor, 0.0, 0.1)
+    wide = FullResolutionRefinement(wide_correlations=True).eval()
+    assert layout_of(wide.state_dict()) == WIDE_LAYOUT and is_runnable_layout(wide.state_dict())
+    assert describe_layout(wide.state_dict()) == ('25 candidate disparities, with window '
+                                                  'correlations and wide ones')
+    assert wide.stem[0].weight.shape[1] == 104 + len(WIDE_SHIFTS_PX) == 114
+    upgraded = upgrade_state(narrow.state_dict(), WIDE_LAYOUT)
+    assert torch.equal(upgraded['stem.0.weight'][:, :104], narrow.stem[0].weight)
+    assert upgraded['stem.0.weight'][:, 104:].abs().sum() == 0
+    wide.load_state_dict(upgraded)
+    inputs = (torch.randn(1, 3, 24, 40), torch.randn(1, 3, 24, 40),
+              torch.rand(1, 24, 40) * 12 + 6, torch.rand(1, 24, 40))
+    x_narrow, out_narrow = _stem_input(narrow, *inputs)
+    x_wide, out_wide = _stem_input(wide, *inputs)
+    assert torch.equal(x_wide[:, :104], x_narrow)
+    left, right, disparity, _ = inputs
+    grey = left.mean(1, keepdim=True)
+    for i, shift in enumerate(WIDE_SHIFTS_PX):
+        warped = warp_to_left(right, disparity + shift).mean(1, keepdim=True)
+        torch.testing.assert_close(x_wide[:, 104 + i:105 + i], window_correlation(grey, warped))
+    torch.testing.assert_close(out_wide, out_narrow)  # the new inputs weigh nothing yet
+    wide.stem[0].weight.data[:, 104:] = 0.1
+    assert not torch.allclose(wide(*inputs), out_narrow)
+    with pytest.raises(ValueError, match='earlier layout'):
+        upgrade_state(narrow.state_dict())  # already the layout asked for
+    with pytest.raises(ValueError, match=r'no window correlations, or 25 candidate '
+                       r'disparities, with window correlations\)'):
+        upgrade_state(wide.state_dict(), WIDE_LAYOUT)
+    first = upgrade_state(_earlier_layout(narrow, 0), WIDE_LAYOUT)  # straight from the first
+    assert layout_of(first) == WIDE_LAYOUT and first['stem.0.weight'][:, 20:].abs().sum() == 0
+
+    # loaders build the module of the weights' layout
+    path = tmp_path / 'wide.safetensors'
+    _save_with_refinement(path, wide.state_dict())
+    model, _ = load_model('acvnet_fast', path)
+    refine = getattr(model, 'refine_full', None)
+    assert isinstance(refine, FullResolutionRefinement) and refine.wide_correlations
+    assert torch.equal(refine.stem[0].weight, wide.stem[0].weight)
+    # train-refinement continues it only with --wide-correlations, and the narrow one into it
+    with pytest.raises(InputError, match='and wide ones; continue it with --wide-correlations'):
+        tr._given_refinement(str(path))
+    assert torch.equal(tr._given_refinement(str(path), WIDE_LAYOUT)['stem.0.weight'],
+                       wide.stem[0].weight)
+    narrow_path = tmp_path / 'narrow.safetensors'
+    _save_with_refinement(narrow_path, narrow.state_dict())
+    assert torch.equal(tr._given_refinement(str(narrow_path), WIDE_LAYOUT)['stem.0.weight'],
+                       upgraded['stem.0.weight'])
 
 
 def test_a_layout_neither_earlier_nor_current_is_refused_in_one_line(tmp_path: Path) -> None:
     state = _earlier_layout(FullResolutionRefinement(), 9)  # d and the 3 px ring only
     path = _refused_by_load_model(
         tmp_path, state, r'another layout \(9 candidate disparities, no '
-        r'window correlations; this version has 25')
+        r'window correlations; this version runs 25')
     with pytest.raises(InputError, match='9 candidate disparities, no window correlations, a '
                        'layout this version neither runs nor continues'):
         tr._given_refinement(str(path))
@@ -569,6 +642,26 @@ def test_train_resume_and_export(cached_run: Path, tmp_path: Path,
     with pytest.raises(InputError, match='holds no full-resolution refinement'):
         tr.train_refinement(_cfg(plain_dir, weights=str(plain_network), init_refinement=True),
                             quiet=True)
+
+
+def test_a_run_with_wide_correlations_exports_weights_that_load_with_them(
+        cached_run: Path, tmp_path: Path) -> None:
+    run_dir = tmp_path / 'wide'
+    shutil.copytree(cached_run / 'cache', run_dir / 'cache')
+    cfg = _cfg(run_dir, init_refinement=True, wide_correlations=True, steps=2, lr=1e-3)
+    result = tr.train_refinement(cfg, quiet=True)
+    head = result['head']
+    assert head.wide_correlations and not result['stopped']
+    assert float(head.stem[0].weight[:, 104:].detach().abs().sum()) > 0  # learnt from zero
+    out = tmp_path / 'wide.safetensors'
+    tr.export_weights(cfg, head, out, result)
+    model, meta = load_model('acvnet_fast', out)
+    refine = getattr(model, 'refine_full', None)
+    assert isinstance(refine, FullResolutionRefinement) and refine.wide_correlations
+    assert meta is not None
+    assert json.loads(meta.extra['full_refinement_recipe'])['wide_correlations'] is True
+    with pytest.raises(InputError, match='differs in wide_correlations;'):
+        tr.train_refinement(_cfg(run_dir, init_refinement=True, steps=2, lr=1e-3), quiet=True)
 
 
 def test_cli_refuses_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -7,11 +7,12 @@ import json
 from typing import Any
 
 from acv_core import __version__
+from acv_core.full_refine import refinement_for
 from acv_core.models import VARIANTS, build_model, count_parameters
 from acv_core.weights import (
     WeightsMetadata,
     default_weights_path,
-    has_full_refinement,
+    full_refinement_state,
     load_weights,
 )
 
@@ -41,8 +42,8 @@ def describe() -> dict[str, Any]:
         model = build_model(variant)
         path = default_weights_path(variant)
         state, metadata = load_weights(path, variant=variant) if path is not None else ({}, None)
-        refinement = (count_parameters(build_model(variant, full_refinement=True))
-                      - count_parameters(model)) if has_full_refinement(state) else 0
+        given = full_refinement_state(state)
+        refinement = count_parameters(refinement_for(given)) if given else 0
         variants[variant] = {
             'parameters': count_parameters(model),
             'full_refinement_parameters': refinement,
