@@ -106,7 +106,8 @@ Further details:
   errors, and it is most peaked where d_att is far off, at the edge of its span.
 * Full-resolution refinement (optional, not in the paper): ``full_refinement=True`` adds
   :class:`~acv_core.full_refine.FullResolutionRefinement` as ``refine_full``, which
-  :func:`acv_core.weights.load_model` builds whenever the weights hold its keys (the shipped
+  :func:`acv_core.weights.load_model` builds, of the layout the weights have
+  (:func:`acv_core.weights.fit_full_refinement`), whenever they hold its keys (the shipped
   ones do). In eval it corrects the upsampled d at the input resolution from the two images;
   the confidence stays the attention mass of the network's d. Train-mode outputs are the
   network's without it: ``acv_core.train_refinement`` trains it on the frozen network.

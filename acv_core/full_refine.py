@@ -38,8 +38,9 @@ A 3x3 convolution to 16 channels, six residual blocks with dilations 1, 2, 4, 8,
 (receptive field about 130 px), then two 3x3 convolutions: one gives a weight for each
 candidate (a softmax), the other a residual ``r``. The output is
 ``relu(sum_k w_k d_k + 4 r)`` px. The residual starts at zero and the weights at 94 % on
-``d`` itself. 46,810 parameters (48,250 with the wide correlations); on a 2-core CPU it takes about 25 % of a 256x512 frame and 26 %
-of a 384x1248 one (``acv-stereo bench``, stage ``full_refinement``).
+``d`` itself. 46,810 parameters (48,250 with the wide correlations); on a 2-core CPU it
+takes about 25 % of a 256x512 frame and 26 % of a 384x1248 one (``acv-stereo bench``, stage
+``full_refinement``), the wide correlations about a tenth more.
 
 It is trained on its own, the network frozen (:mod:`acv_core.train_refinement`): the
 loss is taken only where the truth lies within ``--span`` px of ``d`` (48 by default: far

@@ -22,7 +22,10 @@ output, which does not change while it trains, so the network runs once per scen
    px of the network's disparity (48: a smeared depth edge is in, a pixel where the network
    has no idea is not). Adam
    (0.9, 0.999), one-cycle learning rate (5 % warm-up to ``--lr``, cosine decay). The head
-   starts from ``torch.manual_seed(--seed)`` and the crops from ``default_rng(--seed)``.
+   starts from ``torch.manual_seed(--seed)`` and the crops from ``default_rng(--seed)``;
+   ``--wide-correlations`` gives it the wide layout
+   (:data:`~acv_core.full_refine.WIDE_LAYOUT`), and ``--init-refinement`` starts it from the
+   refinement ``--weights`` hold, continued into that layout when it is of an earlier one.
 3. *Checkpoints and log.* ``last.pt`` (module, optimiser, schedule, random state, step) every
    ``--checkpoint-minutes`` and at the end or on Ctrl-C, loaded with ``weights_only=True``:
    a resumed run goes on exactly. One with other settings is refused, naming them (a setting

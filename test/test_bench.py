@@ -65,7 +65,11 @@ def test_json_report(capsys: pytest.CaptureFixture[str]) -> None:
     assert isinstance(report['flops'], int)
     zeros = torch.zeros(1, 3, 64, 128)
     network = bench.build_model('acvnet_fast', max_disparity_px=64,
-                                full_refinement=shipped).eval()  # the shipped weights have it
+                                full_refinement=shipped)  # the shipped weights have it
+    if shipped:  # of their layout
+        bench.fit_full_refinement(network, bench.load_weights(
+            bench.default_weights_path('acvnet_fast'), variant='acvnet_fast')[0])
+    network.eval()
     assert report['flops'] == bench.count_flops(
         network, zeros, zeros, max_disparity_px=report['network_max_disparity_px'])
     assert report['inference_mem_mb'] is not None

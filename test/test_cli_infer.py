@@ -303,6 +303,7 @@ def test_info_counts_a_shipped_refinement(capsys: pytest.CaptureFixture[str]) ->
 
     assert main(['info', '--json']) == 0
     fast = json.loads(capsys.readouterr().out)['variants']['acvnet_fast']
-    assert fast['full_refinement_parameters'] == count_parameters(FullResolutionRefinement())
+    assert fast['full_refinement_parameters'] == count_parameters(
+        FullResolutionRefinement(wide_correlations=True))  # the shipped layout
     assert main(['info']) == 0
-    assert 'with the full-resolution refinement: 46,810 parameters more' in capsys.readouterr().out
+    assert 'with the full-resolution refinement: 48,250 parameters more' in capsys.readouterr().out

@@ -168,7 +168,8 @@ def test_shipped_weights_hold_a_trained_refinement() -> None:
     assert state[FULL_REFINEMENT_PREFIX + 'residual.weight'].abs().sum() > 0
     assert state[FULL_REFINEMENT_PREFIX + 'select.weight'].abs().sum() > 0  # propagation learnt
     stem = state[FULL_REFINEMENT_PREFIX + 'stem.0.weight']
-    assert stem.shape[1] == 104 and stem[:, 70:].abs().sum() > 0  # the correlations learnt
+    assert stem.shape[1] == 114 and stem[:, 70:104].abs().sum() > 0  # the correlations learnt
+    assert stem[:, 104:].abs().sum() > 0  # and the wide ones (the shipped layout)
     assert meta is not None and '+fullres' in meta.version
     recipe = json.loads(meta.extra['full_refinement_recipe'])
     assert recipe['span_px'] > 0 and recipe['steps'] >= 1000 and recipe['init_refinement']
