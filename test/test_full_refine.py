@@ -649,11 +649,24 @@ def test_a_run_with_wide_correlations_exports_weights_that_load_with_them(
         cached_run: Path, tmp_path: Path) -> None:
     run_dir = tmp_path / 'wide'
     shutil.copytree(cached_run / 'cache', run_dir / 'cache')
-    cfg = _cfg(run_dir, init_refinement=True, wide_correlations=True, steps=2, lr=1e-3)
+    # the shipped network (the cache's) with a refinement of the layout before the wide one
+    state, meta = load_weights(Path(tr.__file__).parent / 'data' / 'acvnet_fast.safetensors',
+                               variant='acvnet_fast')
+    assert meta is not None
+    narrow = FullResolutionRefinement()
+    torch.nn.init.normal_(narrow.stem[0].weight, 0.0, 0.1)
+    state = without_full_refinement(state)
+    state.update({FULL_REFINEMENT_PREFIX + k: v for k, v in narrow.state_dict().items()})
+    start = tmp_path / 'narrow.safetensors'
+    save_weights(start, state, meta)
+    cfg = _cfg(run_dir, weights=str(start), init_refinement=True, wide_correlations=True,
+               steps=2, lr=1e-3)
     result = tr.train_refinement(cfg, quiet=True)
     head = result['head']
     assert head.wide_correlations and not result['stopped']
-    assert float(head.stem[0].weight[:, 104:].detach().abs().sum()) > 0  # learnt from zero
+    stem = head.stem[0].weight.detach()
+    assert float(stem[:, 104:].abs().sum()) > 0  # learnt from zero
+    assert float((stem[:, :104] - narrow.stem[0].weight.detach()).abs().max()) < 0.01  # continued
     out = tmp_path / 'wide.safetensors'
     tr.export_weights(cfg, head, out, result)
     model, meta = load_model('acvnet_fast', out)
@@ -662,7 +675,8 @@ def test_a_run_with_wide_correlations_exports_weights_that_load_with_them(
     assert meta is not None
     assert json.loads(meta.extra['full_refinement_recipe'])['wide_correlations'] is True
     with pytest.raises(InputError, match='differs in wide_correlations;'):
-        tr.train_refinement(_cfg(run_dir, init_refinement=True, steps=2, lr=1e-3), quiet=True)
+        tr.train_refinement(_cfg(run_dir, weights=str(start), init_refinement=True, steps=2,
+                                 lr=1e-3), quiet=True)
 
 
 def test_cli_refuses_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
