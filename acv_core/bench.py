@@ -62,17 +62,11 @@ from torch import nn
 from torch.utils.flop_counter import FlopCounterMode
 
 from acv_core.errors import InputError
-from acv_core.models import VARIANTS, build_model, round_max_disparity, run_network
+from acv_core.models import VARIANTS, round_max_disparity, run_network
 from acv_core.optimize import InferenceOptions
 from acv_core.session import PRECISIONS, StereoMatcher
 from acv_core.synthetic import SceneConfig, generate_pair
-from acv_core.weights import (
-    check_full_refinement_layout,
-    default_weights_path,
-    fit_full_refinement,
-    has_full_refinement,
-    load_weights,
-)
+from acv_core.weights import build_for_weights, default_weights_path, load_weights
 
 __all__ = [
     'BENCH_SEED',
@@ -272,15 +266,10 @@ def _build(args: argparse.Namespace) -> _Setup:
     max_disp = round_max_disparity(args.model, args.max_disparity)
     weights: Path | None = args.weights or default_weights_path(args.model)
     # The network is built here (at the benchmarked range); the weights say whether it has
-    # the optional full-resolution refinement.
-    refined = False
-    if weights is not None:
-        state = load_weights(weights, variant=args.model)[0]
-        check_full_refinement_layout(state, source=str(weights))
-        refined = has_full_refinement(state)
-    model = build_model(args.model, max_disparity_px=max_disp, full_refinement=refined)
-    if refined:
-        fit_full_refinement(model, state)
+    # the optional full-resolution refinement, and of which layout.
+    state = load_weights(weights, variant=args.model)[0] if weights is not None else {}
+    model = build_for_weights(args.model, state, max_disparity_px=max_disp,
+                              source=str(weights))
     optimize: bool | InferenceOptions = False
     if not args.no_optimize:
         optimize = InferenceOptions(channels_last=not args.no_channels_last, compile=args.compile)

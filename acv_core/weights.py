@@ -42,6 +42,7 @@ __all__ = [
     'FULL_REFINEMENT_PREFIX',
     'SAFETENSORS_SUFFIX',
     'WeightsMetadata',
+    'build_for_weights',
     'check_full_refinement_layout',
     'check_state_dict',
     'default_weights_path',
@@ -423,6 +424,19 @@ def fit_full_refinement(model: nn.Module, state: Mapping[str, Tensor]) -> None:
         model.refine_full = refinement_for(given)
 
 
+def build_for_weights(variant: str, state: Mapping[str, Tensor], *, max_disparity_px: int,
+                      source: str) -> nn.Module:
+    """``variant`` built to take ``state``: with a full-resolution refinement of the layout
+    ``state`` holds, when it holds one (:func:`check_full_refinement_layout` first)."""
+    from acv_core.models import build_model
+
+    check_full_refinement_layout(state, source=source)
+    model = build_model(variant, max_disparity_px=max_disparity_px,
+                        full_refinement=has_full_refinement(state))
+    fit_full_refinement(model, state)
+    return model
+
+
 def full_refinement_state(state: Mapping[str, Tensor]) -> dict[str, Tensor]:
     """The full-resolution refinement's entries of ``state``, keys without the prefix (empty
     when it has none): what :class:`~acv_core.full_refine.FullResolutionRefinement` loads."""
@@ -467,18 +481,14 @@ def load_model(
             )
         weights = shipped
     state, metadata = load_weights(weights, variant=variant)
-    from acv_core.models import build_model
-
     if max_disparity_px is None:
         max_disparity_px = (
             metadata.max_disparity_px if metadata is not None else DEFAULT_MAX_DISPARITY_PX
         )
     if not full_refinement:
         state = without_full_refinement(state)
-    check_full_refinement_layout(state, source=str(weights))
-    model = build_model(variant, max_disparity_px=max_disparity_px,
-                        full_refinement=has_full_refinement(state))
-    fit_full_refinement(model, state)
+    model = build_for_weights(variant, state, max_disparity_px=max_disparity_px,
+                              source=str(weights))
     load_state_dict_strict(model, state, source=str(weights))
     model.eval()
     return model, metadata

@@ -64,12 +64,10 @@ def test_json_report(capsys: pytest.CaptureFixture[str]) -> None:
     assert report['min_ms'] <= report['median_ms'] <= report['max_ms']
     assert isinstance(report['flops'], int)
     zeros = torch.zeros(1, 3, 64, 128)
-    network = bench.build_model('acvnet_fast', max_disparity_px=64,
-                                full_refinement=shipped)  # the shipped weights have it
-    if shipped:  # of their layout
-        bench.fit_full_refinement(network, bench.load_weights(
-            bench.default_weights_path('acvnet_fast'), variant='acvnet_fast')[0])
-    network.eval()
+    state = bench.load_weights(bench.default_weights_path('acvnet_fast'),
+                               variant='acvnet_fast')[0] if shipped else {}
+    network = bench.build_for_weights('acvnet_fast', state, max_disparity_px=64,
+                                      source='shipped').eval()  # with the shipped refinement
     assert report['flops'] == bench.count_flops(
         network, zeros, zeros, max_disparity_px=report['network_max_disparity_px'])
     assert report['inference_mem_mb'] is not None
