@@ -3,21 +3,32 @@
 Each sub-command module exposes ``configure_parser(parser)`` and ``run(args) -> int``.
 Modules are imported only when their command runs, so ``acv-stereo --help`` stays fast.
 Every :class:`~acv_core.errors.AcvError` (and a missing or unreadable file) becomes one
-line on stderr and exit code 2; no traceback reaches the user. :func:`dispatch` is the
-same machinery for any such command (``acv-bag`` uses it too).
+line on stderr and exit code 2; no traceback reaches the user. A reader that closes the
+pipe early (``acv-stereo info | head``) ends the command quietly with exit code 141, as a
+shell tool killed by SIGPIPE would. :func:`dispatch` is the same machinery for any such
+command (``acv-bag`` uses it too).
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import os
+import signal
 import sys
 from collections.abc import Mapping, Sequence
 
 from acv_core import __version__
 from acv_core.errors import AcvError
 
-__all__ = ['COMMANDS', 'EXIT_INTERRUPTED', 'EXIT_USAGE_OR_INPUT', 'dispatch', 'main']
+__all__ = [
+    'COMMANDS',
+    'EXIT_BROKEN_PIPE',
+    'EXIT_INTERRUPTED',
+    'EXIT_USAGE_OR_INPUT',
+    'dispatch',
+    'main',
+]
 
 #: Sub-command name -> (module, one-line help).
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -32,6 +43,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
 
 EXIT_USAGE_OR_INPUT = 2
 EXIT_INTERRUPTED = 130
+EXIT_BROKEN_PIPE = 128 + signal.SIGPIPE
 
 
 def _top_parser(
@@ -63,13 +75,31 @@ def dispatch(
     module.configure_parser(sub)
     args = sub.parse_args(args_list[1:])
     try:
-        return int(module.run(args))
+        code = int(module.run(args))
+        sys.stdout.flush()  # a closed pipe shows here, not at interpreter exit
+        return code
+    except BrokenPipeError:
+        _discard_stdout()
+        return EXIT_BROKEN_PIPE
     except (AcvError, OSError) as exc:
         print(f'{prog} {name}: error: {exc}', file=sys.stderr)
         return EXIT_USAGE_OR_INPUT
     except KeyboardInterrupt:
         print(f'{prog} {name}: interrupted', file=sys.stderr)
         return EXIT_INTERRUPTED
+
+
+def _discard_stdout() -> None:
+    """Point stdout at the null device, so the final flush at exit cannot fail again."""
+    try:
+        fd = sys.stdout.fileno()
+    except (OSError, ValueError):  # not a file (captured): nothing will flush to a pipe
+        return
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, fd)
+    finally:
+        os.close(devnull)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

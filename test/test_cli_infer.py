@@ -255,6 +255,25 @@ def test_errors_from_a_real_process(files: dict[str, Path], tmp_path: Path) -> N
 # -- info ---------------------------------------------------------------------------------
 
 
+def test_info_into_a_closed_pipe_ends_quietly() -> None:
+    read_end, write_end = os.pipe()
+    os.close(read_end)  # the reader has gone before the first line is written
+    try:
+        proc = subprocess.run(
+            [sys.executable, '-m', 'acv_core.cli', 'info'],
+            env={**os.environ, 'PYTHONWARNINGS': 'ignore'},
+            stdout=write_end,
+            stderr=subprocess.PIPE,
+            text=True,
+            timeout=120,
+            check=False,
+        )
+    finally:
+        os.close(write_end)
+    assert proc.returncode == 141, proc.stderr
+    assert proc.stderr == ''
+
+
 def test_info_without_shipped_weights(
     tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
 ) -> None:
