@@ -58,6 +58,7 @@ __all__ = [
     'RegionScore',
     'comparison_picture',
     'configure_parser',
+    'depth_edges',
     'evaluate',
     'fill_row_holes',
     'format_confidence_table',
@@ -367,6 +368,17 @@ EDGE_STEP_PX = 4.0
 TEXTURE_LEVELS = 8.0
 
 
+def depth_edges(disparity: npt.ArrayLike) -> npt.NDArray[np.bool_]:
+    """The pixels where the valid ground truth ``disparity`` varies by more than
+    :data:`EDGE_STEP_PX` within the :data:`EDGE_WINDOW_PX` square about them."""
+    gt = np.asarray(disparity, dtype=np.float32)
+    valid = valid_mask(gt)
+    window = np.ones((EDGE_WINDOW_PX, EDGE_WINDOW_PX), np.uint8)
+    highest = cv2.dilate(np.where(valid, gt, -1e9).astype(np.float32), window)
+    lowest = cv2.erode(np.where(valid, gt, 1e9).astype(np.float32), window)
+    return np.asarray((highest - lowest) > EDGE_STEP_PX)
+
+
 def region_labels(left: Image, disparity: npt.ArrayLike) -> npt.NDArray[np.uint8]:
     """Each pixel's index into :data:`REGION_NAMES` (:data:`NO_REGION` where the ground truth
     ``disparity`` is unknown), from the left image and the left-view ground truth alone."""
@@ -384,10 +396,7 @@ def region_labels(left: Image, disparity: npt.ArrayLike) -> npt.NDArray[np.uint8
     nearest = np.full(height * width, -np.inf, dtype=np.float32)
     np.maximum.at(nearest, flat_target[lands], gt[lands])
     occluded = lands & (nearest[flat_target] > gt + OCCLUSION_MARGIN_PX)
-    window = np.ones((EDGE_WINDOW_PX, EDGE_WINDOW_PX), np.uint8)
-    highest = cv2.dilate(np.where(valid, gt, -1e9).astype(np.float32), window)
-    lowest = cv2.erode(np.where(valid, gt, 1e9).astype(np.float32), window)
-    edges = (highest - lowest) > EDGE_STEP_PX
+    edges = depth_edges(gt)
     grey = _to_uint8(left).astype(np.float32)
     if grey.ndim == 3:
         grey = grey.mean(axis=2)

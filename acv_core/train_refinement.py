@@ -20,7 +20,9 @@ output, which does not change while it trains, so the network runs once per scen
    contrast scaled by a factor in [0.8, 1.2] and the right one's by another in [0.9, 1.1].
    Smooth-L1 loss on the pixels whose truth lies in (0, max disparity) and within ``--span``
    px of the network's disparity (48: a smeared depth edge is in, a pixel where the network
-   has no idea is not). Adam
+   has no idea is not), those at depth edges (:func:`~acv_core.evaluate.depth_edges` of the
+   crop's truth, the ``--regions`` definition) weighed ``--edge-weight`` times the others
+   (default 1: a plain mean). Adam
    (0.9, 0.999), one-cycle learning rate (5 % warm-up to ``--lr``, cosine decay). The head
    starts from ``torch.manual_seed(--seed)`` and the crops from ``default_rng(--seed)``;
    ``--wide-correlations`` gives it the wide layout
@@ -87,6 +89,7 @@ __all__ = [
     'export_weights',
     'load_network',
     'refinement_batch',
+    'refinement_loss',
     'run',
     'train_refinement',
 ]
@@ -123,6 +126,7 @@ class RefinementConfig:
     checkpoint_minutes: float = 5.0
     init_refinement: bool = False
     wide_correlations: bool = False
+    edge_weight: float = 1.0
 
     @property
     def layout(self) -> Layout:
@@ -146,6 +150,8 @@ class RefinementConfig:
                              f'{self.crop[0]}x{self.crop[1]}')
         if not (self.lr > 0 and self.span_px > 0):
             raise InputError('--lr and --span must be > 0')
+        if not (math.isfinite(self.edge_weight) and self.edge_weight > 0):
+            raise InputError(f'--edge-weight must be > 0, got {self.edge_weight}')
         if self.validate_every < 1 or self.checkpoint_minutes <= 0:
             raise InputError('--validate-every must be >= 1 and --checkpoint-minutes > 0')
 
@@ -366,6 +372,20 @@ def refinement_batch(rng: np.random.Generator, scenes: dict[str, npt.NDArray[Any
             torch.from_numpy(np.ascontiguousarray(g)))
 
 
+def refinement_loss(refined: Tensor, truth: Tensor, mask: Tensor,
+                    edge_weight: float = 1.0) -> Tensor:
+    """Smooth-L1 loss of ``refined`` against ``truth`` over ``mask`` (module docstring, 2):
+    the mean, with the pixels at depth edges of ``truth`` counted ``edge_weight`` times."""
+    if edge_weight == 1.0:
+        return F.smooth_l1_loss(refined[mask], truth[mask])
+    from acv_core.evaluate import depth_edges
+
+    edges = torch.from_numpy(np.stack([depth_edges(t) for t in truth.detach().numpy()]))
+    weight = torch.where(edges, edge_weight, 1.0)[mask]
+    return (F.smooth_l1_loss(refined[mask], truth[mask], reduction='none') * weight).sum() \
+        / weight.sum()
+
+
 def _validate(head: FullResolutionRefinement, val: dict[str, npt.NDArray[Any]]
               ) -> dict[str, float]:
     """EPE, D1 and bad-N of the network and of the refined disparity, pooled over the
@@ -450,7 +470,7 @@ def train_refinement(cfg: RefinementConfig, *, quiet: bool = False) -> dict[str,
             while step < cfg.steps and not stop['now']:
                 left, right, d, c, g = refinement_batch(rng, scenes, cfg.batch_size, cfg.crop)
                 mask = (g > 0) & (g < max_disp) & ((d - g).abs() < cfg.span_px)
-                loss = F.smooth_l1_loss(head(left, right, d, c)[mask], g[mask])
+                loss = refinement_loss(head(left, right, d, c), g, mask, cfg.edge_weight)
                 optimizer.zero_grad()
                 loss.backward()  # type: ignore[no-untyped-call]
                 optimizer.step()
@@ -572,6 +592,9 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
                         help='window correlations at d +-5 to +-12 px as inputs too '
                              '(acv_core.full_refine.WIDE_SHIFTS_PX); from --init-refinement '
                              'weights without them, their inputs start at zero')
+    parser.add_argument('--edge-weight', type=float, default=d.edge_weight, metavar='W',
+                        help='weigh the loss at depth edges of the truth W times the rest '
+                             '(the eval --regions definition; default: %(default)s)')
     parser.add_argument('--threads', type=int, default=None, help='CPU threads')
     parser.add_argument('--quiet', action='store_true', help='no progress bars')
 
@@ -590,7 +613,7 @@ def run(args: argparse.Namespace) -> int:
         crop=tuple(args.crop), lr=args.lr, span_px=args.span, seed=args.seed,
         validate_every=args.validate_every, val_pairs=args.val_pairs,
         checkpoint_minutes=args.checkpoint_minutes, init_refinement=args.init_refinement,
-        wide_correlations=args.wide_correlations)
+        wide_correlations=args.wide_correlations, edge_weight=args.edge_weight)
     result = train_refinement(cfg, quiet=args.quiet)
     if result['stopped']:
         print(f'stopped at step {result["step"]} of {cfg.steps}; the same command resumes',

@@ -558,6 +558,29 @@ def test_batches_are_seeded_crops() -> None:
         assert found
 
 
+def test_edge_weight_counts_the_pixels_at_depth_edges_that_many_times() -> None:
+    # truth: 10 px left of column 12, 30 px from it; the 9x9 window sees the step from
+    # columns 8-15, so those are the depth edges
+    truth = torch.full((1, 6, 24), 10.0)
+    truth[:, :, 12:] = 30.0
+    refined = truth.clone()
+    refined[:, :, 0] += 4.0  # smooth-L1 3.5 on each pixel of the flat column 0
+    refined[:, :, 10] += 2.0  # 1.5 at the edge column 10
+    mask = torch.ones_like(truth, dtype=torch.bool)
+    mask[:, 0, :] = False  # row 0 is not scored
+    plain = tr.refinement_loss(refined, truth, mask)
+    assert plain.item() == pytest.approx(5 * (3.5 + 1.5) / (5 * 24))
+    # 8 edge columns at weight 3, 16 others at 1
+    weighted = tr.refinement_loss(refined, truth, mask, edge_weight=3.0)
+    assert weighted.item() == pytest.approx(5 * (3.5 + 3 * 1.5) / (5 * (16 + 3 * 8)))
+    assert tr.refinement_loss(refined, truth, mask, edge_weight=1.0).item() == plain.item()
+    refined.requires_grad_(True)
+    tr.refinement_loss(refined, truth, mask, edge_weight=3.0).backward()
+    assert refined.grad is not None
+    assert refined.grad[0, 1, 10].item() == pytest.approx(3 * refined.grad[0, 1, 0].item())
+    assert refined.grad[0, 0].abs().sum().item() == 0.0
+
+
 def test_train_resume_and_export(cached_run: Path, tmp_path: Path,
                                  monkeypatch: pytest.MonkeyPatch) -> None:
     straight_dir, resumed_dir = tmp_path / 'straight', tmp_path / 'resumed'
@@ -688,6 +711,10 @@ def test_cli_refuses_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture[str
                      str(tmp_path / 'w.safetensors'), '--crop', '512x512'])
     assert code == 2
     assert 'must fit' in capsys.readouterr().err
+    code = cli_main(['train-refinement', '--run-dir', str(tmp_path), '--out',
+                     str(tmp_path / 'w.safetensors'), '--edge-weight', '0'])
+    assert code == 2
+    assert capsys.readouterr().err.strip().endswith('--edge-weight must be > 0, got 0.0')
 
 
 def test_optimized_inference_keeps_its_output() -> None:
