@@ -5,8 +5,8 @@ Modules are imported only when their command runs, so ``acv-stereo --help`` stay
 Every :class:`~acv_core.errors.AcvError` (and a missing or unreadable file) becomes one
 line on stderr and exit code 2; no traceback reaches the user. A reader that closes the
 pipe early (``acv-stereo info | head``) ends the command quietly with exit code 141, as a
-shell tool killed by SIGPIPE would. :func:`dispatch` is the same machinery for any such
-command (``acv-bag`` uses it too).
+shell tool killed by SIGPIPE would; a broken pipe other than stdout is an error line.
+:func:`dispatch` is the same machinery for any such command (``acv-bag`` uses it too).
 """
 
 from __future__ import annotations
@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import os
+import select
 import signal
 import sys
 from collections.abc import Mapping, Sequence
@@ -78,7 +79,10 @@ def dispatch(
         code = int(module.run(args))
         sys.stdout.flush()  # a closed pipe shows here, not at interpreter exit
         return code
-    except BrokenPipeError:
+    except BrokenPipeError as exc:
+        if not _stdout_reader_gone():  # another pipe's: an error like any other
+            print(f'{prog} {name}: error: {exc}', file=sys.stderr)
+            return EXIT_USAGE_OR_INPUT
         _discard_stdout()
         return EXIT_BROKEN_PIPE
     except (AcvError, OSError) as exc:
@@ -87,6 +91,17 @@ def dispatch(
     except KeyboardInterrupt:
         print(f'{prog} {name}: interrupted', file=sys.stderr)
         return EXIT_INTERRUPTED
+
+
+def _stdout_reader_gone() -> bool:
+    """Whether stdout is a pipe (or socket) whose reading end has closed."""
+    try:
+        fd = sys.stdout.fileno()
+    except (OSError, ValueError):  # not a file (captured): its writes cannot break a pipe
+        return False
+    poller = select.poll()
+    poller.register(fd, select.POLLOUT)
+    return any(events & select.POLLERR for _fd, events in poller.poll(0))
 
 
 def _discard_stdout() -> None:

@@ -274,6 +274,27 @@ def test_info_into_a_closed_pipe_ends_quietly() -> None:
     assert proc.stderr == ''
 
 
+def test_a_broken_pipe_other_than_stdout_is_an_error_line(tmp_path: Path) -> None:
+    (tmp_path / 'pipe_command.py').write_text(
+        'import os\n'
+        'def configure_parser(parser):\n'
+        '    pass\n'
+        'def run(args):\n'
+        '    print("started")\n'
+        '    read_end, write_end = os.pipe()\n'
+        '    os.close(read_end)\n'
+        '    os.write(write_end, b"x")  # BrokenPipeError: not stdout\'s pipe\n')
+    script = ('import sys; from acv_core.cli import dispatch; '
+              "sys.exit(dispatch('tool', 'd', {'go': ('pipe_command', 'h')}, ['go']))")
+    proc = subprocess.run(
+        [sys.executable, '-c', script],
+        env={**os.environ, 'PYTHONPATH': os.pathsep.join([str(tmp_path), *sys.path])},
+        capture_output=True, text=True, timeout=120, check=False)
+    assert proc.returncode == 2
+    assert proc.stdout == 'started\n'
+    assert proc.stderr == 'tool go: error: [Errno 32] Broken pipe\n'
+
+
 def test_info_without_shipped_weights(
     tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
 ) -> None:
