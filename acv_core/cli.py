@@ -39,6 +39,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     'train': ('acv_core.train', 'train a network on synthetic stereo scenes'),
     'train-refinement': ('acv_core.train_refinement',
                          "train the full-resolution refinement on a network's output"),
+    'train-fusion': ('acv_core.train_fusion',
+                     "fit the choice between the network's disparity and SGBM's"),
     'bench': ('acv_core.bench', 'measure inference latency per stage against SGBM'),
 }
 

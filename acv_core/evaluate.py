@@ -677,6 +677,9 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--precision', default='auto',
                         help="network arithmetic: 'auto', 'fp32', 'bf16' or 'fp16'")
     parser.add_argument('--threads', type=int, default=None, help='torch CPU threads')
+    parser.add_argument('--no-sgbm-fusion', action='store_true',
+                        help="the network alone, without the choice of SGBM's disparity the "
+                             'weights may hold (acv_core.fusion)')
     parser.add_argument('--pairs', type=int, default=16,
                         help='synthetic-val: number of pairs (default: 16)')
     parser.add_argument('--size', type=parse_size, default=(256, 512),
@@ -738,13 +741,17 @@ def run(args: argparse.Namespace) -> int:
     methods: dict[str, Method] = {}
     label = args.model
     if 'network' in wanted:
+        from acv_core.fusion import METADATA_KEY as FUSION_METADATA_KEY
         from acv_core.session import StereoMatcher
 
         matcher = StereoMatcher(args.model, weights=args.weights, device=args.device,
                                 precision=args.precision, max_disparity_px=args.max_disparity,
-                                threads=args.threads)
+                                threads=args.threads, sgbm_fusion=not args.no_sgbm_fusion)
         if matcher.metadata is not None:
-            label = f'{args.model} ({matcher.metadata.version})'
+            fusion_off = (args.no_sgbm_fusion
+                          and FUSION_METADATA_KEY in matcher.metadata.extra)
+            label = (f'{args.model} ({matcher.metadata.version}'
+                     f'{", without SGBM fusion" if fusion_off else ""})')
 
         def network(pair: EvalPair) -> Prediction:
             result = matcher.match(pair.left, pair.right)

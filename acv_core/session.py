@@ -44,6 +44,7 @@ from torch import Tensor, nn
 from torch.profiler import record_function
 
 from acv_core.errors import DeviceError, InputError
+from acv_core.fusion import SgbmFusion
 from acv_core.models import round_max_disparity, run_network
 from acv_core.optimize import InferenceOptions, optimize_for_inference
 from acv_core.weights import (
@@ -95,6 +96,8 @@ class StereoResult:
             request, or wider when its weights were trained over a wider range
             (:meth:`StereoMatcher.network_disparity_px`); scaled by ``1 / input_scale``.
         inference_ms: wall time of :meth:`StereoMatcher.match`, from arrays to arrays.
+        sgbm_pixels: how many pixels hold SGBM's disparity instead of the network's
+            (:mod:`acv_core.fusion`; 0 without it).
     """
 
     disparity: npt.NDArray[np.float32]
@@ -103,6 +106,7 @@ class StereoResult:
     max_disparity_px: float
     network_max_disparity_px: float
     inference_ms: float
+    sgbm_pixels: int = 0
 
 
 def _trained_ranges(variant: str, metadata: WeightsMetadata | None,
@@ -292,6 +296,7 @@ class StereoMatcher:
         threads: int | None = None,
         model: nn.Module | None = None,
         optimize: bool | InferenceOptions = True,
+        sgbm_fusion: bool = True,
     ) -> None:
         if threads is not None:
             if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
@@ -312,6 +317,11 @@ class StereoMatcher:
                 load_state_dict_strict(model, state, source=str(weights))
         self.variant: str = variant
         self.metadata: WeightsMetadata | None = metadata
+        #: The fitted choice between the network's and SGBM's disparity the weights hold
+        #: (:mod:`acv_core.fusion`), or None: without one, or with ``sgbm_fusion=False``.
+        self.fusion: SgbmFusion | None = (
+            SgbmFusion.from_metadata(metadata.extra, source=str(weights or 'the weights'))
+            if sgbm_fusion and metadata is not None else None)
         self.trained_ranges: tuple[int, ...] = _trained_ranges(
             variant, metadata, given if weights is None else None)
         self.model: nn.Module = model.to(self._device).eval()
@@ -469,6 +479,12 @@ class StereoMatcher:
                 disparity_np = disparity[0].cpu().numpy()
                 confidence_np = confidence[0].clamp(0.0, 1.0).cpu().numpy()
                 valid_np = valid[0].cpu().numpy()
+        sgbm_pixels = 0
+        if self.fusion is not None:
+            with record_function('sgbm_fusion'):
+                disparity_np, confidence_np, taken = self.fusion.fuse(
+                    left, right, disparity_np, confidence_np, max_disparity_px=max_disp)
+                sgbm_pixels = int(np.count_nonzero(taken & valid_np))
         return StereoResult(
             disparity=disparity_np,
             confidence=confidence_np,
@@ -478,4 +494,5 @@ class StereoMatcher:
                 round_max_disparity(self.variant, network_disp) / width_ratio
             ),
             inference_ms=(time.perf_counter() - start) * 1000.0,
+            sgbm_pixels=sgbm_pixels,
         )

@@ -504,6 +504,8 @@ def train_refinement(cfg: RefinementConfig, *, quiet: bool = False) -> dict[str,
 def export_weights(cfg: RefinementConfig, head: FullResolutionRefinement, out: Path,
                    figures: dict[str, Any]) -> str:
     """Write the network's weights plus the module's (module docstring, 4); its version."""
+    from acv_core.fusion import METADATA_KEY as FUSION_METADATA_KEY
+    from acv_core.train_fusion import VERSION_SUFFIX as FUSION_VERSION_SUFFIX
     from acv_core.weights import (
         FULL_REFINEMENT_PREFIX,
         WeightsMetadata,
@@ -522,7 +524,11 @@ def export_weights(cfg: RefinementConfig, head: FullResolutionRefinement, out: P
     recipe: dict[str, Any] = {k: v for k, v in asdict(cfg).items()
                               if k not in ('run_dir', 'weights')}
     extra = dict(meta.extra)
-    base_version, _, before = meta.version.partition('+fullres')
+    # a fusion was fitted on the output of the refinement replaced here: it does not carry over
+    extra.pop(FUSION_METADATA_KEY, None)
+    extra.pop('sgbm_fusion_recipe', None)
+    plain_version = meta.version.removesuffix(FUSION_VERSION_SUFFIX)
+    base_version, _, before = plain_version.partition('+fullres')
     # A refinement replaced starts the count again; one continued (--init-refinement) adds to
     # it, and the recipe it started from is kept beside the new one.
     steps = cfg.steps

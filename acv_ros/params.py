@@ -104,6 +104,14 @@ PARAMETERS: tuple[ParamSpec, ...] = (
         int_range=(0, 256),
     ),
     ParamSpec(
+        'sgbm_fusion',
+        True,
+        "Keep OpenCV SGBM's disparity where the choice fitted into the weights says it is the "
+        'better one (weights without one: no effect); false: the network alone, without '
+        "SGBM's CPU time.",
+        read_only=True,
+    ),
+    ParamSpec(
         'max_disparity',
         192,
         'Largest disparity searched, in input pixels (x_left - x_right); applies to the next '

@@ -298,6 +298,7 @@ def build_matcher(values: Mapping[str, Any]) -> Any:
         max_disparity_px=int(merged['max_disparity']),
         input_scale=float(merged['input_scale']),
         threads=int(merged['threads']) or None,
+        sgbm_fusion=bool(merged['sgbm_fusion']),
     )
 
 

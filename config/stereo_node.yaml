@@ -10,6 +10,7 @@
     device: auto                    # auto | cpu | cuda | cuda:N
     precision: auto                 # auto | fp32 | bf16 | fp16 (fp16: CUDA only)
     threads: 0                      # PyTorch CPU threads; 0 keeps the PyTorch default
+    sgbm_fusion: true               # keep SGBM's disparity where the weights' fitted choice says
     approximate_sync: false         # false: left and right stamps must be identical
     approximate_sync_tolerance_seconds: 0.0   # with approximate_sync; 0: closest partner
     queue_size: 5                   # images waiting per side for a partner, 1..100

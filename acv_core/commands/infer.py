@@ -66,6 +66,10 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         '--threads', type=int, default=None, help='CPU threads for PyTorch (default: all)'
     )
+    parser.add_argument(
+        '--no-sgbm-fusion', action='store_true',
+        help="the network alone, without the choice of SGBM's disparity the weights may hold",
+    )
 
 
 def _check_output_paths(args: argparse.Namespace) -> None:
@@ -102,6 +106,7 @@ def run(args: argparse.Namespace) -> int:
         max_disparity_px=args.max_disparity,
         input_scale=args.input_scale,
         threads=args.threads,
+        sgbm_fusion=not args.no_sgbm_fusion,
     )
     result = matcher.match(left, right, color_order='rgb')
     write_disparity(args.output, result.disparity, result.valid)
@@ -111,11 +116,13 @@ def run(args: argparse.Namespace) -> int:
     shown = result.disparity[result.valid]
     span = f'{shown.min():.1f}-{shown.max():.1f} px' if shown.size else 'no valid pixel'
     height, width = result.disparity.shape
+    sgbm_share = ('' if matcher.fusion is None else
+                  f', SGBM kept at {100.0 * result.sgbm_pixels / result.valid.size:.1f} %')
     print(
         f'{args.output}: {width}x{height} disparity {span}, {valid_pct:.1f} % valid, '
         f'max disparity {result.max_disparity_px:g} px (network over '
         f'{result.network_max_disparity_px:g} px), '
-        f'{matcher.variant} on {matcher.device} ({matcher.precision}) '
-        f'in {result.inference_ms:.0f} ms'
+        f'{matcher.variant} on {matcher.device} ({matcher.precision})'
+        f'{sgbm_share} in {result.inference_ms:.0f} ms'
     )
     return 0

@@ -1,0 +1,247 @@
+"""SGBM fusion: the features, the stored choice, its fit, StereoMatcher and train-fusion."""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import torch
+from torch import Tensor
+
+from acv_core import session as session_mod
+from acv_core.cli import main as cli_main
+from acv_core.errors import InputError, WeightsError
+from acv_core.evaluate import sgbm_disparity
+from acv_core.fusion import (
+    FEATURE_NAMES,
+    METADATA_KEY,
+    FusionSample,
+    SgbmFusion,
+    as_uint8,
+    fit_fusion,
+    fusion_features,
+)
+from acv_core.models import StereoOutput, build_model
+from acv_core.session import StereoMatcher
+from acv_core.weights import WeightsMetadata, default_weights_path, load_weights, save_weights
+
+SHIFT_PX = 8
+NAMES = list(FEATURE_NAMES)
+
+
+def _textured_pair(height: int = 64, width: int = 128) -> tuple[np.ndarray, np.ndarray]:
+    """A blurred random texture and, as the right view, the same moved SHIFT_PX to the left:
+    disparity SHIFT_PX everywhere (the right view sees x - SHIFT_PX where x >= SHIFT_PX)."""
+    import cv2
+
+    rng = np.random.default_rng(3)
+    base = cv2.GaussianBlur(rng.integers(0, 256, (height, width + SHIFT_PX), np.uint8)
+                            .astype(np.float32), (3, 3), 0.8)
+    left = np.repeat(base[:, :width, None], 3, axis=2).astype(np.uint8)
+    right = np.repeat(base[:, SHIFT_PX:, None], 3, axis=2).astype(np.uint8)
+    return np.ascontiguousarray(left), np.ascontiguousarray(right)
+
+
+def _rule(feature: str, sign: float) -> SgbmFusion:
+    """A choice that takes SGBM where ``sign * feature > 0`` (in the feature's own units)."""
+    count = len(NAMES)
+    weight = [0.0] * count
+    weight[NAMES.index(feature)] = 100.0 * sign
+    return SgbmFusion(tuple(weight), 0.0, (0.0,) * count, (1.0,) * count)
+
+
+def test_features_of_a_pair_whose_disparity_is_known() -> None:
+    left, right = _textured_pair()
+    height, width = left.shape[:2]
+    network = np.full((height, width), float(SHIFT_PX), np.float32)
+    sgbm = np.full((height, width), SHIFT_PX + 6.0, np.float32)
+    confidence = np.full((height, width), 0.25, np.float32)
+    f = fusion_features(left, right, network, confidence, sgbm)
+    assert f.shape == (height, width, len(NAMES)) and f.dtype == np.float32
+    inside = (slice(8, -8), slice(SHIFT_PX + 8, -8))
+
+    def at(name: str) -> np.ndarray:
+        return f[..., NAMES.index(name)][inside]
+
+    assert np.all(at('confidence') == 0.25)
+    assert at('network_correlation').min() > 0.95  # the right disparity: the views agree
+    assert at('network_cost').max() < 1e-3
+    assert at('sgbm_correlation').mean() < 0.5 and at('sgbm_cost').mean() > 0.05
+    assert np.allclose(at('gap'), 6.0 / 32) and np.allclose(at('network_disparity'), 8.0 / 64)
+    assert np.allclose(at('sgbm_disparity'), 14.0 / 64)
+    assert np.allclose(at('correlation_gain'), at('sgbm_correlation') - at('network_correlation'))
+    assert np.allclose(at('cost_gain'), at('network_cost') - at('sgbm_cost'))
+    assert at('texture').min() > 0.0
+    # in frame: (x - d) / 32, clipped to [-1, 1]
+    row = f[0, :, NAMES.index('network_in_frame')]
+    assert row[0] == pytest.approx(-8.0 / 32) and row[SHIFT_PX] == 0.0 and row[-1] == 1.0
+    assert f[0, 0, NAMES.index('sgbm_in_frame')] == pytest.approx(-14.0 / 32)
+
+
+def test_as_uint8_takes_every_image_the_matcher_takes() -> None:
+    grey = np.array([[0, 128, 255]], np.uint8)
+    assert as_uint8(grey) is grey or np.array_equal(as_uint8(grey), grey)
+    assert np.array_equal(as_uint8(grey.astype(np.uint16) * 257), grey)
+    assert np.array_equal(as_uint8(grey.astype(np.float32) / 255.0), grey)
+    assert as_uint8(grey[:, :, None]).shape == (1, 3)
+
+
+def test_json_round_trip_and_refusals() -> None:
+    fusion = SgbmFusion(tuple(float(i) for i in range(len(NAMES))), -0.5,
+                        (0.1,) * len(NAMES), (2.0,) * len(NAMES), 3.0)
+    assert SgbmFusion.from_json(fusion.to_json()) == fusion
+    good = json.loads(fusion.to_json())
+    for change, words in (({'features': NAMES[:-1]}, 'its features are not'),
+                          ({'weight': [1.0]}, 'weight must be a list of'),
+                          ({'mean': [math.nan] * len(NAMES)}, 'mean must be a list'),
+                          ({'scale': [0.0] * len(NAMES)}, 'scale must be positive'),
+                          ({'bias': 'x'}, 'bias must be'),
+                          ({'min_gap_px': -1.0}, 'min_gap_px must be >= 0')):
+        with pytest.raises(ValueError, match=words):
+            SgbmFusion.from_json(json.dumps({**good, **change}))
+    with pytest.raises(ValueError, match='not JSON'):
+        SgbmFusion.from_json('{')
+    assert SgbmFusion.from_metadata({}, source='w') is None
+    with pytest.raises(WeightsError, match="w: metadata 'sgbm_fusion' is unreadable: not JSON"):
+        SgbmFusion.from_metadata({METADATA_KEY: '{'}, source='w')
+
+
+def test_fit_learns_which_method_is_closer() -> None:
+    rng = np.random.default_rng(0)
+
+    def sample(count: int) -> FusionSample:
+        features = rng.normal(size=(count, len(NAMES))).astype(np.float32)
+        sgbm_better = features[:, NAMES.index('correlation_gain')] > 0.2
+        sgbm_error = np.where(sgbm_better, 0.5, 9.0).astype(np.float32)
+        network_error = np.where(sgbm_better, 7.0, 1.0).astype(np.float32)
+        return FusionSample(features, network_error, sgbm_error)
+
+    train = [sample(2000), sample(2000)]
+    fusion = fit_fusion(train)
+    assert fit_fusion(train) == fusion  # deterministic
+    held_out = sample(4000)
+    chosen = fusion.probability(held_out.features) > 0.5
+    truth = held_out.sgbm_error < held_out.network_error
+    assert (chosen == truth).mean() > 0.98
+    strongest = int(np.argmax(np.abs(fusion.weight)))
+    assert NAMES[strongest] == 'correlation_gain' and fusion.weight[strongest] > 0
+    with pytest.raises(InputError, match='too few pixels'):
+        fit_fusion([sample(5)])
+    with pytest.raises(InputError, match='too few pixels'):
+        fit_fusion([])
+
+
+def _fake_network(value: float) -> Any:
+    def run(network: Any, left: Tensor, right: Tensor, *, max_disparity_px: int) -> StereoOutput:
+        batch, _, height, width = left.shape
+        disparity = torch.full((batch, height, width), value)
+        return StereoOutput(disparity, torch.full_like(disparity, 0.3), disparity <= 64.0)
+    return run
+
+
+def test_matcher_keeps_sgbm_where_the_fitted_choice_says(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr(session_mod, 'run_network', _fake_network(20.0))
+    model = build_model('acvnet_fast', max_disparity_px=64)
+    fused = tmp_path / 'fused.safetensors'
+    rule = _rule('gap', 1.0)  # the gap is >= 0: SGBM wherever it is considered
+    save_weights(fused, model, WeightsMetadata('acvnet_fast', 64, 'synthetic', 'v1',
+                                               extra={METADATA_KEY: rule.to_json()}))
+    left, right = _textured_pair()
+    sgbm, matched = sgbm_disparity(left, right, max_disparity_px=64)
+    considered = matched & (np.abs(sgbm - 20.0) >= 3.0)
+    assert 0.3 < considered.mean() < 1.0
+    matcher = StereoMatcher(weights=fused, device='cpu', precision='fp32', max_disparity_px=64)
+    assert matcher.fusion == rule
+    result = matcher.match(left, right)
+    assert np.array_equal(result.disparity[considered], sgbm[considered])
+    assert np.all(result.disparity[~considered] == 20.0)
+    assert np.all(result.confidence[~considered] == pytest.approx(0.3))
+    assert np.all(result.confidence[considered] == 1.0)  # the choice's probability
+    assert result.sgbm_pixels == int(considered.sum())
+    # SGBM found the shift on most of the textured pixels it kept
+    assert np.mean(np.abs(result.disparity[considered] - SHIFT_PX) < 1) > 0.9
+    # the same weights with the fusion off, and a choice that never takes SGBM
+    off = StereoMatcher(weights=fused, device='cpu', precision='fp32', max_disparity_px=64,
+                        sgbm_fusion=False)
+    assert off.fusion is None
+    plain = off.match(left, right)
+    assert np.all(plain.disparity == 20.0) and plain.sgbm_pixels == 0
+    never = tmp_path / 'never.safetensors'
+    save_weights(never, model, WeightsMetadata(
+        'acvnet_fast', 64, 'synthetic', 'v1', extra={METADATA_KEY: _rule('gap', -1.0).to_json()}))
+    result = StereoMatcher(weights=never, device='cpu', precision='fp32',
+                           max_disparity_px=64).match(left, right)
+    assert np.all(result.disparity == 20.0) and result.sgbm_pixels == 0
+
+
+def test_matcher_refuses_weights_with_an_unreadable_fusion(tmp_path: Path) -> None:
+    model = build_model('acvnet_fast', max_disparity_px=64)
+    broken = tmp_path / 'broken.safetensors'
+    save_weights(broken, model, WeightsMetadata('acvnet_fast', 64, 'synthetic', 'v1',
+                                                extra={METADATA_KEY: '[1, 2]'}))
+    with pytest.raises(WeightsError, match='is unreadable: not a JSON object'):
+        StereoMatcher(weights=broken, device='cpu', precision='fp32', max_disparity_px=64)
+    # the network alone still runs them
+    assert StereoMatcher(weights=broken, device='cpu', precision='fp32', max_disparity_px=64,
+                         sgbm_fusion=False).fusion is None
+
+
+@pytest.mark.slow
+def test_train_fusion_writes_the_same_tensors_with_the_fitted_choice(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    shipped = default_weights_path('acvnet_fast')
+    assert shipped is not None
+    state, meta = load_weights(shipped, variant='acvnet_fast')
+    assert meta is not None
+    base = tmp_path / 'base.safetensors'  # the shipped tensors without a fusion
+    save_weights(base, state, replace(meta, version='v7', extra={
+        k: v for k, v in meta.extra.items() if k != METADATA_KEY}))
+    outs = [tmp_path / 'a.safetensors', tmp_path / 'b.safetensors']
+    for out in outs:
+        code = cli_main(['train-fusion', '--weights', str(base), '--out', str(out),
+                         '--scenes', '2', '--photographic-scenes', '1', '--size', '64x128',
+                         '--max-disparity', '32', '--threads', '2', '--quiet'])
+        assert code == 0
+    printed = capsys.readouterr().out
+    assert f'wrote {outs[0]} (v7+sgbm-fusion): fusion fitted on ' in printed
+    assert printed.rstrip().endswith('pixels of 3 scenes')
+    written, written_meta = load_weights(outs[0], variant='acvnet_fast')
+    again_meta = load_weights(outs[1], variant='acvnet_fast')[1]
+    assert again_meta == written_meta  # deterministic (the header's key order is not)
+    assert written_meta is not None and written_meta.version == 'v7+sgbm-fusion'
+    assert set(written) == set(state)
+    assert all(torch.equal(written[k], state[k]) for k in state)
+    fusion = SgbmFusion.from_metadata(written_meta.extra, source='written')
+    assert fusion is not None and any(w != 0 for w in fusion.weight)
+    recipe = json.loads(written_meta.extra['sgbm_fusion_recipe'])
+    assert recipe['scenes'] == 2 and recipe['photographic_scenes'] == 1
+    assert recipe['pixels'] > 0 and recipe['size'] == '64x128'
+    # fitted again from its own output: the version is not suffixed twice
+    code = cli_main(['train-fusion', '--weights', str(outs[0]), '--out', str(outs[1]),
+                     '--scenes', '2', '--photographic-scenes', '1', '--size', '64x128',
+                     '--max-disparity', '32', '--threads', '2', '--quiet'])
+    assert code == 0
+    assert load_weights(outs[1], variant='acvnet_fast')[1].version == 'v7+sgbm-fusion'
+
+
+def test_train_fusion_refuses_bad_input(tmp_path: Path,
+                                        capsys: pytest.CaptureFixture[str]) -> None:
+    out = str(tmp_path / 'w.safetensors')
+    for argv, words in (
+            (['--scenes', '0', '--photographic-scenes', '0'], 'one of them > 0'),
+            (['--max-disparity', '0'], '--max-disparity must be >= 1'),
+            (['--size', '16x16'], 'at least 32x32'),
+    ):
+        assert cli_main(['train-fusion', '--out', out, *argv]) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.count('\n') == 0 and words in err
+    assert cli_main(['train-fusion', '--out', str(tmp_path / 'w.pt')]) == 2
+    assert 'must be a .safetensors file' in capsys.readouterr().err
