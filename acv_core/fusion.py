@@ -15,6 +15,8 @@ to keep:
   own measures), and how much better SGBM's is by each;
 * the distance between the two disparities, and each (/32, /64 px);
 * the left image's texture: the mean absolute horizontal grey step over 9x9 pixels.
+* for each disparity, where it lands in the right image: ``(x - d) / 32``, clipped to
+  [-1, 1] (negative: outside it, where no match exists).
 
 Where it keeps SGBM's value, the confidence is the regression's probability that SGBM's is
 the closer one. The regression is fitted on synthetic scenes by ``acv-stereo train-fusion``
