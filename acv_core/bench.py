@@ -13,7 +13,8 @@ times untimed, then ``--runs`` times timed. Reported:
   load) that read the ``record_function`` ranges of the session (``preprocess``,
   ``postprocess``) and of the networks (``features``, ``cost_volumes``, ``attention``,
   ``aggregation``, ``regression``, ``full_refinement``; regression includes the upsampling to
-  full resolution, and ``full_refinement`` is 0 for weights without that module).
+  full resolution, and ``full_refinement`` is 0 for weights without that module) and
+  ``sgbm_fusion`` (:mod:`acv_core.fusion`: SGBM and the choice, 0 for weights without one).
   ``other`` is the rest of a profiled pass (input padding, cropping, Python);
 - ``peak_mem_mb``: the process's resident-memory high-water mark (``VmHWM`` of
   ``/proc/self/status``, reset before the first inference where the kernel allows) and
@@ -81,10 +82,10 @@ __all__ = [
     'timed_ms',
 ]
 
-#: Stages in pipeline order: the session's two and the networks' record_function ranges.
+#: Stages in pipeline order: the session's and the networks' record_function ranges.
 NETWORK_STAGES = ('features', 'cost_volumes', 'attention', 'aggregation', 'regression',
                   'full_refinement')
-STAGES = ('preprocess', *NETWORK_STAGES, 'postprocess')
+STAGES = ('preprocess', *NETWORK_STAGES, 'postprocess', 'sgbm_fusion')
 #: Seed of the benchmark scene (a fixed, reproducible pair).
 BENCH_SEED = 20_220_601
 #: FMA units per core assumed for the peak (true for AVX2 / AVX-512 server cores).

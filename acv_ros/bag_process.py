@@ -442,6 +442,9 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
                        default=defaults['precision'])
     model.add_argument('--threads', type=int, default=defaults['threads'],
                        help='PyTorch CPU threads (0: PyTorch default)')
+    model.add_argument('--no-sgbm-fusion', action='store_true',
+                       help="the network alone (sgbm_fusion: false): without the choice of "
+                            "SGBM's disparity the weights may hold")
     sync = parser.add_argument_group('synchronisation (as stereo_node)')
     sync.add_argument('--approximate-sync', action='store_true',
                       default=defaults['approximate_sync'])
@@ -471,6 +474,7 @@ def parameter_values(args: argparse.Namespace) -> dict[str, Any]:
         device=args.device,
         precision=args.precision,
         threads=args.threads,
+        sgbm_fusion=not args.no_sgbm_fusion,
         max_disparity=args.max_disparity,
         min_disparity=args.min_disparity,
         input_scale=args.input_scale,

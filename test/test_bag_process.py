@@ -463,3 +463,13 @@ def test_matcher_refusals_and_failures_are_counted_like_the_node(tmp_path):
     assert dict(summary.skipped) == {'bad_input': 2, 'inference_error': 1}
     assert 'device lost' in summary.examples['inference_error']
     assert summary.accounted == summary.pairs_found == 5
+
+
+def test_no_sgbm_fusion_sets_the_node_parameter() -> None:
+    import argparse
+
+    parser = argparse.ArgumentParser()
+    bag_process.configure_parser(parser)
+    assert bag_process.parameter_values(parser.parse_args(['in', 'out']))['sgbm_fusion'] is True
+    off = parser.parse_args(['in', 'out', '--no-sgbm-fusion'])
+    assert bag_process.parameter_values(off)['sgbm_fusion'] is False

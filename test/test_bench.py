@@ -51,10 +51,11 @@ def test_json_report(capsys: pytest.CaptureFixture[str]) -> None:
     assert list(report['stages']) == [*bench.STAGES, 'other']
     assert bench.STAGES == (
         'preprocess', 'features', 'cost_volumes', 'attention', 'aggregation', 'regression',
-        'full_refinement', 'postprocess',
+        'full_refinement', 'postprocess', 'sgbm_fusion',
     )
     for name in bench.STAGES:
-        if name == 'full_refinement' and not shipped:  # random weights: no such module
+        # random weights have no refinement and no fusion; the shipped ones both
+        if name in ('full_refinement', 'sgbm_fusion') and not shipped:
             assert report['stages'][name] == 0.0
             continue
         assert positive(report['stages'][name]), name
