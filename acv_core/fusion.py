@@ -4,8 +4,8 @@ Not in the paper. The network is ahead of SGBM where matching needs context (fla
 out-of-frame regions, occlusions) and behind it where matching is easy and precise (depth
 edges and textured surfaces of real photographs: on the Middlebury Motorcycle pair SGBM's
 bad-3 there is 17.3 and 0.8 % against the network's 30.8 and 2.6 %). Where SGBM matched (its
-uniqueness, left-right and speckle checks passed) and the two disagree by more than
-:data:`MIN_GAP_PX`, a logistic regression over :data:`FEATURE_NAMES` decides which of the two
+uniqueness, left-right and speckle checks passed) and the two disagree by :data:`MIN_GAP_PX`
+or more, a logistic regression over :data:`FEATURE_NAMES` decides which of the two
 to keep:
 
 * the network's confidence;
@@ -14,7 +14,7 @@ to keep:
   difference of the same (:func:`acv_core.full_refine.window_correlation`, the refinement's
   own measures), and how much better SGBM's is by each;
 * the distance between the two disparities, and each (/32, /64 px);
-* the left image's texture: the mean absolute horizontal grey step over 9x9 pixels.
+* the left image's texture: the mean absolute horizontal grey step over 9x9 pixels;
 * for each disparity, where it lands in the right image: ``(x - d) / 32``, clipped to
   [-1, 1] (negative: outside it, where no match exists).
 
