@@ -56,6 +56,7 @@ __all__ = [
     'Prediction',
     'RangeScore',
     'RegionScore',
+    'as_uint8',
     'comparison_picture',
     'configure_parser',
     'depth_edges',
@@ -213,12 +214,20 @@ def fill_row_holes(disparity: npt.ArrayLike, valid: npt.ArrayLike) -> FloatImage
     return np.where(ok, disp, filled).astype(np.float32)
 
 
-def _to_uint8(image: Image) -> npt.NDArray[np.uint8]:
-    if image.dtype == np.uint16:
-        return (image // 257).astype(np.uint8)
-    if image.dtype != np.uint8:
-        raise InputError(f'expected a uint8 or uint16 image, got {image.dtype}')
-    return np.ascontiguousarray(image)
+def as_uint8(image: npt.NDArray[Any]) -> npt.NDArray[np.uint8]:
+    """An image of any dtype :class:`~acv_core.session.StereoMatcher` takes (uint8, uint16,
+    float in [0, 1]) as uint8, H x W or H x W x 3, as SGBM takes it."""
+    if image.dtype == np.uint8:
+        out = image
+    elif image.dtype == np.uint16:
+        out = (image // 257).astype(np.uint8)
+    elif np.issubdtype(image.dtype, np.floating):
+        out = np.rint(np.clip(np.asarray(image, np.float32), 0.0, 1.0) * 255.0).astype(np.uint8)
+    else:
+        raise InputError(f'expected a uint8, uint16 or float image, got {image.dtype}')
+    if out.ndim == 3 and out.shape[2] == 1:
+        out = out[:, :, 0]
+    return np.ascontiguousarray(out)
 
 
 def sgbm_disparity(left: Image, right: Image, *, max_disparity_px: int,
@@ -228,7 +237,7 @@ def sgbm_disparity(left: Image, right: Image, *, max_disparity_px: int,
     Returns the dense disparity (input pixels) and the mask of pixels SGBM itself judged
     valid (before filling).
     """
-    lu, ru = _to_uint8(left), _to_uint8(right)
+    lu, ru = as_uint8(left), as_uint8(right)
     channels = 1 if lu.ndim == 2 else lu.shape[2]
     num_disp = max(16, math.ceil(max_disparity_px / 16) * 16)
     matcher = cv2.StereoSGBM.create(
@@ -397,7 +406,7 @@ def region_labels(left: Image, disparity: npt.ArrayLike) -> npt.NDArray[np.uint8
     np.maximum.at(nearest, flat_target[lands], gt[lands])
     occluded = lands & (nearest[flat_target] > gt + OCCLUSION_MARGIN_PX)
     edges = depth_edges(gt)
-    grey = _to_uint8(left).astype(np.float32)
+    grey = as_uint8(left).astype(np.float32)
     if grey.ndim == 3:
         grey = grey.mean(axis=2)
     sobel = np.abs(cv2.Sobel(grey, cv2.CV_32F, 1, 0, ksize=3))

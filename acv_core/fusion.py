@@ -47,7 +47,6 @@ __all__ = [
     'MIN_GAP_PX',
     'FusionSample',
     'SgbmFusion',
-    'as_uint8',
     'fit_fusion',
     'fusion_features',
     'fusion_sample',
@@ -73,20 +72,6 @@ _WEIGHT_CAP_PX = 32.0
 FloatImage = npt.NDArray[np.float32]
 
 
-def as_uint8(image: npt.NDArray[Any]) -> npt.NDArray[np.uint8]:
-    """An image of any dtype :class:`~acv_core.session.StereoMatcher` takes (uint8, uint16,
-    float in [0, 1]) as uint8, H x W or H x W x 3, as SGBM takes it."""
-    if image.dtype == np.uint8:
-        out = image
-    elif image.dtype == np.uint16:
-        out = (image // 257).astype(np.uint8)
-    else:
-        out = np.rint(np.clip(np.asarray(image, np.float32), 0.0, 1.0) * 255.0).astype(np.uint8)
-    if out.ndim == 3 and out.shape[2] == 1:
-        out = out[:, :, 0]
-    return np.ascontiguousarray(out)
-
-
 def _unit_float(image: npt.NDArray[np.uint8]) -> torch.Tensor:
     """(1, C, H, W) float32 in [0, 1] of a uint8 H x W (x C) image."""
     array = np.asarray(image, dtype=np.float32) / 255.0
@@ -98,8 +83,8 @@ def _unit_float(image: npt.NDArray[np.uint8]) -> torch.Tensor:
 def fusion_features(left: npt.NDArray[Any], right: npt.NDArray[Any], disparity: FloatImage,
                     confidence: FloatImage, sgbm: FloatImage) -> FloatImage:
     """The H x W x len(:data:`FEATURE_NAMES`) inputs of the choice for one pair: the images
-    (uint8, grey or colour, either channel order: :func:`as_uint8`) and the network's disparity and
-    confidence and SGBM's (filled) disparity at their resolution."""
+    (uint8, grey or colour, either channel order: :func:`acv_core.evaluate.as_uint8`) and the
+    network's disparity and confidence and SGBM's (filled) disparity at their resolution."""
     from acv_core.full_refine import warp_to_left, window_correlation
 
     network = np.asarray(disparity, dtype=np.float32)
@@ -203,17 +188,36 @@ class SgbmFusion:
              ) -> tuple[FloatImage, FloatImage, npt.NDArray[np.bool_]]:
         """The fused disparity and confidence of one pair (images as
         :class:`~acv_core.session.StereoMatcher` takes them), and where SGBM's value was kept."""
-        from acv_core.evaluate import sgbm_disparity
+        sgbm = _Sgbm.of(left, right, disparity, max_disparity_px, self.min_gap_px)
+        if not sgbm.considered.any():
+            return disparity, confidence, sgbm.considered
+        p = self.probability(sgbm.features(disparity, confidence))
+        taken = sgbm.considered & (p > 0.5)
+        return (np.where(taken, sgbm.disparity, disparity).astype(np.float32),
+                np.where(taken, p, confidence).astype(np.float32), taken)
+
+
+@dataclass(frozen=True)
+class _Sgbm:
+    """SGBM on one pair, and the pixels the choice considers (SGBM matched there and differs
+    from the network's ``disparity`` by ``min_gap_px`` or more)."""
+
+    left: npt.NDArray[np.uint8]
+    right: npt.NDArray[np.uint8]
+    disparity: FloatImage
+    considered: npt.NDArray[np.bool_]
+
+    @classmethod
+    def of(cls, left: npt.NDArray[Any], right: npt.NDArray[Any], disparity: FloatImage,
+           max_disparity_px: int, min_gap_px: float) -> _Sgbm:
+        from acv_core.evaluate import as_uint8, sgbm_disparity
 
         left, right = as_uint8(left), as_uint8(right)
         sgbm, matched = sgbm_disparity(left, right, max_disparity_px=max_disparity_px)
-        considered = matched & (np.abs(disparity - sgbm) >= self.min_gap_px)
-        if not considered.any():
-            return disparity, confidence, considered
-        p = self.probability(fusion_features(left, right, disparity, confidence, sgbm))
-        taken = considered & (p > 0.5)
-        return (np.where(taken, sgbm, disparity).astype(np.float32),
-                np.where(taken, p, confidence).astype(np.float32), taken)
+        return cls(left, right, sgbm, matched & (np.abs(disparity - sgbm) >= min_gap_px))
+
+    def features(self, disparity: FloatImage, confidence: FloatImage) -> FloatImage:
+        return fusion_features(self.left, self.right, disparity, confidence, self.disparity)
 
 
 @dataclass(frozen=True)
@@ -227,26 +231,24 @@ class FusionSample:
 
 
 def fusion_sample(left: npt.NDArray[Any], right: npt.NDArray[Any], disparity: FloatImage,
-                  confidence: FloatImage, truth: FloatImage, *, max_disparity_px: int,
-                  min_gap_px: float = MIN_GAP_PX) -> FusionSample:
-    """The considered pixels of one pair with ground truth (valid truth, SGBM matched, the
-    two :data:`MIN_GAP_PX` apart or more)."""
-    from acv_core.evaluate import sgbm_disparity
+                  confidence: FloatImage, truth: FloatImage, *,
+                  max_disparity_px: int) -> FusionSample:
+    """The pixels of one pair with ground truth that the choice considers (SGBM matched,
+    :data:`MIN_GAP_PX` or more from the network) and whose truth is valid."""
     from acv_core.metrics import valid_mask
 
-    left, right = as_uint8(left), as_uint8(right)
-    sgbm, matched = sgbm_disparity(left, right, max_disparity_px=max_disparity_px)
-    chosen = (matched & valid_mask(truth) & (np.abs(disparity - sgbm) >= min_gap_px))
-    features = fusion_features(left, right, disparity, confidence, sgbm)[chosen]
-    return FusionSample(features, np.abs(disparity - truth)[chosen].astype(np.float32),
-                        np.abs(sgbm - truth)[chosen].astype(np.float32))
+    sgbm = _Sgbm.of(left, right, disparity, max_disparity_px, MIN_GAP_PX)
+    chosen = sgbm.considered & valid_mask(truth)
+    return FusionSample(sgbm.features(disparity, confidence)[chosen],
+                        np.abs(disparity - truth)[chosen].astype(np.float32),
+                        np.abs(sgbm.disparity - truth)[chosen].astype(np.float32))
 
 
-def fit_fusion(samples: Sequence[FusionSample], *, min_gap_px: float = MIN_GAP_PX,
-               iterations: int = 200) -> SgbmFusion:
+def fit_fusion(samples: Sequence[FusionSample], *, iterations: int = 200) -> SgbmFusion:
     """Fit the choice: a logistic regression telling whether SGBM's disparity is the closer,
     each pixel weighted by how much closer (px, at most 32), by L-BFGS from zero weights on
-    standardised features. Deterministic for the same samples."""
+    standardised features (samples from :func:`fusion_sample`, so its gap is
+    :data:`MIN_GAP_PX`). Deterministic for the same samples."""
     features = np.concatenate([s.features for s in samples]) if samples else np.zeros((0,))
     if features.ndim != 2 or len(features) < 2 * len(FEATURE_NAMES):
         raise InputError(f'too few pixels to fit the fusion on: {len(features)} (the scenes '
@@ -272,4 +274,4 @@ def fit_fusion(samples: Sequence[FusionSample], *, min_gap_px: float = MIN_GAP_P
     optimizer.step(closure)  # type: ignore[no-untyped-call]
     return SgbmFusion(tuple(float(v) for v in w.detach()), float(b.detach()[0]),
                       tuple(float(v) for v in mean), tuple(float(v) for v in scale),
-                      float(min_gap_px))
+                      MIN_GAP_PX)

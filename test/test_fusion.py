@@ -16,13 +16,12 @@ from torch import Tensor
 from acv_core import session as session_mod
 from acv_core.cli import main as cli_main
 from acv_core.errors import InputError, WeightsError
-from acv_core.evaluate import sgbm_disparity
+from acv_core.evaluate import as_uint8, sgbm_disparity
 from acv_core.fusion import (
     FEATURE_NAMES,
     METADATA_KEY,
     FusionSample,
     SgbmFusion,
-    as_uint8,
     fit_fusion,
     fusion_features,
 )
