@@ -13,7 +13,7 @@ setup(
     license='MIT',
     packages=find_packages(include=['acv_core', 'acv_core.*', 'acv_ros', 'acv_ros.*']),
     package_data={
-        'acv_core': ['py.typed', 'data/*.safetensors', 'data/*.json'],
+        'acv_core': ['py.typed', 'pretrained/*.safetensors'],
         'acv_ros': ['py.typed'],
     },
     data_files=[
@@ -50,7 +50,7 @@ setup(
         'console_scripts': [
             'stereo_node = acv_ros.node:main',
             'acv-stereo = acv_core.cli:main',
-            'acv-bag = acv_ros.bag_cli:main',
+            'acv-bag = acv_ros.bag.cli:main',
         ],
     },
 )

@@ -6,7 +6,12 @@ print one line and exit non-zero without a traceback.
 
 from __future__ import annotations
 
-__all__ = ['AcvError', 'DeviceError', 'InputError', 'WeightsError']
+__all__ = [
+    'AcvError',
+    'DeviceError',
+    'InputError',
+    'WeightsError',
+]
 
 
 class AcvError(Exception):

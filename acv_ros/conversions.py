@@ -93,7 +93,7 @@ class ImageLayout:
 
 @dataclass(frozen=True)
 class MatcherImage:
-    """An image ready for :meth:`acv_core.session.StereoMatcher.match`.
+    """An image ready for :meth:`acv_core.inference.session.StereoMatcher.match`.
 
     ``pixels`` is ``(H, W)`` for mono encodings or ``(H, W, 3)`` (alpha dropped), ``uint8`` or
     native-endian ``uint16``; ``color_order`` is ``'rgb'``, ``'bgr'`` or ``'mono'``.

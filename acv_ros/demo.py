@@ -6,7 +6,7 @@
 3. ``acv-bag eval``: EPE, D1 and bad-N of the recorded disparity; and a picture strip
    ``left | disparity | ground truth | error`` as PNG.
 
-The network is the shipped ``acvnet_fast`` weights (``acv_core/data``). Where none are
+The network is the shipped ``acvnet_fast`` weights (``acv_core/pretrained``). Where none are
 shipped yet, the demo says so and runs an untrained, randomly initialised network: every
 step works, the disparity and the scores are meaningless, and the picture says UNTRAINED.
 
@@ -25,12 +25,12 @@ from typing import Any
 import cv2
 import numpy as np
 
+from acv_core.datasets.files import colorize_disparity
 from acv_core.errors import AcvError
-from acv_core.io_utils import colorize_disparity
-from acv_ros.bag_eval import EvalReport, disparity_to_array, evaluate_bag
-from acv_ros.bag_io import BagError, BagReader, TopicNames
-from acv_ros.bag_live import log_tail, run_live
-from acv_ros.bag_sample import GT_TOPIC, parse_size, write_sample
+from acv_ros.bag.eval import EvalReport, disparity_to_array, evaluate_bag
+from acv_ros.bag.io import BagError, BagReader, TopicNames
+from acv_ros.bag.live import log_tail, run_live
+from acv_ros.bag.sample import GT_TOPIC, parse_size, write_sample
 from acv_ros.conversions import image_to_array, stamp_to_ns
 
 __all__ = ['main']
@@ -54,7 +54,7 @@ def _say(text: str) -> None:
 
 def _weights(args: argparse.Namespace, out: Path) -> tuple[Path, bool]:
     """(weights file, trained?): --weights, else the shipped ones, else an untrained net."""
-    from acv_core.weights import default_weights_path
+    from acv_core.inference.weights import default_weights_path
 
     if args.weights is not None:
         return Path(args.weights), True
@@ -63,11 +63,11 @@ def _weights(args: argparse.Namespace, out: Path) -> tuple[Path, bool]:
         return shipped, True
     import torch
 
-    from acv_core.models import build_model
-    from acv_core.weights import WeightsMetadata, save_weights
+    from acv_core.inference.weights import WeightsMetadata, save_weights
+    from acv_core.nets.builder import build_model
 
     _say(f'NOTE: no trained {VARIANT} weights are shipped in this checkout '
-         f'(acv_core/data/{VARIANT}.safetensors). Running an UNTRAINED, randomly '
+         f'(acv_core/pretrained/{VARIANT}.safetensors). Running an UNTRAINED, randomly '
          'initialised network: the pipeline works end to end, but its disparity and the '
          'scores below are meaningless. Pass --weights FILE to use trained weights.')
     torch.manual_seed(0)
@@ -85,7 +85,7 @@ def _max_disparity(args: argparse.Namespace, weights: Path) -> int:
     """--max-disparity, else the value the weights were trained at."""
     if args.max_disparity:
         return int(args.max_disparity)
-    from acv_core.weights import load_weights
+    from acv_core.inference.weights import load_weights
 
     _state, metadata = load_weights(weights, variant=VARIANT)
     return metadata.max_disparity_px if metadata is not None else UNTRAINED_MAX_DISPARITY_PX
@@ -104,7 +104,7 @@ def _first_pair(sample: Path) -> tuple[Any, Any]:
 
 def _time_inference(sample: Path, weights: Path, args: argparse.Namespace) -> float:
     """Seconds one pair takes here (second run of the first pair, after warm-up)."""
-    from acv_core.session import StereoMatcher
+    from acv_core.inference.session import StereoMatcher
 
     matcher = StereoMatcher(VARIANT, weights=weights, device=args.device,
                             precision=args.precision, max_disparity_px=args.max_disparity,

@@ -72,7 +72,8 @@ _RUNTIME_FIELDS = {
 class StereoNode(Node):
     """The stereo matching node; ``matcher`` injects a ready matcher (tests, embedding).
 
-    Without ``matcher`` the node builds an :class:`acv_core.session.StereoMatcher` from its
+    Without ``matcher`` the node builds an :class:`acv_core.inference.session.StereoMatcher` from
+    its
     ``model``, ``weights``, ``device``, ``precision`` and ``threads`` parameters; any
     :class:`~acv_core.errors.AcvError` from that propagates out of the constructor.
     """

@@ -59,7 +59,7 @@ _LOG = logging.getLogger('acv_ros.pipeline')
 
 
 class Matcher(Protocol):
-    """What the pipeline needs from :class:`acv_core.session.StereoMatcher`."""
+    """What the pipeline needs from :class:`acv_core.inference.session.StereoMatcher`."""
 
     def match(
         self,
@@ -281,12 +281,13 @@ def config_from_parameters(values: Mapping[str, Any]) -> PipelineConfig:
 
 
 def build_matcher(values: Mapping[str, Any]) -> Any:
-    """The :class:`~acv_core.session.StereoMatcher` that ``stereo_node`` parameters describe.
+    """The :class:`~acv_core.inference.session.StereoMatcher` that ``stereo_node`` parameters
+    describe.
 
     Raises :class:`~acv_core.errors.AcvError` subclasses for missing, corrupt or mismatched
     weights and unavailable devices.
     """
-    from acv_core.session import StereoMatcher
+    from acv_core.inference.session import StereoMatcher
     from acv_ros.params import defaults
 
     merged = {**defaults(), **values}

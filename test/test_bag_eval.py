@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 from rosbags.typesys import Stores, get_typestore
 
-from acv_ros.bag_cli import main
-from acv_ros.bag_eval import disparity_to_array, evaluate_bag, float_image_to_array
-from acv_ros.bag_io import BagError, BagWriter
-from acv_ros.bag_sample import SampleCamera, disparity_image_message, image_message
+from acv_ros.bag.cli import main
+from acv_ros.bag.eval import disparity_to_array, evaluate_bag, float_image_to_array
+from acv_ros.bag.io import BagError, BagWriter
+from acv_ros.bag.sample import SampleCamera, disparity_image_message, image_message
 
 NS = 1_000_000_000
 SIZE = (40, 32)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 from rosbags.typesys import Stores, get_typestore
 
-from acv_ros.bag_io import MESSAGE_TYPES, BagError, BagReader, BagWriter, remove_bag
+from acv_ros.bag.io import MESSAGE_TYPES, BagError, BagReader, BagWriter, remove_bag
 
 STRING = 'std_msgs/msg/String'
 

@@ -9,10 +9,10 @@ from test_bag_support import keep_torch_threads, read_topic, stamp_ns  # noqa: F
 from test_node_support import make_random_weights, random_domain_id
 
 from acv_ros import params as node_params
-from acv_ros.bag_eval import float_image_to_array
-from acv_ros.bag_live import dds_environment, run_live
-from acv_ros.bag_process import build_pipeline, process_bag
-from acv_ros.bag_sample import write_sample
+from acv_ros.bag.eval import float_image_to_array
+from acv_ros.bag.live import dds_environment, run_live
+from acv_ros.bag.process import build_pipeline, process_bag
+from acv_ros.bag.sample import write_sample
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow, pytest.mark.timeout(900),
               pytest.mark.usefixtures('keep_torch_threads')]

@@ -11,11 +11,11 @@ import pytest
 from test_bag_support import read_topic
 from test_node_support import random_domain_id
 
-from acv_ros.bag_io import BagError, BagReader
-from acv_ros.bag_live import BAG_COMMAND, ChildProcess, dds_environment
-from acv_ros.bag_play import play
-from acv_ros.bag_record import parse_topic_specs
-from acv_ros.bag_sample import write_sample
+from acv_ros.bag.io import BagError, BagReader
+from acv_ros.bag.live import BAG_COMMAND, ChildProcess, dds_environment
+from acv_ros.bag.play import play
+from acv_ros.bag.record import parse_topic_specs
+from acv_ros.bag.sample import write_sample
 
 pytestmark = [pytest.mark.ros, pytest.mark.timeout(240)]
 

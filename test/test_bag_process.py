@@ -22,12 +22,12 @@ from test_bag_support import (
 from test_node_support import make_random_weights
 
 from acv_core.errors import InputError
-from acv_ros import bag_process
-from acv_ros.bag_cli import main
-from acv_ros.bag_eval import disparity_to_array, float_image_to_array
-from acv_ros.bag_io import BagError, BagReader, BagWriter, TopicNames
-from acv_ros.bag_process import OutputTopics, ProcessSummary, build_pipeline, process_bag
-from acv_ros.bag_sample import write_sample
+from acv_ros.bag import process as bag_process
+from acv_ros.bag.cli import main
+from acv_ros.bag.eval import disparity_to_array, float_image_to_array
+from acv_ros.bag.io import BagError, BagReader, BagWriter, TopicNames
+from acv_ros.bag.process import OutputTopics, ProcessSummary, build_pipeline, process_bag
+from acv_ros.bag.sample import write_sample
 from acv_ros.conversions import image_to_array
 from acv_ros.pipeline import PipelineConfig, StereoPipeline
 from acv_ros.sync import StereoSynchronizer
@@ -108,7 +108,7 @@ def test_sample_bag_values_stamps_and_counts(tmp_path, samples, storage):
 
 
 def test_real_network_deterministic_and_equal_to_the_session(tmp_path, samples):
-    from acv_core.session import StereoMatcher
+    from acv_core.inference.session import StereoMatcher
 
     weights = make_random_weights(tmp_path / 'tiny.safetensors', max_disparity_px=16)
     values = {'weights': str(weights), 'max_disparity': 16, 'precision': 'fp32',

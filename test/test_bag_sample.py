@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 from test_bag_support import NS, read_topic, stamp_ns
 
-from acv_core.synthetic import SceneConfig, generate_pair
-from acv_ros.bag_cli import main
-from acv_ros.bag_eval import disparity_to_array
-from acv_ros.bag_io import BagError, BagReader, TopicNames
-from acv_ros.bag_sample import (
+from acv_core.datasets.synthetic import SceneConfig, generate_pair
+from acv_ros.bag.cli import main
+from acv_ros.bag.eval import disparity_to_array
+from acv_ros.bag.io import BagError, BagReader, TopicNames
+from acv_ros.bag.sample import (
     CX_SHIFT_PX,
     START_STAMP_S,
     parse_size,

@@ -14,11 +14,11 @@ import numpy as np
 import pytest
 from rosbags.typesys import Stores, get_typestore
 
-from acv_core.session import StereoResult
+from acv_core.inference.session import StereoResult
 from acv_ros import params as node_params
-from acv_ros.bag_io import BagReader, TopicNames
-from acv_ros.bag_process import build_pipeline
-from acv_ros.bag_sample import SampleCamera, camera_info_message, image_message
+from acv_ros.bag.io import BagReader, TopicNames
+from acv_ros.bag.process import build_pipeline
+from acv_ros.bag.sample import SampleCamera, camera_info_message, image_message
 
 NS = 1_000_000_000
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -11,16 +12,18 @@ import pytest
 import torch
 from torch.profiler import record_function
 
-from acv_core import bench
 from acv_core.cli import main
+from acv_core.evaluation import bench
 
 TINY = ['--height', '64', '--width', '128', '--max-disparity', '64', '--threads', '1']
 
 
-def run_json(capsys: pytest.CaptureFixture[str], *extra: str) -> dict[str, Any]:
+def run_json(capsys: pytest.CaptureFixture[str], *extra: str,
+             command: Callable[[list[str]], int] = main) -> dict[str, Any]:
+    """``bench`` of ``command`` (``acv-stereo``, or ``acv-bag``'s) on :data:`TINY`, parsed."""
     before = torch.get_num_threads()
     try:
-        code = main(['bench', *TINY, '--runs', '1', '--warmup', '0', '--json', *extra])
+        code = command(['bench', *TINY, '--runs', '1', '--warmup', '0', '--json', *extra])
     finally:
         torch.set_num_threads(before)
     out = capsys.readouterr().out
@@ -101,7 +104,6 @@ def test_text_report(capsys: pytest.CaptureFixture[str]) -> None:
         (['--runs', '0'], '--runs must be >= 1'),
         (['--warmup', '-1'], '--warmup >= 0'),
         (['--threads', '0'], '--threads must be a positive integer'),
-        (['--dds'], '--dds needs --node'),
     ],
 )
 def test_bad_arguments(capsys: pytest.CaptureFixture[str], args: list[str], message: str) -> None:
@@ -138,28 +140,3 @@ def test_cpu_peak(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     assert bench.cpu_peak_gflops(1)[0] == pytest.approx(2 * 16 * 2 * 2.0)
     cpuinfo.write_text('processor\t: 0\n')
     assert bench.cpu_peak_gflops(1)[0] is None
-
-
-@pytest.mark.ros
-def test_node_and_bag_reports(capsys: pytest.CaptureFixture[str]) -> None:
-    pytest.importorskip('rclpy')
-    report = run_json(capsys, '--node', '--bag', '--no-sgbm', '--no-flops')
-    node = report['node']
-    for key in ('pure_inference_ms', 'sync_ms', 'pipeline_ms', 'inference_ms', 'messages_ms',
-                'end_to_end_ms', 'conversion_and_depth_ms', 'ratio'):
-        assert isinstance(node[key], float), key
-    assert node['end_to_end_ms'] >= node['pipeline_ms'] >= node['inference_ms'] > 0
-    bag = report['bag']
-    assert bag['pairs'] == 1
-    for key in ('elapsed_s', 'pairs_per_s', 'inference_pairs_per_s', 'ratio'):
-        assert positive(bag[key]), key
-
-
-@pytest.mark.ros
-@pytest.mark.slow
-@pytest.mark.timeout(300)
-def test_dds_report(capsys: pytest.CaptureFixture[str]) -> None:
-    pytest.importorskip('rclpy')
-    report = run_json(capsys, '--node', '--dds', '--no-sgbm', '--no-flops')
-    node = report['node']
-    assert positive(node['dds_end_to_end_ms']) and positive(node['dds_ratio'])

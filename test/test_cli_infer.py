@@ -13,11 +13,11 @@ import numpy as np
 import pytest
 import torch
 
-from acv_core import weights as weights_mod
 from acv_core.cli import main
-from acv_core.io_utils import read_disparity
-from acv_core.models import build_model
-from acv_core.weights import WeightsMetadata, save_weights
+from acv_core.datasets.files import read_disparity
+from acv_core.inference import weights as weights_mod
+from acv_core.inference.weights import WeightsMetadata, save_weights
+from acv_core.nets.builder import build_model
 
 HEIGHT, WIDTH = 32, 64  # the smallest size the networks take: keeps the tests fast
 MAX_DISP = 64
@@ -206,7 +206,7 @@ def test_no_shipped_weights(
     capsys: pytest.CaptureFixture[str],
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
-    monkeypatch.setattr(weights_mod, 'DATA_DIR', tmp_path / 'empty')
+    monkeypatch.setattr(weights_mod, 'PRETRAINED_DIR', tmp_path / 'empty')
     base = ['infer', str(files['left']), str(files['right']), '-o', str(tmp_path / 'd.npy')]
     assert main(base) == 2
     assert 'no default weights are shipped for acvnet_fast' in _error_line(capsys)
@@ -221,7 +221,7 @@ def test_shipped_weights_are_the_default(
     data = tmp_path / 'data'
     data.mkdir()
     (data / 'acvnet_fast.safetensors').write_bytes(files['weights'].read_bytes())
-    monkeypatch.setattr(weights_mod, 'DATA_DIR', data)
+    monkeypatch.setattr(weights_mod, 'PRETRAINED_DIR', data)
     out = tmp_path / 'd.npy'
     argv = ['infer', str(files['left']), str(files['right']), '-o', str(out), '--device', 'cpu']
     assert main([*argv, '--max-disparity', str(MAX_DISP)]) == 0
@@ -298,12 +298,13 @@ def test_a_broken_pipe_other_than_stdout_is_an_error_line(tmp_path: Path) -> Non
 def test_info_without_shipped_weights(
     tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    monkeypatch.setattr(weights_mod, 'DATA_DIR', tmp_path)
+    monkeypatch.setattr(weights_mod, 'PRETRAINED_DIR', tmp_path)
     assert main(['info']) == 0
     out = capsys.readouterr().out
     for variant in ('acvnet_fast', 'acvnet'):
         assert f'{variant}: ' in out
-    assert out.count('default weights: none shipped') == 2
+    assert out.count('shipped weights  none (give --weights') == 2
+    assert 'parameters       4,632,176\n' in out  # no refinement without weights
     assert main(['info', '--json']) == 0
     info = json.loads(capsys.readouterr().out)
     assert set(info['variants']) == {'acvnet_fast', 'acvnet'}
@@ -320,12 +321,18 @@ def test_info_with_shipped_weights(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
     (tmp_path / 'acvnet_fast.safetensors').write_bytes(files['weights'].read_bytes())
-    monkeypatch.setattr(weights_mod, 'DATA_DIR', tmp_path)
+    monkeypatch.setattr(weights_mod, 'PRETRAINED_DIR', tmp_path)
     assert main(['info']) == 0
     out = capsys.readouterr().out
-    assert 'trained at max disparity 64 px on random initialisation, version test' in out
-    assert 'iterations: 0' in out
+    lines = out.splitlines()
+    start = next(i for i, line in enumerate(lines) if line.startswith('acvnet_fast: '))
+    fast = lines[start:]
+    assert '  shipped weights  test' in fast
+    assert '  training data    random initialisation' in fast
+    assert '  trained ranges   64 px (max disparity)' in fast
     assert 'full-resolution refinement' not in out  # the test weights have none
+    assert 'SGBM fusion' not in out and 'validation' not in out  # nor a fusion or figures
+    assert 'iterations' not in out  # raw metadata only with --json
     assert main(['info', '--json']) == 0
     meta = json.loads(capsys.readouterr().out)['variants']['acvnet_fast']['metadata']
     assert meta == {
@@ -338,12 +345,15 @@ def test_info_with_shipped_weights(
 
 
 def test_info_counts_a_shipped_refinement(capsys: pytest.CaptureFixture[str]) -> None:
-    from acv_core.full_refine import FullResolutionRefinement
-    from acv_core.models import count_parameters
+    from acv_core.nets.builder import count_parameters
+    from acv_core.nets.refinement import FullResolutionRefinement
 
     assert main(['info', '--json']) == 0
     fast = json.loads(capsys.readouterr().out)['variants']['acvnet_fast']
     assert fast['full_refinement_parameters'] == count_parameters(
         FullResolutionRefinement(wide_correlations=True))  # the shipped layout
     assert main(['info']) == 0
-    assert 'with the full-resolution refinement: 48,250 parameters more' in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert '4,632,176 + 48,250 in the full-resolution refinement' in out
+    assert '  SGBM fusion      fitted on 48 synthetic scenes;' in out
+    assert 'validation       synthetic validation, 16 pairs: EPE 5.02 px' in out

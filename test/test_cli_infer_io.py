@@ -9,8 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
-from acv_core.errors import InputError
-from acv_core.io_utils import (
+from acv_core.datasets.files import (
     colorize_disparity,
     read_disparity,
     read_image,
@@ -19,6 +18,7 @@ from acv_core.io_utils import (
     write_disparity,
     write_pfm,
 )
+from acv_core.errors import InputError
 
 
 def test_read_image_returns_rgb(tmp_path: Path) -> None:

@@ -11,7 +11,7 @@ from test_bag_support import keep_torch_threads  # noqa: F401
 from test_node_support import make_random_weights
 
 from acv_ros import demo
-from acv_ros.bag_io import BagReader
+from acv_ros.bag.io import BagReader
 
 
 def test_picture_strip_layout_and_error_colours():
@@ -35,7 +35,7 @@ def test_picture_strip_layout_and_error_colours():
 
 def test_without_shipped_weights_an_untrained_network_is_announced(tmp_path, monkeypatch,
                                                                     capsys):
-    monkeypatch.setattr('acv_core.weights.default_weights_path', lambda variant: None)
+    monkeypatch.setattr('acv_core.inference.weights.default_weights_path', lambda variant: None)
     args = argparse.Namespace(weights=None, max_disparity=None)
     path, trained = demo._weights(args, tmp_path)
     assert not trained and path.is_file() and 'untrained' in path.name

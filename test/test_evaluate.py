@@ -12,31 +12,26 @@ import numpy as np
 import pytest
 
 from acv_core.cli import main as cli_main
+from acv_core.cli.args import parse_ranges, parse_thresholds
+from acv_core.datasets.files import write_disparity, write_pfm
+from acv_core.datasets.pairs import EvalPair, load_dataset
+from acv_core.datasets.synthetic import SceneConfig, generate_pair
 from acv_core.errors import InputError
-from acv_core.evaluate import (
-    NO_REGION,
-    REGION_NAMES,
-    EvalPair,
+from acv_core.evaluation.evaluate import (
     Prediction,
     comparison_picture,
     evaluate,
-    fill_row_holes,
     format_confidence_table,
     format_pair_table,
     format_range_table,
     format_region_table,
     format_table,
-    load_dataset,
-    parse_ranges,
-    parse_thresholds,
-    region_labels,
-    sgbm_disparity,
 )
-from acv_core.io_utils import write_disparity, write_pfm
-from acv_core.metrics import disparity_metrics
-from acv_core.models import build_model
-from acv_core.synthetic import SceneConfig, generate_pair
-from acv_core.weights import WeightsMetadata, save_weights
+from acv_core.evaluation.metrics import disparity_metrics
+from acv_core.evaluation.regions import NO_REGION, REGION_NAMES, region_labels
+from acv_core.inference.sgbm import fill_row_holes, sgbm_disparity
+from acv_core.inference.weights import WeightsMetadata, save_weights
+from acv_core.nets.builder import build_model
 
 #: Richly textured scenes with small disparities, which SGBM should handle well.
 TEXTURED = replace(SceneConfig.training(), texture_weights=(0.0, 1.0, 0.0, 0.0, 0.0),

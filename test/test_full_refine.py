@@ -13,12 +13,22 @@ import numpy as np
 import pytest
 import torch
 
-from acv_core import full_refine
-from acv_core import train_refinement as tr
-from acv_core.acvnet_fast import acvnet_fast
 from acv_core.cli import main as cli_main
 from acv_core.errors import InputError, WeightsError
-from acv_core.full_refine import (
+from acv_core.inference.weights import (
+    FULL_REFINEMENT_PREFIX,
+    WeightsMetadata,
+    default_weights_path,
+    has_full_refinement,
+    load_model,
+    load_weights,
+    save_weights,
+    without_full_refinement,
+)
+from acv_core.nets import refinement as full_refine
+from acv_core.nets.acvnet_fast import acvnet_fast
+from acv_core.nets.builder import build_model, run_network
+from acv_core.nets.refinement import (
     ADDED_CANDIDATE_LOGIT,
     CORRELATION_VARIANCE_FLOOR,
     CORRELATION_WINDOW_PX,
@@ -34,16 +44,9 @@ from acv_core.full_refine import (
     warp_to_left,
     window_correlation,
 )
-from acv_core.models import build_model, run_network
-from acv_core.weights import (
-    FULL_REFINEMENT_PREFIX,
-    WeightsMetadata,
-    has_full_refinement,
-    load_model,
-    load_weights,
-    save_weights,
-    without_full_refinement,
-)
+from acv_core.training import refinement as tr
+
+SHIPPED_WEIGHTS = default_weights_path('acvnet_fast')
 
 
 @pytest.fixture(autouse=True)
@@ -162,7 +165,7 @@ def test_load_model_builds_it_when_the_weights_hold_it(tmp_path: Path) -> None:
 
 
 def test_shipped_weights_hold_a_trained_refinement() -> None:
-    state, meta = load_weights(Path(tr.__file__).parent / 'data' / 'acvnet_fast.safetensors',
+    state, meta = load_weights(SHIPPED_WEIGHTS,
                                variant='acvnet_fast')
     assert has_full_refinement(state)
     assert state[FULL_REFINEMENT_PREFIX + 'residual.weight'].abs().sum() > 0
@@ -465,7 +468,7 @@ def test_cache_holds_the_networks_output(cached_run: Path) -> None:
         assert archive['left'].shape == (2, 256, 512, 3) and archive['left'].dtype == np.uint8
         assert archive['d'].dtype == np.float16 and archive['c'].dtype == np.uint8
         d, g = archive['d'].astype(np.float32), archive['g'].astype(np.float32)
-    from acv_core.synthetic import SceneConfig, generate_pair, training_seed
+    from acv_core.datasets.synthetic import SceneConfig, generate_pair, training_seed
 
     pair = generate_pair(training_seed(777, 1), height=256, width=512, max_disparity_px=192.0,
                          config=SceneConfig.training())
@@ -476,7 +479,7 @@ def test_cache_holds_the_networks_output(cached_run: Path) -> None:
 
 def test_photographic_scenes_have_their_own_shards_and_join_the_training_scenes(
         cached_run: Path) -> None:
-    from acv_core.synthetic import SceneConfig, generate_pair, training_seed
+    from acv_core.datasets.synthetic import SceneConfig, generate_pair, training_seed
 
     with np.load(cached_run / 'cache' / 'photographic_00000.npz') as archive:
         assert archive['g'].shape == (1, 256, 512)
@@ -673,7 +676,7 @@ def test_a_run_with_wide_correlations_exports_weights_that_load_with_them(
     run_dir = tmp_path / 'wide'
     shutil.copytree(cached_run / 'cache', run_dir / 'cache')
     # the shipped network (the cache's) with a refinement of the layout before the wide one
-    state, meta = load_weights(Path(tr.__file__).parent / 'data' / 'acvnet_fast.safetensors',
+    state, meta = load_weights(SHIPPED_WEIGHTS,
                                variant='acvnet_fast')
     assert meta is not None
     narrow = FullResolutionRefinement()
@@ -718,7 +721,7 @@ def test_cli_refuses_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture[str
 
 
 def test_optimized_inference_keeps_its_output() -> None:
-    from acv_core.optimize import optimize_for_inference
+    from acv_core.inference.rewrites import optimize_for_inference
 
     torch.manual_seed(6)
     model = acvnet_fast(max_disparity_px=64, full_refinement=True)

@@ -13,21 +13,20 @@ import pytest
 import torch
 from torch import Tensor
 
-from acv_core import session as session_mod
 from acv_core.cli import main as cli_main
 from acv_core.errors import InputError, WeightsError
-from acv_core.evaluate import as_uint8, sgbm_disparity
-from acv_core.fusion import (
-    FEATURE_NAMES,
-    METADATA_KEY,
-    FusionSample,
-    SgbmFusion,
-    fit_fusion,
-    fusion_features,
+from acv_core.inference import session as session_mod
+from acv_core.inference.fusion import FEATURE_NAMES, METADATA_KEY, SgbmFusion, fusion_features
+from acv_core.inference.session import StereoMatcher
+from acv_core.inference.sgbm import as_uint8, sgbm_disparity
+from acv_core.inference.weights import (
+    WeightsMetadata,
+    default_weights_path,
+    load_weights,
+    save_weights,
 )
-from acv_core.models import StereoOutput, build_model
-from acv_core.session import StereoMatcher
-from acv_core.weights import WeightsMetadata, default_weights_path, load_weights, save_weights
+from acv_core.nets.builder import StereoOutput, build_model
+from acv_core.training.fusion import FusionSample, fit_fusion
 
 SHIFT_PX = 8
 NAMES = list(FEATURE_NAMES)

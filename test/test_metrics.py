@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from acv_core.errors import InputError
-from acv_core.metrics import (
+from acv_core.evaluation.metrics import (
     MetricSums,
     bad_pixel_rate,
     d1,

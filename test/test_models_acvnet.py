@@ -8,9 +8,9 @@ from pathlib import Path
 import pytest
 import torch
 
-from acv_core.acvnet import ACVNet, ACVNetTrainOutput, acvnet
-from acv_core.blocks import DisparityPrediction
 from acv_core.errors import InputError
+from acv_core.nets.acvnet import ACVNet, ACVNetTrainOutput, acvnet
+from acv_core.nets.heads import DisparityPrediction
 
 #: Keys and shapes of the official checkpoint (without ``module.``), in checkpoint order.
 REFERENCE = Path(__file__).parent / 'data' / 'acvnet_state_dict.txt'

@@ -1,4 +1,5 @@
-"""acv_core.models: variants, builders, max-disparity rounding and run_network on any size."""
+"""acv_core.nets.builder: variants, builders, max-disparity rounding and run_network on any
+size."""
 
 from __future__ import annotations
 
@@ -6,11 +7,11 @@ import numpy as np
 import pytest
 import torch
 
-from acv_core.acvnet import ACVNet
-from acv_core.acvnet_fast import ACVNetFast
-from acv_core.blocks import StereoNetwork
 from acv_core.errors import InputError
-from acv_core.models import (
+from acv_core.nets.acvnet import ACVNet
+from acv_core.nets.acvnet_fast import ACVNetFast
+from acv_core.nets.base import StereoNetwork
+from acv_core.nets.builder import (
     ACVNET_LOSS_WEIGHTS,
     FAST_LOSS_WEIGHTS,
     LOSS_WEIGHTS,

@@ -6,25 +6,25 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from acv_core.blocks import (
-    FeatureTrunk,
-    Hourglass3d,
-    WindowAttention3d,
-    adaptive_patch_matching,
+from acv_core.errors import InputError
+from acv_core.nets.heads import (
     binned_confidence,
-    concat_volume,
-    groupwise_correlation_volume,
-    patch_conv,
     peak_disparity,
-    planar_depthwise_conv,
     regress_disparity,
-    sample_along_disparity,
-    sparse_concat_volume,
-    uniform_hypotheses,
     upsample_disparity,
     window_mass,
 )
-from acv_core.errors import InputError
+from acv_core.nets.layers import FeatureTrunk, Hourglass3d, WindowAttention3d
+from acv_core.nets.volumes import (
+    adaptive_patch_matching,
+    concat_volume,
+    groupwise_correlation_volume,
+    patch_conv,
+    planar_depthwise_conv,
+    sample_along_disparity,
+    sparse_concat_volume,
+    uniform_hypotheses,
+)
 
 
 @pytest.fixture(autouse=True)

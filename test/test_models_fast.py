@@ -5,14 +5,14 @@ from __future__ import annotations
 import pytest
 import torch
 
-from acv_core.acvnet_fast import ACVNetFast, FastTrainOutput, acvnet_fast
-from acv_core.blocks import (
+from acv_core.errors import InputError
+from acv_core.nets.acvnet_fast import ACVNetFast, FastTrainOutput, acvnet_fast
+from acv_core.nets.heads import (
     DisparityPrediction,
     peak_disparity,
     regress_disparity,
     upsample_disparity,
 )
-from acv_core.errors import InputError
 
 
 @pytest.fixture(autouse=True)
@@ -73,8 +73,9 @@ def test_gradients_reach_every_parameter() -> None:
 
 
 def test_untrained_refinement_starts_uniform_at_d_att(monkeypatch: pytest.MonkeyPatch) -> None:
-    import acv_core.acvnet_fast as fast
-    from acv_core.blocks import peak_disparity, uniform_hypotheses
+    import acv_core.nets.acvnet_fast as fast
+    from acv_core.nets.heads import peak_disparity
+    from acv_core.nets.volumes import uniform_hypotheses
 
     centres: list[torch.Tensor] = []
 
@@ -227,8 +228,8 @@ def test_constructor_rejects_bad_max_disparity() -> None:
 
 def test_confidence_is_the_attention_mass_in_the_searched_span(
         monkeypatch: pytest.MonkeyPatch) -> None:
-    import acv_core.acvnet_fast as fast
-    from acv_core.blocks import upsample_logits, upsample_map, window_mass
+    import acv_core.nets.acvnet_fast as fast
+    from acv_core.nets.heads import upsample_logits, upsample_map, window_mass
 
     torch.manual_seed(5)
     model = trained_head(acvnet_fast(max_disparity_px=64)).eval()

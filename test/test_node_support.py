@@ -249,8 +249,8 @@ def make_random_weights(
     """A strict-loadable weights file of randomly initialised ``variant`` (no training)."""
     import torch
 
-    from acv_core.models import build_model
-    from acv_core.weights import WeightsMetadata, save_weights
+    from acv_core.inference.weights import WeightsMetadata, save_weights
+    from acv_core.nets.builder import build_model
 
     torch.manual_seed(0)
     model = build_model(variant, max_disparity_px=max_disparity_px)

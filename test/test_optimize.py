@@ -14,18 +14,8 @@ import pytest
 import torch
 from torch import Tensor, nn
 
-from acv_core.blocks import (
-    Hourglass3d,
-    WindowAttention3d,
-    classifier_head,
-    conv_bn_2d,
-    conv_bn_3d,
-    conv_pair_3d,
-    with_relu,
-)
 from acv_core.errors import InputError
-from acv_core.models import build_model, run_network
-from acv_core.optimize import (
+from acv_core.inference.rewrites import (
     ContiguousOutputs,
     FusedConv,
     FusedConvTranspose,
@@ -38,7 +28,17 @@ from acv_core.optimize import (
     to_channels_last,
     use_sdpa_attention,
 )
-from acv_core.session import StereoMatcher
+from acv_core.inference.session import StereoMatcher
+from acv_core.nets.builder import build_model, run_network
+from acv_core.nets.layers import (
+    Hourglass3d,
+    WindowAttention3d,
+    classifier_head,
+    conv_bn_2d,
+    conv_bn_3d,
+    conv_pair_3d,
+    with_relu,
+)
 
 MAX_DISP = 64
 

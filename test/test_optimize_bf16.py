@@ -16,10 +16,10 @@ import pytest
 import torch
 from test_optimize import MAX_DISP, tempered_network
 
-from acv_core.metrics import epe
-from acv_core.session import StereoMatcher
-from acv_core.synthetic import validation_set
-from acv_core.weights import default_weights_path
+from acv_core.datasets.synthetic import validation_set
+from acv_core.evaluation.metrics import epe
+from acv_core.inference.session import StereoMatcher
+from acv_core.inference.weights import default_weights_path
 
 #: The largest EPE change bf16 may cause (px).
 MAX_EPE_DRIFT_PX = 0.05

@@ -40,9 +40,9 @@ from test_reliability_support import (
     rclpy_context,
 )
 
-from acv_ros.bag_io import BagReader, TopicNames
-from acv_ros.bag_live import BAG_COMMAND, ChildProcess, dds_environment, node_command
-from acv_ros.bag_sample import write_sample
+from acv_ros.bag.io import BagReader, TopicNames
+from acv_ros.bag.live import BAG_COMMAND, ChildProcess, dds_environment, node_command
+from acv_ros.bag.sample import write_sample
 
 rclpy = pytest.importorskip('rclpy')
 
@@ -208,7 +208,7 @@ def test_acv_bag_process_interrupted_in_a_real_process(
     log = tmp_path / 'process.log'
     with open(log, 'wb') as stderr:
         process = subprocess.Popen(
-            [sys.executable, '-m', 'acv_ros.bag_cli', 'process', str(source), str(out),
+            [sys.executable, '-m', 'acv_ros.bag.cli', 'process', str(source), str(out),
              '--weights', str(weights), '--device', 'cpu', '--precision', 'fp32',
              '--threads', '1', '--max-disparity', str(MAX_DISPARITY_PX)],
             stdout=subprocess.DEVNULL, stderr=stderr, env=dict(os.environ, PYTHONUNBUFFERED='1'))

@@ -30,8 +30,8 @@ from test_reliability_support import (
     write_frames_bag,
 )
 
-from acv_ros.bag_io import TopicNames
-from acv_ros.bag_process import process_bag
+from acv_ros.bag.io import TopicNames
+from acv_ros.bag.process import process_bag
 from acv_ros.conversions import SUPPORTED_ENCODINGS
 
 rclpy = pytest.importorskip('rclpy')

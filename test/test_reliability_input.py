@@ -31,7 +31,7 @@ from test_reliability_support import (
     write_frames_bag,
 )
 
-from acv_ros.bag_process import OutputTopics, process_bag
+from acv_ros.bag.process import OutputTopics, process_bag
 from acv_ros.sync import StereoSynchronizer
 
 rclpy = pytest.importorskip('rclpy')

@@ -26,7 +26,7 @@ import pytest
 from test_node_support import REPO, make_random_weights, start_node_process
 from test_reliability_support import memory_kb
 
-from acv_ros.bag_live import dds_environment, shm_profile
+from acv_ros.bag.live import dds_environment, shm_profile
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow, pytest.mark.timeout(420)]
 

@@ -48,8 +48,8 @@ from test_reliability_support import (
     process_sockets,
 )
 
-from acv_ros.bag_cli import main as bag_main
-from acv_ros.bag_sample import write_sample
+from acv_ros.bag.cli import main as bag_main
+from acv_ros.bag.sample import write_sample
 
 START_TIMEOUT_S = 120.0
 PACKAGES = ('acv_core', 'acv_ros')

@@ -166,7 +166,7 @@ Extra = Callable[[Any, int], None]
 def write_frames_bag(path: Path, frames: list[FrameSpec], *, storage: str = 'mcap',
                      damage: Damage | None = None, extra: Extra | None = None) -> None:
     """The frames as a bag on the default topics, log times in list order."""
-    from acv_ros.bag_io import BagWriter, TopicNames
+    from acv_ros.bag.io import BagWriter, TopicNames
 
     topics = TopicNames()
     with BagWriter(path, storage=storage) as writer:

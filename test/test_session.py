@@ -11,10 +11,9 @@ import pytest
 import torch
 from torch import Tensor, nn
 
-from acv_core import session as session_mod
 from acv_core.errors import DeviceError, InputError
-from acv_core.models import StereoOutput, build_model
-from acv_core.session import (
+from acv_core.inference import session as session_mod
+from acv_core.inference.session import (
     IMAGENET_MEAN,
     IMAGENET_STD,
     StereoMatcher,
@@ -23,7 +22,8 @@ from acv_core.session import (
     resolve_device,
     resolve_precision,
 )
-from acv_core.weights import WeightsMetadata, save_weights
+from acv_core.inference.weights import WeightsMetadata, save_weights
+from acv_core.nets.builder import StereoOutput, build_model
 
 HEIGHT, WIDTH = 32, 64  # the smallest size the networks take: keeps the tests fast
 MAX_DISP = 64

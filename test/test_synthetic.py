@@ -9,15 +9,15 @@ import cv2
 import numpy as np
 import pytest
 
-from acv_core.errors import InputError
-from acv_core.synthetic import (
+from acv_core.datasets.synthetic import (
     VALIDATION_SEED_BASE,
     SceneConfig,
     generate_pair,
     training_seed,
     validation_set,
 )
-from acv_core.textures import TEXTURE_KINDS, load_photos, render_texture
+from acv_core.datasets.textures import TEXTURE_KINDS, load_photos, render_texture
+from acv_core.errors import InputError
 
 H, W, MAX_D = 96, 160, 48.0
 
@@ -156,8 +156,8 @@ def test_generation_speed_is_reported() -> None:
 
 
 def test_photographs_decode_without_libpng_warnings(capfd: pytest.CaptureFixture[str]) -> None:
-    from acv_core.io_utils import without_png_colour_profile
-    from acv_core.textures import _package_photo_dir, _read_photo
+    from acv_core.datasets.files import without_png_colour_profile
+    from acv_core.datasets.textures import _package_photo_dir, _read_photo
 
     folder = _package_photo_dir()
     assert folder is not None, 'scikit-image (a declared dependency) is not installed'

@@ -18,34 +18,42 @@ import pytest
 import torch
 from torch import Tensor, nn
 
-from acv_core import train as train_mod
-from acv_core.acvnet_fast import FastTrainOutput
-from acv_core.blocks import DisparityPrediction, StereoNetwork, regress_disparity
 from acv_core.cli import main as cli_main
+from acv_core.cli import train as train_cli
+from acv_core.cli.args import parse_disparity_ranges
+from acv_core.datasets.synthetic import validation_set
 from acv_core.errors import InputError, WeightsError
-from acv_core.metrics import METRIC_KEYS, disparity_metrics
-from acv_core.models import build_model
-from acv_core.train import (
-    LOG_COLUMNS,
-    Stage,
-    SyntheticStereoDataset,
-    TrainConfig,
-    bf16_volume_is_safe,
-    learning_rate,
+from acv_core.evaluation.metrics import METRIC_KEYS, disparity_metrics
+from acv_core.inference.weights import load_weights
+from acv_core.nets.acvnet_fast import FastTrainOutput
+from acv_core.nets.base import StereoNetwork
+from acv_core.nets.builder import build_model
+from acv_core.nets.heads import DisparityPrediction, regress_disparity
+from acv_core.training import loop as loop_mod
+from acv_core.training import precision as precision_mod
+from acv_core.training.checkpoint import (
+    Lineage,
     lineage_of,
     load_checkpoint,
-    micro_batch_range,
-    normalise_image,
-    parse_disparity_ranges,
+    rng_state,
+    run_metadata,
+    set_rng_state,
+)
+from acv_core.training.config import (
+    LOG_COLUMNS,
+    Stage,
+    TrainConfig,
+    learning_rate,
     parse_stages,
+)
+from acv_core.training.data import SyntheticStereoDataset, micro_batch_range, normalise_image
+from acv_core.training.loop import train, validate
+from acv_core.training.losses import attention_cross_entropy, stage_loss_weights, stereo_loss
+from acv_core.training.precision import (
+    bf16_volume_is_safe,
     probe_bf16_backward,
     resolve_training_precision,
-    stage_loss_weights,
-    stereo_loss,
-    train,
-    validate,
 )
-from acv_core.weights import load_weights
 
 CPU = torch.device('cpu')
 
@@ -162,27 +170,27 @@ def test_attention_cross_entropy_two_hot_golden_values_and_mask() -> None:
     log_p = torch.log_softmax(logits.detach(), dim=1)[0, :, 0]
     expected = -(0.5 * log_p[1, 0] + 0.5 * log_p[2, 0] + 0.75 * log_p[1, 1]
                  + 0.25 * log_p[2, 1]) / 2
-    ce = train_mod.attention_cross_entropy(logits, gt, 64)
+    ce = attention_cross_entropy(logits, gt, 64)
     assert float(ce.detach()) == pytest.approx(float(expected), rel=1e-6)
     ce.backward()
     assert logits.grad is not None and not bool(logits.grad[..., 2].any())
     # Its minimum is the two-hot distribution itself, whose soft-argmin is the truth.
     two_hot = torch.full((1, 4, 1, 1), 1e-6)
     two_hot[0, 1], two_hot[0, 2] = 0.75, 0.25
-    near = train_mod.attention_cross_entropy(two_hot.log(), gt[..., :2, :2] * 0 + 2.5, 64)
-    far = train_mod.attention_cross_entropy(two_hot.flip(1).log(), gt[..., :2, :2] * 0 + 2.5,
+    near = attention_cross_entropy(two_hot.log(), gt[..., :2, :2] * 0 + 2.5, 64)
+    far = attention_cross_entropy(two_hot.flip(1).log(), gt[..., :2, :2] * 0 + 2.5,
                                             64)
     assert float(near) < float(far)
     assert float(regress_disparity(two_hot.log())[0]) == pytest.approx(1.25, abs=1e-4)
     # Cells without a finite truth are left out, not indexed.
-    mixed = train_mod.attention_cross_entropy(
+    mixed = attention_cross_entropy(
         logits.detach()[..., :2], torch.tensor([[[3.0, 9.0, math.nan, 9.0]] * 2]), 64)
     assert float(mixed) == pytest.approx(float(-(log_p[1, 0] + log_p[2, 0]) / 2), rel=1e-6)
     # No valid cell (no ground truth, or beyond the max disparity): 0 with a gradient path.
-    none = train_mod.attention_cross_entropy(
+    none = attention_cross_entropy(
         logits, torch.tensor([[[0.0, 0.0, math.inf, 0.0, math.nan, 0.0]] * 2]), 64)
     assert float(none.detach()) == 0.0 and none.requires_grad
-    beyond = train_mod.attention_cross_entropy(logits, torch.full((1, 2, 6), 2.5), 2.0)
+    beyond = attention_cross_entropy(logits, torch.full((1, 2, 6), 2.5), 2.0)
     assert float(beyond.detach()) == 0.0
     # In stereo_loss, under its own name.
     out = FastTrainOutput(d_att=gt, d=None, attention_logits=logits.detach())
@@ -289,15 +297,15 @@ def test_bf16_probe_reports_a_crashing_child() -> None:
 
 
 def test_training_precision_guard(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr(train_mod, 'cpu_has_fast_bf16', lambda: True)
-    monkeypatch.setattr(train_mod, 'probe_bf16_backward', lambda *a, **k: True)
+    monkeypatch.setattr(precision_mod, 'cpu_has_fast_bf16', lambda: True)
+    monkeypatch.setattr(precision_mod, 'probe_bf16_backward', lambda *a, **k: True)
     assert resolve_training_precision('auto', CPU, batch=4, crop=(128, 256)) == 'bf16'
     with pytest.warns(UserWarning, match='known to crash'):
         assert resolve_training_precision('bf16', CPU, batch=4, crop=(256, 512)) == 'fp32'
-    monkeypatch.setattr(train_mod, 'probe_bf16_backward', lambda *a, **k: False)
+    monkeypatch.setattr(precision_mod, 'probe_bf16_backward', lambda *a, **k: False)
     with pytest.warns(UserWarning, match='probe'):
         assert resolve_training_precision('auto', CPU, batch=4, crop=(128, 256)) == 'fp32'
-    monkeypatch.setattr(train_mod, 'cpu_has_fast_bf16', lambda: False)
+    monkeypatch.setattr(precision_mod, 'cpu_has_fast_bf16', lambda: False)
     assert resolve_training_precision('auto', CPU, batch=4, crop=(128, 256)) == 'fp32'
     assert resolve_training_precision('fp32', CPU, batch=4, crop=(128, 256)) == 'fp32'
     with pytest.raises(InputError, match='fp16'):
@@ -477,7 +485,7 @@ def test_exact_resume_of_the_real_network(tmp_path: Path) -> None:
 
 
 def test_init_weights_start_a_new_run_from_a_file(tmp_path: Path) -> None:
-    from acv_core.weights import WeightsMetadata, save_weights
+    from acv_core.inference.weights import WeightsMetadata, save_weights
 
     def meta(variant: str) -> WeightsMetadata:
         return WeightsMetadata(variant=variant, max_disparity_px=64, training_data='test',
@@ -528,7 +536,7 @@ def test_init_weights_start_a_new_run_from_a_file(tmp_path: Path) -> None:
 @pytest.mark.parametrize('old_checkpoint', [False, True])
 def test_fine_tunes_count_the_steps_behind_their_init_weights(tmp_path: Path,
                                                                old_checkpoint: bool) -> None:
-    from acv_core.weights import WeightsMetadata, save_weights
+    from acv_core.inference.weights import WeightsMetadata, save_weights
 
     init = tmp_path / 'init.safetensors'
     save_weights(init, ToyStereo(), WeightsMetadata(
@@ -575,7 +583,7 @@ def test_best_metric_picks_the_best_weights_and_may_change_on_resume(
         return {'val_epe': epe, 'val_d1': bad3, 'val_bad1': bad3, 'val_bad2': bad3,
                 'val_bad3': bad3, 'val_epe_att': epe}
 
-    monkeypatch.setattr(train_mod, 'validate', scripted)
+    monkeypatch.setattr(loop_mod, 'validate', scripted)
     cfg = _cfg(tmp_path, best_metric='bad3', validate_every=1)
     first = train(dataclasses.replace(cfg, stop_at_step=4), model=ToyStereo())
     d_figures = [script[i] for stage, i in calls if stage != 'attention']
@@ -606,13 +614,13 @@ def test_attention_stages_keep_their_best_d_att_apart(
             return {'val_epe_att': bad3 / 10, 'val_bad3_att': bad3}
         return {'val_epe': 3.0, 'val_bad3': 30.0, 'val_epe_att': 4.0, 'val_bad3_att': 40.0}
 
-    monkeypatch.setattr(train_mod, 'validate', scripted)
+    monkeypatch.setattr(loop_mod, 'validate', scripted)
     cfg = _cfg(tmp_path, stages=(Stage('attention', 4), Stage('refine', 2)), validate_every=1,
                best_metric='bad3')
     first = train(dataclasses.replace(cfg, stop_at_step=3), model=ToyStereo())
     assert first.best_attention['step'] == 2 and first.best_attention['val_bad3_att'] == 42.0
     assert first.best == {'step': -1} and not (tmp_path / 'best.safetensors').exists()
-    summary = train_mod._summary(dataclasses.replace(cfg, stop_at_step=3), first)
+    summary = train_cli._summary(dataclasses.replace(cfg, stop_at_step=3), first)
     assert summary.startswith('stopped (resume with the same command) at step 3/6')
     assert 'best d_att bad3 42.000 at step 2; no best d yet' in summary
     assert cli_main(['train', '--run-dir', str(tmp_path), '--export-best',
@@ -622,7 +630,7 @@ def test_attention_stages_keep_their_best_d_att_apart(
     final = train(cfg, model=ToyStereo())
     assert final.finished and final.best_attention['step'] == 2 and final.best['step'] == 5
     assert ('best val bad3 30.000 at step 5; best d_att bad3 42.000 at step 2'
-            in train_mod._summary(cfg, final))
+            in train_cli._summary(cfg, final))
     _w, meta = load_weights(tmp_path / 'best_attention.safetensors', variant='acvnet_fast')
     assert meta is not None and meta.extra['stage'] == 'attention'
     assert meta.extra['iterations'] == '2' and float(meta.extra['val_bad3_att']) == 42.0
@@ -674,21 +682,21 @@ def test_frozen_batchnorm_keeps_every_running_statistic(tmp_path: Path) -> None:
 
 def test_frozen_batchnorm_flag(tmp_path: Path) -> None:
     parser = argparse.ArgumentParser()
-    train_mod.configure_parser(parser)
+    train_cli.configure_parser(parser)
     for argv, frozen in (([], False), (['--frozen-batchnorm'], True)):
         args = parser.parse_args(['--run-dir', str(tmp_path), *argv])
-        assert train_mod.config_from_args(args).frozen_batchnorm is frozen
+        assert train_cli.config_from_args(args).frozen_batchnorm is frozen
 
 
 
 def test_d_loss_span_flag_and_recipe(tmp_path: Path) -> None:
     parser = argparse.ArgumentParser()
-    train_mod.configure_parser(parser)
+    train_cli.configure_parser(parser)
     for argv, span in (([], 0.0), (['--d-loss-span', '6'], 6.0)):
-        cfg = train_mod.config_from_args(parser.parse_args(['--run-dir', str(tmp_path), *argv]))
+        cfg = train_cli.config_from_args(parser.parse_args(['--run-dir', str(tmp_path), *argv]))
         assert cfg.d_loss_span == span
-        meta = train_mod._metadata(cfg, step=1, samples=4, stage='refine', figures={},
-                                   precision='fp32', lineage=train_mod.Lineage())
+        meta = run_metadata(cfg, step=1, samples=4, stage='refine', figures={},
+                                   precision='fp32', lineage=Lineage())
         recipe = json.loads(meta.extra['recipe'])
         assert recipe.get('d_loss_span_px') == (span or None)
 
@@ -750,8 +758,8 @@ def test_validation_uses_running_statistics_and_exports_best(tmp_path: Path) -> 
     assert float(metadata.extra['val_epe']) == pytest.approx(result.best['val_epe'], abs=1e-3)
     # Validation must not move BatchNorm statistics: rerun it and compare.
     before = _state(model)
-    pairs = train_mod.validation_set(1, height=32, width=64, max_disparity_px=64.0)
-    train_mod.validate(model, pairs, device=CPU, autocast=train_mod.contextlib.nullcontext,
+    pairs = validation_set(1, height=32, width=64, max_disparity_px=64.0)
+    validate(model, pairs, device=CPU, autocast=contextlib.nullcontext,
                        stage='joint', max_disparity_px=64)
     for key, value in before.items():
         torch.testing.assert_close(model.state_dict()[key], value, rtol=0, atol=0)
@@ -763,7 +771,7 @@ def test_validation_uses_running_statistics_and_exports_best(tmp_path: Path) -> 
 
 def test_validation_scores_d_att_with_every_metric_in_each_stage() -> None:
     model = ToyStereo().eval()
-    pairs = train_mod.validation_set(2, height=32, width=64, max_disparity_px=64.0)
+    pairs = validation_set(2, height=32, width=64, max_disparity_px=64.0)
     gt = np.stack([pair.disparity for pair in pairs])
     model.training = True  # as validate runs it: eval-mode BN, training outputs
     with torch.no_grad():
@@ -772,8 +780,8 @@ def test_validation_scores_d_att_with_every_metric_in_each_stage() -> None:
     expected = disparity_metrics(d_att, gt)
     model.train()
     for stage in ('attention', 'joint'):
-        figures = train_mod.validate(model, pairs, device=CPU,
-                                     autocast=train_mod.contextlib.nullcontext,
+        figures = validate(model, pairs, device=CPU,
+                                     autocast=contextlib.nullcontext,
                                      stage=stage, max_disparity_px=64)
         att = {key[len('val_'):-len('_att')]: value for key, value in figures.items()
                if key.endswith('_att')}
@@ -851,9 +859,9 @@ def test_cli_errors_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[s
 
 
 def test_checkpoint_rng_states_round_trip() -> None:
-    state = train_mod._rng_state()
+    state = rng_state()
     a = (torch.rand(3), np.random.rand(3))
-    train_mod._set_rng_state(state)
+    set_rng_state(state)
     b = (torch.rand(3), np.random.rand(3))
     torch.testing.assert_close(a[0], b[0], rtol=0, atol=0)
     np.testing.assert_array_equal(a[1], b[1])

@@ -11,9 +11,9 @@ import torch
 from safetensors.torch import save_file
 from torch import nn
 
-from acv_core import weights as weights_mod
 from acv_core.errors import InputError, WeightsError
-from acv_core.weights import (
+from acv_core.inference import weights as weights_mod
+from acv_core.inference.weights import (
     WeightsMetadata,
     check_state_dict,
     default_weights_path,
@@ -370,7 +370,7 @@ def test_corrupt_files(tmp_path: Path, suffix: str, damage: str) -> None:
 
 
 def test_default_weights_path(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr(weights_mod, 'DATA_DIR', tmp_path)
+    monkeypatch.setattr(weights_mod, 'PRETRAINED_DIR', tmp_path)
     assert default_weights_path('acvnet_fast') is None
     shipped = tmp_path / 'acvnet_fast.safetensors'
     save_weights(shipped, TinyNet(), META)
@@ -381,7 +381,7 @@ def test_default_weights_path(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -
 def test_load_model_without_shipped_weights(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    monkeypatch.setattr(weights_mod, 'DATA_DIR', tmp_path)
+    monkeypatch.setattr(weights_mod, 'PRETRAINED_DIR', tmp_path)
     with pytest.raises(WeightsError, match='no default weights are shipped for acvnet'):
         weights_mod.load_model('acvnet', None)
 
@@ -391,7 +391,7 @@ def test_load_model_without_shipped_weights(
 
 def _random_official_checkpoint(path: Path) -> dict[str, torch.Tensor]:
     """An official-layout ACVNet checkpoint with random weights; returns the plain state."""
-    from acv_core.models import build_model
+    from acv_core.nets.builder import build_model
 
     generator = torch.Generator().manual_seed(1)
     state = {}
@@ -407,7 +407,7 @@ def _random_official_checkpoint(path: Path) -> dict[str, torch.Tensor]:
 
 
 def test_official_acvnet_checkpoint_loads_strictly_and_runs(tmp_path: Path) -> None:
-    from acv_core.models import run_network
+    from acv_core.nets.builder import run_network
 
     path = tmp_path / 'sceneflow.ckpt'
     state = _random_official_checkpoint(path)
@@ -438,7 +438,7 @@ def test_official_checkpoint_with_a_missing_key_is_refused(tmp_path: Path) -> No
 
 
 def test_fast_weights_without_metadata_do_not_run_as_acvnet(tmp_path: Path) -> None:
-    from acv_core.models import build_model
+    from acv_core.nets.builder import build_model
 
     path = tmp_path / 'fast_no_meta.safetensors'
     save_file(
@@ -449,7 +449,7 @@ def test_fast_weights_without_metadata_do_not_run_as_acvnet(tmp_path: Path) -> N
 
 
 def test_load_model_takes_max_disparity_from_metadata(tmp_path: Path) -> None:
-    from acv_core.models import build_model
+    from acv_core.nets.builder import build_model
 
     path = tmp_path / 'fast.safetensors'
     save_weights(path, build_model('acvnet_fast', max_disparity_px=128), META)

@@ -1,1 +1,0 @@
-"""Small ``acv-stereo`` sub-commands (``infer``, ``info``)."""

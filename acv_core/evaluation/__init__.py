@@ -1,0 +1,1 @@
+"""Scoring against ground truth: metrics, regions, the evaluation and the benchmark."""

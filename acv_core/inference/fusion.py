@@ -1,0 +1,217 @@
+"""SGBM fusion: a learned per-pixel choice between the network's disparity and OpenCV SGBM's.
+
+Not in the paper. The network is ahead of SGBM where matching needs context (flat and
+out-of-frame regions, occlusions) and behind it where matching is easy and precise (depth
+edges and textured surfaces of real photographs: on the Middlebury Motorcycle pair SGBM's
+bad-3 there is 17.3 and 0.8 % against the network's 30.8 and 2.6 %). Where SGBM matched (its
+uniqueness, left-right and speckle checks passed) and the two disagree by :data:`MIN_GAP_PX`
+or more, a logistic regression over :data:`FEATURE_NAMES` decides which of the two
+to keep:
+
+* the network's confidence;
+* for each of the two disparities, the 7x7 zero-mean normalised cross-correlation of the
+  left grey image with the right one warped at it, and the 3x3 mean absolute colour
+  difference of the same (:func:`acv_core.nets.refinement.window_correlation`, the refinement's
+  own measures), and how much better SGBM's is by each;
+* the distance between the two disparities, and each (/32, /64 px);
+* the left image's texture: the mean absolute horizontal grey step over 9x9 pixels;
+* for each disparity, where it lands in the right image: ``(x - d) / 32``, clipped to
+  [-1, 1] (negative: outside it, where no match exists).
+
+Where it keeps SGBM's value, the confidence is the regression's probability that SGBM's is
+the closer one. The regression is fitted on synthetic scenes by ``acv-stereo train-fusion``
+(:mod:`acv_core.training.fusion`) and stored in the weights' metadata (:data:`METADATA_KEY`, a
+JSON object); weights without it run the network alone. SGBM runs on the CPU at the input
+resolution, also when the network runs on a GPU.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+import torch
+import torch.nn.functional as F
+
+from acv_core.errors import WeightsError
+
+__all__ = [
+    'FEATURE_NAMES',
+    'METADATA_KEY',
+    'MIN_GAP_PX',
+    'SgbmFusion',
+    'fusion_features',
+]
+
+METADATA_KEY = 'sgbm_fusion'
+#: The per-pixel inputs of the choice, in order (module docstring).
+FEATURE_NAMES: tuple[str, ...] = (
+    'confidence', 'network_correlation', 'network_cost', 'sgbm_correlation', 'sgbm_cost',
+    'gap', 'network_disparity', 'sgbm_disparity', 'texture', 'correlation_gain', 'cost_gain',
+    'network_in_frame', 'sgbm_in_frame')
+#: SGBM's value is considered only where it is this far (px) from the network's or more:
+#: closer, both are right or wrong together at the 3-px tolerance robots care about.
+MIN_GAP_PX = 3.0
+_GAP_SCALE_PX = 32.0
+_DISPARITY_SCALE_PX = 64.0
+_TEXTURE_WINDOW_PX = 9
+_TEXTURE_SCALE = 10.0
+#: The largest error difference (px) a training pixel weighs in :func:`fit_fusion`.
+_WEIGHT_CAP_PX = 32.0
+
+FloatImage = npt.NDArray[np.float32]
+
+
+def _unit_float(image: npt.NDArray[np.uint8]) -> torch.Tensor:
+    """(1, C, H, W) float32 in [0, 1] of a uint8 H x W (x C) image."""
+    array = np.asarray(image, dtype=np.float32) / 255.0
+    if array.ndim == 2:
+        array = array[:, :, None]
+    return torch.from_numpy(np.ascontiguousarray(array.transpose(2, 0, 1)))[None]
+
+
+def fusion_features(left: npt.NDArray[Any], right: npt.NDArray[Any], disparity: FloatImage,
+                    confidence: FloatImage, sgbm: FloatImage) -> FloatImage:
+    """The H x W x len(:data:`FEATURE_NAMES`) inputs of the choice for one pair: the images
+    (uint8, grey or colour, either channel order: :func:`acv_core.inference.sgbm.as_uint8`) and the
+    network's disparity and confidence and SGBM's (filled) disparity at their resolution."""
+    from acv_core.nets.refinement import warp_to_left, window_correlation
+
+    network = np.asarray(disparity, dtype=np.float32)
+    matched = np.asarray(sgbm, dtype=np.float32)
+    with torch.inference_mode():
+        left_t, right_t = _unit_float(left), _unit_float(right)
+        grey = left_t.mean(1, keepdim=True)
+        measures = []
+        for values in (network, matched):
+            warped = warp_to_left(right_t, torch.from_numpy(values)[None])
+            correlation = window_correlation(grey, warped.mean(1, keepdim=True))[0, 0]
+            cost = F.avg_pool2d((left_t - warped).abs().mean(1, keepdim=True), 3, stride=1,
+                                padding=1, count_include_pad=False)[0, 0]
+            measures += [correlation.numpy(), cost.numpy()]
+        grey_np = grey[0, 0].numpy()
+    steps = np.abs(np.diff(grey_np, axis=1, append=grey_np[:, -1:]))
+    texture = cv2.blur(steps, (_TEXTURE_WINDOW_PX, _TEXTURE_WINDOW_PX)) * _TEXTURE_SCALE
+    net_corr, net_cost, sgbm_corr, sgbm_cost = measures
+    columns = np.arange(network.shape[-1], dtype=np.float32)
+
+    def in_frame(values: FloatImage) -> FloatImage:
+        clipped: FloatImage = np.clip((columns - values) / _GAP_SCALE_PX, -1.0, 1.0)
+        return clipped.astype(np.float32)
+
+    return np.stack([
+        np.asarray(confidence, dtype=np.float32), net_corr, net_cost, sgbm_corr, sgbm_cost,
+        np.abs(network - matched) / _GAP_SCALE_PX, network / _DISPARITY_SCALE_PX,
+        matched / _DISPARITY_SCALE_PX, texture, sgbm_corr - net_corr, net_cost - sgbm_cost,
+        in_frame(network), in_frame(matched),
+    ], axis=-1).astype(np.float32)
+
+
+def _numbers(value: Any, count: int, name: str) -> tuple[float, ...]:
+    if (not isinstance(value, list) or len(value) != count
+            or not all(isinstance(v, int | float) and not isinstance(v, bool)
+                       and math.isfinite(v) for v in value)):
+        raise ValueError(f'{name} must be a list of {count} finite numbers')
+    return tuple(float(v) for v in value)
+
+
+@dataclass(frozen=True)
+class SgbmFusion:
+    """A fitted choice (module docstring): SGBM's disparity is kept where
+    ``sigmoid(((features - mean) / scale) . weight + bias) > 0.5``, SGBM matched and the two
+    differ by :attr:`min_gap_px` or more."""
+
+    weight: tuple[float, ...]
+    bias: float
+    mean: tuple[float, ...]
+    scale: tuple[float, ...]
+    min_gap_px: float = MIN_GAP_PX
+
+    def to_json(self) -> str:
+        return json.dumps({'features': list(FEATURE_NAMES), 'weight': list(self.weight),
+                           'bias': self.bias, 'mean': list(self.mean),
+                           'scale': list(self.scale), 'min_gap_px': self.min_gap_px})
+
+    @classmethod
+    def from_json(cls, text: str) -> SgbmFusion:
+        """Parse :meth:`to_json`'s output; ValueError naming what is wrong."""
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise ValueError(f'not JSON ({exc.msg})') from None
+        if not isinstance(data, dict):
+            raise ValueError('not a JSON object')
+        if data.get('features') != list(FEATURE_NAMES):
+            raise ValueError(f'its features are not {", ".join(FEATURE_NAMES)}')
+        count = len(FEATURE_NAMES)
+        scale = _numbers(data.get('scale'), count, 'scale')
+        if min(scale) <= 0:
+            raise ValueError('scale must be positive')
+        bias = _numbers([data.get('bias')], 1, 'bias')[0]
+        gap = _numbers([data.get('min_gap_px')], 1, 'min_gap_px')[0]
+        if gap < 0:
+            raise ValueError('min_gap_px must be >= 0')
+        return cls(_numbers(data.get('weight'), count, 'weight'), bias,
+                   _numbers(data.get('mean'), count, 'mean'), scale, gap)
+
+    @classmethod
+    def from_metadata(cls, extra: Mapping[str, str], *, source: str) -> SgbmFusion | None:
+        """The fusion a weights file's metadata ``extra`` holds, or None;
+        :class:`WeightsError` when it is there and unreadable."""
+        text = extra.get(METADATA_KEY)
+        if text is None:
+            return None
+        try:
+            return cls.from_json(text)
+        except ValueError as exc:
+            raise WeightsError(f'{source}: metadata {METADATA_KEY!r} is unreadable: {exc}') \
+                from None
+
+    def probability(self, features: FloatImage) -> FloatImage:
+        """Per pixel, the probability that SGBM's disparity is the closer one."""
+        z = ((features - np.asarray(self.mean, np.float32)) / np.asarray(self.scale, np.float32)
+             ) @ np.asarray(self.weight, np.float32) + np.float32(self.bias)
+        return (1.0 / (1.0 + np.exp(-np.clip(z, -60.0, 60.0)))).astype(np.float32)
+
+    def fuse(self, left: npt.NDArray[Any], right: npt.NDArray[Any], disparity: FloatImage,
+             confidence: FloatImage, *, max_disparity_px: int
+             ) -> tuple[FloatImage, FloatImage, npt.NDArray[np.bool_]]:
+        """The fused disparity and confidence of one pair (images as
+        :class:`~acv_core.inference.session.StereoMatcher` takes them), and where SGBM's value was
+        kept."""
+        sgbm = _Sgbm.of(left, right, disparity, max_disparity_px, self.min_gap_px)
+        if not sgbm.considered.any():
+            return disparity, confidence, sgbm.considered
+        p = self.probability(sgbm.features(disparity, confidence))
+        taken = sgbm.considered & (p > 0.5)
+        return (np.where(taken, sgbm.disparity, disparity).astype(np.float32),
+                np.where(taken, p, confidence).astype(np.float32), taken)
+
+
+@dataclass(frozen=True)
+class _Sgbm:
+    """SGBM on one pair, and the pixels the choice considers (SGBM matched there and differs
+    from the network's ``disparity`` by ``min_gap_px`` or more)."""
+
+    left: npt.NDArray[np.uint8]
+    right: npt.NDArray[np.uint8]
+    disparity: FloatImage
+    considered: npt.NDArray[np.bool_]
+
+    @classmethod
+    def of(cls, left: npt.NDArray[Any], right: npt.NDArray[Any], disparity: FloatImage,
+           max_disparity_px: int, min_gap_px: float) -> _Sgbm:
+        from acv_core.inference.sgbm import as_uint8, sgbm_disparity
+
+        left, right = as_uint8(left), as_uint8(right)
+        sgbm, matched = sgbm_disparity(left, right, max_disparity_px=max_disparity_px)
+        return cls(left, right, sgbm, matched & (np.abs(disparity - sgbm) >= min_gap_px))
+
+    def features(self, disparity: FloatImage, confidence: FloatImage) -> FloatImage:
+        return fusion_features(self.left, self.right, disparity, confidence, self.disparity)

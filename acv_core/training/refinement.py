@@ -1,0 +1,545 @@
+"""``acv-stereo train-refinement``: train the full-resolution refinement on frozen weights.
+
+The network (``--weights``, default: the shipped ones) stays as it is; only
+:class:`~acv_core.nets.refinement.FullResolutionRefinement` learns. Its input is the network's
+output, which does not change while it trains, so the network runs once per scene:
+
+1. *Scenes.* ``--scenes`` training scenes (:func:`~acv_core.datasets.synthetic.generate_pair`,
+   ``SceneConfig.training()``, seeds ``training_seed(--scene-seed, i)``, 256x512, disparities
+   below the network's maximum) go through the network at its maximum disparity, and the
+   images, the disparity (float16), the confidence (uint8) and the truth (float16) are kept in
+   ``cache/scenes_NNNNN.npz`` shards of the run directory, 50 scenes each (72 MB). A stopped run
+   keeps its finished shards. ``--photographic-scenes`` more scenes of
+   ``SceneConfig.photographic()`` (seeds ``training_seed(--scene-seed, 2**31 + i)``) go to
+   ``cache/photographic_NNNNN.npz`` and join the training scenes. The 16 synthetic-val pairs
+   are cached the same way. ``cache/manifest.json`` records the network (a SHA-256 of its
+   tensors), the scene size, range and seed and each scene distribution, the validation one
+   included; a cache made with other ones is refused.
+2. *Training.* Random ``--crop`` crops of ``--batch-size`` cached scenes, flipped
+   upside down (both views; a rectified pair stays one) with probability 1/2, both views'
+   contrast scaled by a factor in [0.8, 1.2] and the right one's by another in [0.9, 1.1].
+   Smooth-L1 loss on the pixels whose truth lies in (0, max disparity) and within ``--span``
+   px of the network's disparity (48: a smeared depth edge is in, a pixel where the network
+   has no idea is not), those at depth edges (:func:`~acv_core.evaluation.regions.depth_edges` of
+   the
+   crop's truth, the ``--regions`` definition) weighed ``--edge-weight`` times the others
+   (default 1: a plain mean). Adam
+   (0.9, 0.999), one-cycle learning rate (5 % warm-up to ``--lr``, cosine decay). The head
+   starts from ``torch.manual_seed(--seed)`` and the crops from ``default_rng(--seed)``;
+   ``--wide-correlations`` gives it the wide layout
+   (:data:`~acv_core.nets.refinement.WIDE_LAYOUT`), and ``--init-refinement`` starts it from the
+   refinement ``--weights`` hold, continued into that layout when it is of an earlier one.
+3. *Checkpoints and log.* ``last.pt`` (module, optimiser, schedule, random state, step) every
+   ``--checkpoint-minutes`` and at the end or on Ctrl-C, loaded with ``weights_only=True``:
+   a resumed run goes on exactly. One with other settings is refused, naming them (a setting
+   the checkpoint predates counts as its default; the run directory may move and
+   ``--checkpoint-minutes`` change). ``log.csv`` holds the running loss, and EPE, D1 and
+   bad-1/2/3 (:class:`~acv_core.evaluation.metrics.MetricSums`, as ``acv-stereo eval``) on the
+   validation pairs of the network and of the refined disparity every ``--validate-every``
+   steps.
+4. *Weights.* ``--out`` gets the network's weights with the module's under ``refine_full.``
+   and the network's metadata, its version suffixed ``+fullres<steps>`` and the recipe and
+   validation figures added. Every loader builds the module when those keys are there.
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import json
+import math
+import signal
+import sys
+import time
+from collections.abc import Iterator
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any, cast
+
+import numpy as np
+import numpy.typing as npt
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from acv_core.errors import InputError
+from acv_core.evaluation.metrics import METRIC_KEYS, MetricSums
+from acv_core.nets.refinement import (
+    LAYOUT,
+    WIDE_LAYOUT,
+    FullResolutionRefinement,
+    Layout,
+    describe_layout,
+    layout_of,
+    layout_words,
+    upgrade_state,
+)
+from acv_core.training.config import ADAM_BETAS, CHECKPOINT_NAME, LOG_NAME, changed_fields
+from acv_core.training.data import normalise_image
+
+__all__ = [
+    'RefinementConfig',
+    'cache_scenes',
+    'export_weights',
+    'load_network',
+    'refinement_batch',
+    'refinement_loss',
+    'train_refinement',
+]
+
+SHARD_SCENES = 50
+PHOTOGRAPHIC_INDEX_BASE = 2**31  # photographic scene i has training_seed(seed, base + i)
+SCENE_SIZE = (256, 512)
+VAL_NAME = 'validation.npz'
+MANIFEST_NAME = 'manifest.json'
+_FIELDS = ('left', 'right', 'd', 'c', 'g')
+_LOG_COLUMNS = ('time', 'step', 'lr', 'loss',
+                *(f'val_{m}_network' for m in METRIC_KEYS), *(f'val_{m}' for m in METRIC_KEYS))
+
+
+#: RefinementConfig fields a resumed run may change.
+_NOT_IDENTITY = ('run_dir', 'checkpoint_minutes')
+
+
+@dataclass(frozen=True)
+class RefinementConfig:
+    run_dir: str
+    weights: str | None = None
+    scenes: int = 800
+    photographic_scenes: int = 0
+    scene_seed: int = 777
+    steps: int = 4000
+    batch_size: int = 4
+    crop: tuple[int, int] = (128, 256)
+    lr: float = 1e-3
+    span_px: float = 48.0
+    seed: int = 0
+    validate_every: int = 1000
+    val_pairs: int = 16
+    checkpoint_minutes: float = 5.0
+    init_refinement: bool = False
+    wide_correlations: bool = False
+    edge_weight: float = 1.0
+
+    @property
+    def layout(self) -> Layout:
+        """The layout of the module trained."""
+        return WIDE_LAYOUT if self.wide_correlations else LAYOUT
+
+    def identity(self) -> dict[str, Any]:
+        """The settings a resumed run must share (all but where it runs and how often it
+        checkpoints), as plain JSON types."""
+        plain = json.loads(json.dumps(asdict(self)))
+        return {k: v for k, v in plain.items() if k not in _NOT_IDENTITY}
+
+    def validate(self) -> None:
+        if self.scenes < 1 or self.steps < 1 or self.batch_size < 1 or self.val_pairs < 1:
+            raise InputError('--scenes, --steps, --batch-size and --val-pairs must be >= 1')
+        if self.photographic_scenes < 0:
+            raise InputError(f'--photographic-scenes must be >= 0, got '
+                             f'{self.photographic_scenes}')
+        if not (0 < self.crop[0] <= SCENE_SIZE[0] and 0 < self.crop[1] <= SCENE_SIZE[1]):
+            raise InputError(f'--crop must fit in {SCENE_SIZE[0]}x{SCENE_SIZE[1]}, got '
+                             f'{self.crop[0]}x{self.crop[1]}')
+        if not (self.lr > 0 and self.span_px > 0):
+            raise InputError('--lr and --span must be > 0')
+        if not (math.isfinite(self.edge_weight) and self.edge_weight > 0):
+            raise InputError(f'--edge-weight must be > 0, got {self.edge_weight}')
+        if self.validate_every < 1 or self.checkpoint_minutes <= 0:
+            raise InputError('--validate-every must be >= 1 and --checkpoint-minutes > 0')
+
+
+def _normalised(images: npt.NDArray[np.uint8]) -> Tensor:
+    """uint8 (B, H, W, 3) -> normalised float32 (B, 3, H, W), as the network's input."""
+    return torch.stack([normalise_image(image) for image in images])
+
+
+def _source(weights: str | None) -> Path | str:
+    from acv_core.inference.weights import default_weights_path
+
+    source = weights if weights is not None else default_weights_path('acvnet_fast')
+    if source is None:
+        raise InputError('no shipped acvnet_fast weights: give --weights')
+    return source
+
+
+def _given_refinement(weights: str | None, to: Layout = LAYOUT) -> dict[str, Tensor]:
+    """The full-resolution refinement ``weights`` hold (``--init-refinement``), as one of
+    layout ``to`` (:func:`~acv_core.nets.refinement.upgrade_state` when it is of an earlier
+    one)."""
+    from acv_core.inference.weights import full_refinement_state, load_weights
+
+    source = _source(weights)
+    given = full_refinement_state(load_weights(source, variant='acvnet_fast')[0])
+    if not given:
+        raise InputError(f'{source}: holds no full-resolution refinement to start from '
+                         '(--init-refinement)')
+    if layout_of(given) == WIDE_LAYOUT and to != WIDE_LAYOUT:
+        raise InputError(f'{source}: its full-resolution refinement has '
+                         f'{describe_layout(given)}; continue it with --wide-correlations')
+    if layout_of(given) == to:
+        return given
+    try:
+        upgraded = upgrade_state(given, to)
+    except ValueError as exc:
+        raise InputError(f'{source}: its full-resolution refinement has '
+                         f'{describe_layout(given)}, a layout this version neither runs '
+                         f'nor continues into {layout_words(to)}: {exc}') from None
+    print(f'{source}: its full-resolution refinement is of an earlier layout '
+          f'({describe_layout(given)}); starting from it with {layout_words(to)} '
+          '(acv_core.nets.refinement.upgrade_state)',
+          file=sys.stderr)
+    return upgraded
+
+
+def load_network(weights: str | None) -> torch.nn.Module:
+    """ACVNet-Fast from ``weights`` (None: the shipped ones), in eval mode, without any
+    full-resolution refinement they hold: the network a new one is trained for."""
+    from acv_core.inference.weights import load_model
+
+    return load_model('acvnet_fast', weights, full_refinement=False)[0]
+
+
+def _network_outputs(model: torch.nn.Module, pairs: Iterator[Any]) -> dict[str, npt.NDArray[Any]]:
+    from acv_core.nets.builder import run_network
+
+    out: dict[str, list[npt.NDArray[Any]]] = {k: [] for k in _FIELDS}
+    with torch.inference_mode():
+        for pair in pairs:
+            result = run_network(model, _normalised(pair.left[None]),
+                                 _normalised(pair.right[None]))
+            out['left'].append(pair.left)
+            out['right'].append(pair.right)
+            out['d'].append(result.disparity[0].numpy().astype(np.float16))
+            out['c'].append((result.confidence[0].numpy() * 255).astype(np.uint8))  # 1/255 steps
+            out['g'].append(pair.disparity.astype(np.float16))
+    return {k: np.stack(v) for k, v in out.items()}
+
+
+def _shard_sets(cfg: RefinementConfig) -> list[tuple[str, Any, int, int]]:
+    """(shard file prefix, scene distribution, scene count, first seed index) of each kind of
+    training scene."""
+    from acv_core.datasets.synthetic import SceneConfig
+
+    sets = [('scenes', SceneConfig.training(), cfg.scenes, 0)]
+    if cfg.photographic_scenes:
+        sets.append(('photographic', SceneConfig.photographic(), cfg.photographic_scenes,
+                     PHOTOGRAPHIC_INDEX_BASE))
+    return sets
+
+
+def _shard_paths(cache: Path, prefix: str, count: int) -> list[Path]:
+    return [cache / f'{prefix}_{s:05d}.npz' for s in range(math.ceil(count / SHARD_SCENES))]
+
+
+def _network_digest(model: torch.nn.Module) -> str:
+    """SHA-256 of the network's tensors (names and values): which network a cache is of."""
+    digest = hashlib.sha256()
+    for key, value in sorted(model.state_dict().items()):
+        digest.update(key.encode())
+        digest.update(value.detach().cpu().float().contiguous().numpy().tobytes())
+    return digest.hexdigest()
+
+
+def _check_manifest(cfg: RefinementConfig, cache: Path, model: torch.nn.Module,
+                    max_disp: float) -> None:
+    """Refuse a cache written for another network, scene size, range, seed or scene
+    distribution (training or validation); record what this run adds
+    (``cache/manifest.json``)."""
+    from acv_core.datasets.synthetic import SceneConfig
+
+    wanted: dict[str, Any] = {
+        'network': _network_digest(model), 'scene_size': list(SCENE_SIZE),
+        'max_disparity_px': max_disp, 'scene_seed': cfg.scene_seed,
+        'validation_distribution': asdict(SceneConfig.validation()),
+        'distributions': {prefix: asdict(scene_cfg)
+                          for prefix, scene_cfg, _, _ in _shard_sets(cfg)}}
+    wanted = json.loads(json.dumps(wanted))  # tuples as lists, as read back
+    path = cache / MANIFEST_NAME
+    if path.is_file():
+        found = json.loads(path.read_text())
+    elif any(cache.glob('*.npz')):
+        raise InputError(f'{cache}: holds cached scenes but no {MANIFEST_NAME}, so what they '
+                         'were made with is unknown; delete it or use a new --run-dir')
+    else:
+        found = {**wanted, 'distributions': {}}
+    for key in ('network', 'scene_size', 'max_disparity_px', 'scene_seed',
+                'validation_distribution'):
+        if found.get(key) != wanted[key]:
+            raise InputError(f'{cache}: made for a different {key.replace("_", " ")} than '
+                             'this run; delete it or use a new --run-dir')
+    for prefix, scene_cfg in wanted['distributions'].items():
+        if found['distributions'].get(prefix, scene_cfg) != scene_cfg:
+            raise InputError(f'{cache}: its {prefix} scenes come from another scene '
+                             'distribution (acv_core.datasets.synthetic changed); delete it or '
+                             'use a new --run-dir')
+    found['distributions'] = {**found['distributions'], **wanted['distributions']}
+    tmp = path.with_suffix('.tmp')
+    tmp.write_text(json.dumps(found, indent=1, sort_keys=True) + '\n')
+    tmp.replace(path)
+
+
+def cache_scenes(cfg: RefinementConfig, model: torch.nn.Module, *, quiet: bool = False) -> None:
+    """Write the missing scene shards and the validation cache (module docstring, 1)."""
+    from tqdm import tqdm
+
+    from acv_core.datasets.synthetic import generate_pair, training_seed, validation_set
+
+    cache = Path(cfg.run_dir) / 'cache'
+    cache.mkdir(parents=True, exist_ok=True)
+    max_disp = float(getattr(model, 'max_disparity_px', 192))
+    _check_manifest(cfg, cache, model, max_disp)
+    for prefix, scene_cfg, count, base in _shard_sets(cfg):
+        paths = _shard_paths(cache, prefix, count)
+        missing = [s for s, path in enumerate(paths) if not path.is_file()]
+        done = sum(min(SHARD_SCENES, count - s * SHARD_SCENES)
+                   for s in range(len(paths)) if s not in missing)
+        with tqdm(total=count, initial=done, unit='scene', disable=quiet,
+                  desc=prefix) as progress:
+            for shard in missing:
+                first, last = shard * SHARD_SCENES, min(count, (shard + 1) * SHARD_SCENES)
+
+                def pairs(first: int = first, last: int = last, scene_cfg: Any = scene_cfg,
+                          base: int = base) -> Iterator[Any]:
+                    for i in range(first, last):
+                        yield generate_pair(training_seed(cfg.scene_seed, base + i),
+                                            height=SCENE_SIZE[0], width=SCENE_SIZE[1],
+                                            max_disparity_px=max_disp, config=scene_cfg)
+                        progress.update(1)
+
+                arrays = _network_outputs(model, pairs())
+                tmp = paths[shard].with_suffix('.tmp.npz')
+                np.savez(tmp, **cast(dict[str, Any], arrays))
+                tmp.replace(paths[shard])
+    val_file = cache / VAL_NAME
+    if val_file.is_file():
+        with np.load(val_file) as archive:
+            if len(archive['g']) < cfg.val_pairs:
+                val_file.unlink()  # fewer than asked for: write it again
+    if not val_file.is_file():
+        arrays = _network_outputs(model, iter(validation_set(cfg.val_pairs)))
+        tmp = cache / 'validation.tmp.npz'
+        np.savez(tmp, **cast(dict[str, Any], arrays))
+        tmp.replace(val_file)
+
+
+def _load_cache(cfg: RefinementConfig) -> tuple[dict[str, npt.NDArray[Any]],
+                                                dict[str, npt.NDArray[Any]]]:
+    cache = Path(cfg.run_dir) / 'cache'
+    parts: dict[str, list[npt.NDArray[Any]]] = {k: [] for k in _FIELDS}
+    for prefix, _, count, _ in _shard_sets(cfg):
+        kind: dict[str, list[npt.NDArray[Any]]] = {k: [] for k in _FIELDS}
+        for shard in _shard_paths(cache, prefix, count):
+            with np.load(shard) as archive:
+                for k in _FIELDS:
+                    kind[k].append(archive[k])
+        for k in _FIELDS:
+            parts[k].append(np.concatenate(kind[k])[:count])
+    scenes = {k: np.concatenate(v) for k, v in parts.items()}
+    with np.load(cache / VAL_NAME) as archive:
+        val = {k: archive[k][:cfg.val_pairs] for k in _FIELDS}
+    return scenes, val
+
+
+def refinement_batch(rng: np.random.Generator, scenes: dict[str, npt.NDArray[Any]],
+                     batch_size: int, crop: tuple[int, int]) -> tuple[Tensor, ...]:
+    """One training batch (module docstring, 2): left, right, disparity, confidence, truth."""
+    count, height, width = scenes['d'].shape
+    index = rng.integers(0, count, batch_size)
+    y0 = rng.integers(0, height - crop[0] + 1, batch_size)
+    x0 = rng.integers(0, width - crop[1] + 1, batch_size)
+
+    def cut(name: str) -> npt.NDArray[Any]:
+        return np.stack([scenes[name][index[i], y0[i]:y0[i] + crop[0], x0[i]:x0[i] + crop[1]]
+                         for i in range(batch_size)])
+
+    left, right, d, c, g = (cut(k) for k in _FIELDS)
+    d, g = d.astype(np.float32), g.astype(np.float32)
+    c = c.astype(np.float32) / 255.0
+    for i in np.nonzero(rng.random(batch_size) < 0.5)[0]:
+        for array in (left, right, d, c, g):
+            array[i] = array[i, ::-1]
+    gain = torch.from_numpy(rng.uniform(0.8, 1.2, (batch_size, 1, 1, 1)).astype(np.float32))
+    right_gain = torch.from_numpy(rng.uniform(0.9, 1.1, (batch_size, 1, 1, 1)).astype(np.float32))
+    return (_normalised(left) * gain, _normalised(right) * gain * right_gain,
+            torch.from_numpy(np.ascontiguousarray(d)), torch.from_numpy(np.ascontiguousarray(c)),
+            torch.from_numpy(np.ascontiguousarray(g)))
+
+
+def refinement_loss(refined: Tensor, truth: Tensor, mask: Tensor,
+                    edge_weight: float = 1.0) -> Tensor:
+    """Smooth-L1 loss of ``refined`` against ``truth`` over ``mask`` (module docstring, 2):
+    the mean, with the pixels at depth edges of ``truth`` counted ``edge_weight`` times."""
+    if edge_weight == 1.0:
+        return F.smooth_l1_loss(refined[mask], truth[mask])
+    from acv_core.evaluation.regions import depth_edges
+
+    edges = torch.from_numpy(np.stack([depth_edges(t) for t in truth.detach().numpy()]))
+    weight = torch.where(edges, edge_weight, 1.0)[mask]
+    return (F.smooth_l1_loss(refined[mask], truth[mask], reduction='none') * weight).sum() \
+        / weight.sum()
+
+
+def _validate(head: FullResolutionRefinement, val: dict[str, npt.NDArray[Any]]
+              ) -> dict[str, float]:
+    """EPE, D1 and bad-N of the network and of the refined disparity, pooled over the
+    validation pairs (as ``acv-stereo eval`` scores them)."""
+    sums = {'_network': MetricSums(), '': MetricSums()}
+    head.eval()
+    with torch.inference_mode():
+        for i in range(len(val['d'])):
+            d = torch.from_numpy(val['d'][i:i + 1].astype(np.float32))
+            c = torch.from_numpy(val['c'][i:i + 1].astype(np.float32) / 255.0)
+            refined = head(_normalised(val['left'][i:i + 1]), _normalised(val['right'][i:i + 1]),
+                           d, c)
+            gt = val['g'][i].astype(np.float32)
+            sums['_network'].add(d[0].numpy(), gt)
+            sums[''].add(refined[0].numpy(), gt)
+    head.train()
+    return {f'val_{metric}{suffix}': float(value)
+            for suffix, pooled in sums.items() for metric, value in pooled.metrics().items()}
+
+
+def _rng_state(rng: np.random.Generator) -> dict[str, Any]:
+    return {'numpy': json.dumps(rng.bit_generator.state), 'torch': torch.get_rng_state()}
+
+
+def train_refinement(cfg: RefinementConfig, *, quiet: bool = False) -> dict[str, Any]:
+    """Cache, train, checkpoint; return the last validation figures and the step."""
+    from tqdm import tqdm
+
+    cfg.validate()
+    run_dir = Path(cfg.run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    model = load_network(cfg.weights)
+    max_disp = float(getattr(model, 'max_disparity_px', 192))
+    cache_scenes(cfg, model, quiet=quiet)
+    del model
+    scenes, val = _load_cache(cfg)
+
+    torch.manual_seed(cfg.seed)
+    head = FullResolutionRefinement(wide_correlations=cfg.wide_correlations)
+    if cfg.init_refinement:
+        head.load_state_dict(_given_refinement(cfg.weights, cfg.layout))
+    rng = np.random.default_rng(cfg.seed)
+    optimizer = torch.optim.Adam(head.parameters(), lr=cfg.lr, betas=ADAM_BETAS)
+    schedule = torch.optim.lr_scheduler.OneCycleLR(optimizer, max_lr=cfg.lr,
+                                                   total_steps=cfg.steps, pct_start=0.05)
+    step, running = 0, math.nan
+    ckpt = run_dir / CHECKPOINT_NAME
+    if ckpt.is_file():
+        state = torch.load(ckpt, map_location='cpu', weights_only=True)
+        diff = changed_fields(json.loads(state['config']), cfg.identity(),
+                              RefinementConfig(run_dir='').identity())
+        if diff:
+            raise InputError(f'{ckpt}: the run there differs in {", ".join(diff)}; use another '
+                             '--run-dir or the same settings')
+        head.load_state_dict(state['head'])
+        optimizer.load_state_dict(state['optimizer'])
+        schedule.load_state_dict(state['schedule'])
+        rng.bit_generator.state = json.loads(state['rng']['numpy'])
+        torch.set_rng_state(state['rng']['torch'])
+        step, running = int(state['step']), float(state['running_loss'])
+
+    def save() -> None:
+        tmp = ckpt.with_suffix('.tmp')
+        torch.save({'config': json.dumps(asdict(cfg), sort_keys=True), 'head': head.state_dict(),
+                    'optimizer': optimizer.state_dict(), 'schedule': schedule.state_dict(),
+                    'rng': _rng_state(rng), 'step': step, 'running_loss': running}, tmp)
+        tmp.replace(ckpt)
+
+    log_path = run_dir / LOG_NAME
+    new_log = not log_path.is_file()
+    stop = {'now': False}
+    previous = signal.signal(signal.SIGINT, lambda *_: stop.update(now=True))
+    figures: dict[str, float] = {}
+    try:
+        with open(log_path, 'a', newline='') as log_file, \
+                tqdm(total=cfg.steps, initial=step, unit='step', disable=quiet) as progress:
+            log = csv.DictWriter(log_file, fieldnames=_LOG_COLUMNS)
+            if new_log:
+                log.writeheader()
+            last_save = time.monotonic()
+            head.train()
+            while step < cfg.steps and not stop['now']:
+                left, right, d, c, g = refinement_batch(rng, scenes, cfg.batch_size, cfg.crop)
+                mask = (g > 0) & (g < max_disp) & ((d - g).abs() < cfg.span_px)
+                loss = refinement_loss(head(left, right, d, c), g, mask, cfg.edge_weight)
+                optimizer.zero_grad()
+                loss.backward()  # type: ignore[no-untyped-call]
+                optimizer.step()
+                schedule.step()
+                step += 1
+                value = loss.item()
+                running = value if math.isnan(running) else 0.98 * running + 0.02 * value
+                progress.update(1)
+                progress.set_postfix(loss=f'{running:.3f}')
+                row: dict[str, Any] = {'time': round(time.time(), 1), 'step': step,
+                                       'lr': schedule.get_last_lr()[0], 'loss': running}
+                if step % cfg.validate_every == 0 or step == cfg.steps:
+                    figures = _validate(head, val)
+                    row.update(figures)
+                    progress.write(f'step {step}: ' + ', '.join(
+                        f'{k} {v:.3f}' for k, v in figures.items()))
+                if step % 50 == 0 or 'val_epe' in row:
+                    log.writerow(row)
+                    log_file.flush()
+                if time.monotonic() - last_save > 60 * cfg.checkpoint_minutes:
+                    save()
+                    last_save = time.monotonic()
+            save()
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    if not figures:  # resumed after the last step
+        figures = _validate(head, val)
+    return {'step': step, 'stopped': step < cfg.steps, 'head': head, **figures}
+
+
+def export_weights(cfg: RefinementConfig, head: FullResolutionRefinement, out: Path,
+                   figures: dict[str, Any]) -> str:
+    """Write the network's weights plus the module's (module docstring, 4); its version."""
+    from acv_core.inference.fusion import METADATA_KEY as FUSION_METADATA_KEY
+    from acv_core.inference.weights import (
+        FULL_REFINEMENT_PREFIX,
+        WeightsMetadata,
+        load_weights,
+        save_weights,
+        without_full_refinement,
+    )
+    from acv_core.training.fusion import VERSION_SUFFIX as FUSION_VERSION_SUFFIX
+
+    source = _source(cfg.weights)
+    state, meta = load_weights(source, variant='acvnet_fast')
+    if meta is None:
+        raise InputError(f'{source}: has no metadata (not written by acv-stereo train)')
+    state = without_full_refinement(state)
+    for key, value in head.state_dict().items():
+        state[FULL_REFINEMENT_PREFIX + key] = value
+    recipe: dict[str, Any] = {k: v for k, v in asdict(cfg).items()
+                              if k not in ('run_dir', 'weights')}
+    extra = dict(meta.extra)
+    # a fusion was fitted on the output of the refinement replaced here: it does not carry over
+    extra.pop(FUSION_METADATA_KEY, None)
+    extra.pop('sgbm_fusion_recipe', None)
+    plain_version = meta.version.removesuffix(FUSION_VERSION_SUFFIX)
+    base_version, _, before = plain_version.partition('+fullres')
+    # A refinement replaced starts the count again; one continued (--init-refinement) adds to
+    # it, and the recipe it started from is kept beside the new one.
+    steps = cfg.steps
+    if cfg.init_refinement:
+        steps += int(before) if before.isdigit() else 0
+        recipe['init_refinement'] = meta.version
+        if 'full_refinement_recipe' in meta.extra:
+            extra['full_refinement_init_recipe'] = meta.extra['full_refinement_recipe']
+    else:
+        extra.pop('full_refinement_init_recipe', None)
+    extra['full_refinement_recipe'] = json.dumps(recipe, sort_keys=True)
+    extra['full_refinement_validation'] = json.dumps(
+        {k: round(float(v), 4) for k, v in figures.items() if k.startswith('val_')},
+        sort_keys=True)
+    version = f'{base_version}+fullres{steps}'
+    save_weights(out, state, WeightsMetadata(variant=meta.variant,
+                                             max_disparity_px=meta.max_disparity_px,
+                                             training_data=meta.training_data,
+                                             version=version, extra=extra))
+    return version

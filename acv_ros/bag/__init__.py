@@ -1,0 +1,2 @@
+"""rosbag2 tools on the rosbags library: read and write, play, record, process, sample,
+evaluate, inspect and benchmark."""
