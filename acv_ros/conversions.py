@@ -6,6 +6,15 @@ the dataclasses that :mod:`rosbags` deserialises go through the same code. ``dat
 ``array('B')`` (rclpy), ``bytes``/``bytearray``/``memoryview``, a NumPy ``uint8`` array
 (rosbags) or, slowly, a list of ints.
 
+``sensor_msgs/msg/CompressedImage`` messages (``format`` and ``data``, no ``encoding``) go
+through the same entry points (:func:`check_input`, :func:`image_to_array`): JPEG and PNG with
+the ``format`` strings of image_transport's compressed transport (``'bgr8; jpeg compressed
+bgr8'``, ``'mono16; png compressed '``, the bare ``'jpeg'`` / ``'png'`` of older publishers)
+are decoded with OpenCV into the declared encoding, as image_transport's compressed
+subscriber does: colour order restored (an ``rgb8`` image is stored as BGR), 16-bit PNG kept
+16-bit, a JPEG of a 16-bit image scaled by 256. :func:`compress_image` writes them the same
+way.
+
 Every refusal raises :class:`ConversionError` whose :attr:`~ConversionError.reason` is a short
 code that the node and the offline processor count frames under.
 """
@@ -13,22 +22,31 @@ code that the node and the offline processor count frames under.
 from __future__ import annotations
 
 import array
+import struct
 from dataclasses import dataclass
 from typing import Any, Literal
 
+import cv2
 import numpy as np
 
 from acv_core.errors import InputError
 
 __all__ = [
+    'COMPRESSIONS',
+    'MAX_DECODED_PIXELS',
     'SUPPORTED_ENCODINGS',
+    'CompressedLayout',
     'ConversionError',
     'FrameError',
     'ImageLayout',
     'MatcherImage',
+    'check_compressed',
     'check_image',
+    'check_input',
+    'compress_image',
     'float_image_fields',
     'image_to_array',
+    'is_compressed',
     'stamp_to_ns',
     'to_uint8_buffer',
 ]
@@ -75,6 +93,9 @@ class ConversionError(FrameError):
     (zero width or height), ``'bad_step'`` (``step`` smaller than ``width`` times the bytes
     per pixel, or not a whole number of pixels), ``'short_data'`` (fewer than
     ``step * height`` bytes), ``'bad_message'`` (fields missing or of the wrong type).
+    Compressed images add ``'bad_format'`` (not JPEG or PNG, e.g. ``compressedDepth``) and
+    ``'undecodable'`` (no data, corrupt or truncated data, a declared size over
+    :data:`MAX_DECODED_PIXELS`, or pixels that do not fit the declared encoding).
     """
 
 
@@ -158,7 +179,12 @@ def check_image(msg: Any) -> ImageLayout:
 
 
 def image_to_array(msg: Any) -> MatcherImage:
-    """Convert an image message to the array :class:`StereoMatcher` takes (one copy at most)."""
+    """Convert an Image or CompressedImage message to the array :class:`StereoMatcher` takes.
+
+    A raw image is copied once at most; a compressed one is decoded (:func:`check_compressed`).
+    """
+    if is_compressed(msg):
+        return _decode_compressed(msg)
     layout = check_image(msg)
     info = _ENCODINGS[layout.encoding]
     raw = _as_uint8(msg.data)[: layout.step * layout.height]
@@ -210,6 +236,196 @@ def float_image_fields(values: np.ndarray) -> dict[str, Any]:
         'step': int(width) * 4,
         'data': little.reshape(-1).view(np.uint8),
     }
+
+
+# --- sensor_msgs/CompressedImage (image_transport's compressed transport) -----------------
+
+#: Compressions decoded (the ``format`` word after the ``;``, or the whole bare format).
+COMPRESSIONS: tuple[str, ...] = ('jpeg', 'png')
+#: Largest image decoded, in pixels, as the JPEG or PNG header declares it: a small message
+#: cannot make the decoder allocate gigabytes.
+MAX_DECODED_PIXELS = 1 << 26
+
+_PNG_SIGNATURE = b'\x89PNG\r\n\x1a\n'
+# JPEG start-of-frame markers (every coding process), which carry the image size.
+_JPEG_SOF = frozenset({0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD,
+                       0xCE, 0xCF})
+_JPEG_QUALITY = 95  # image_transport's default jpeg_quality
+_PNG_LEVEL = 3  # image_transport's default png_level
+
+
+@dataclass(frozen=True)
+class CompressedLayout:
+    """A CompressedImage's parsed ``format`` (nothing decoded).
+
+    ``encoding`` is the declared encoding, None for a bare ``'jpeg'`` / ``'png'`` (then the
+    decoded image is ``mono8``, ``mono16`` or ``bgr8``, as image_transport reads it);
+    ``stored_order`` is the channel order of the compressed colour pixels: ``'bgr'`` when the
+    format says ``compressed bgr...`` (what image_transport writes for every colour image) or
+    is bare, else ``'rgb'``.
+    """
+
+    format: str
+    compression: str
+    encoding: str | None
+    stored_order: Literal['rgb', 'bgr']
+
+
+def is_compressed(msg: Any) -> bool:
+    """Whether ``msg`` is a CompressedImage (``format``, no ``encoding``) rather than an Image."""
+    return hasattr(msg, 'format') and not hasattr(msg, 'encoding')
+
+
+def check_compressed(msg: Any) -> CompressedLayout:
+    """Parse a CompressedImage's ``format`` and check it has data, without decoding."""
+    try:
+        fmt = str(msg.format)
+        size = _data_length(msg.data)
+    except AttributeError as exc:
+        raise ConversionError('bad_message', f'not a compressed image message: {exc}') from exc
+    declared, sep, rest = fmt.partition(';')
+    words = (rest if sep else fmt).lower().split()
+    compression = {'jpg': 'jpeg'}.get(words[0], words[0]) if words else ''
+    if compression not in COMPRESSIONS:
+        hint = ' (compressedDepth is for depth images)' if 'compresseddepth' in words else ''
+        raise ConversionError(
+            'bad_format',
+            f'unsupported compressed format {fmt!r}{hint}; expected JPEG or PNG as '
+            "image_transport writes them, e.g. 'bgr8; jpeg compressed bgr8'",
+        )
+    encoding = declared.strip() if sep else None
+    if encoding is not None and encoding not in _ENCODINGS:
+        shown = repr(encoding) if encoding else 'an empty encoding'
+        raise ConversionError(
+            'bad_encoding',
+            f'unsupported image encoding {shown} in format {fmt!r}; supported: '
+            f'{", ".join(SUPPORTED_ENCODINGS)}',
+        )
+    if size == 0:
+        raise ConversionError('undecodable', f'compressed image ({fmt!r}) has no data')
+    stored: Literal['rgb', 'bgr'] = (
+        'bgr' if encoding is None or 'compressed bgr' in fmt.lower() else 'rgb'
+    )
+    return CompressedLayout(format=fmt, compression=compression, encoding=encoding,
+                            stored_order=stored)
+
+
+def check_input(msg: Any) -> ImageLayout | CompressedLayout:
+    """The cheap checks of an Image (:func:`check_image`) or CompressedImage message."""
+    return check_compressed(msg) if is_compressed(msg) else check_image(msg)
+
+
+def _decode_compressed(msg: Any) -> MatcherImage:
+    layout = check_compressed(msg)
+    data = _as_uint8(msg.data)
+    declared = _declared_size(data)
+    if declared is not None and declared[0] * declared[1] > MAX_DECODED_PIXELS:
+        raise ConversionError(
+            'undecodable',
+            f'compressed image declares {declared[0]}x{declared[1]} pixels, more than '
+            f'{MAX_DECODED_PIXELS}',
+        )
+    try:
+        pixels = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+    except cv2.error:
+        pixels = None
+    if pixels is None or pixels.size == 0:
+        raise ConversionError(
+            'undecodable',
+            f'{len(data)} bytes of {layout.compression.upper()} ({layout.format!r}) do not '
+            'decode (corrupt or truncated?)',
+        )
+    return _as_declared(pixels, layout)
+
+
+def _as_declared(pixels: np.ndarray, layout: CompressedLayout) -> MatcherImage:
+    """The decoded pixels in the declared encoding's depth, channels and colour order."""
+    if pixels.ndim == 3 and pixels.shape[2] in (1, 4):  # alpha is not matched
+        pixels = pixels[:, :, 0] if pixels.shape[2] == 1 else pixels[:, :, :3]
+    sixteen = pixels.dtype == np.uint16
+    encoding = layout.encoding
+    if encoding is None:  # a bare format: what the pixels are
+        if pixels.ndim == 3 and sixteen:
+            raise ConversionError('undecodable', f'a 16-bit colour {layout.compression.upper()} '
+                                  f'({layout.format!r}) has no supported encoding')
+        encoding = 'bgr8' if pixels.ndim == 3 else 'mono16' if sixteen else 'mono8'
+    info = _ENCODINGS[encoding]
+    if info.bytes_per_channel == 2 and pixels.dtype == np.uint8 and layout.compression == 'jpeg':
+        pixels = pixels.astype(np.uint16) << 8  # image_transport's JPEG of a 16-bit image
+    expected = np.uint16 if info.bytes_per_channel == 2 else np.uint8
+    if pixels.dtype != expected:
+        raise ConversionError(
+            'undecodable',
+            f'{layout.format!r} declares {encoding}, the {layout.compression.upper()} holds '
+            f'{pixels.dtype} pixels',
+        )
+    if info.channels == 1 and pixels.ndim == 3:
+        to_grey = cv2.COLOR_BGR2GRAY if layout.stored_order == 'bgr' else cv2.COLOR_RGB2GRAY
+        pixels = cv2.cvtColor(pixels, to_grey)
+    elif info.channels > 1 and pixels.ndim == 2:
+        pixels = np.repeat(pixels[:, :, np.newaxis], 3, axis=2)
+    elif info.channels > 1 and layout.stored_order != info.color_order:
+        pixels = pixels[:, :, ::-1]
+    return MatcherImage(pixels=np.ascontiguousarray(pixels), color_order=info.color_order,
+                        encoding=encoding)
+
+
+def _declared_size(data: np.ndarray) -> tuple[int, int] | None:
+    """``(width, height)`` from a PNG or JPEG header, None when it cannot be read."""
+    view = memoryview(data)
+    if bytes(view[:8]) == _PNG_SIGNATURE and len(view) >= 24:
+        width, height = struct.unpack('>II', view[16:24])
+        return int(width), int(height)
+    if bytes(view[:2]) != b'\xff\xd8':
+        return None
+    i = 2
+    while i + 9 <= len(view):
+        if view[i] != 0xFF:
+            return None
+        marker = view[i + 1]
+        if marker == 0xFF:  # fill byte
+            i += 1
+        elif marker == 0x01 or 0xD0 <= marker <= 0xD7:  # markers without a length
+            i += 2
+        elif marker in _JPEG_SOF:
+            height, width = struct.unpack('>HH', view[i + 5:i + 9])
+            return int(width), int(height)
+        elif marker in (0xD9, 0xDA):  # end of image, or a scan before any frame header
+            return None
+        else:
+            i += 2 + ((view[i + 2] << 8) | view[i + 3])
+    return None
+
+
+def compress_image(
+    pixels: np.ndarray, encoding: str, compression: str, *, jpeg_quality: int = _JPEG_QUALITY,
+    png_level: int = _PNG_LEVEL,
+) -> tuple[str, np.ndarray]:
+    """``(format, data)`` of a CompressedImage holding ``pixels`` as ``encoding``.
+
+    As image_transport's compressed publisher writes them: colour images stored as BGR
+    (``'rgb8; jpeg compressed bgr8'``), mono ones as they are (``'mono16; png compressed '``,
+    with its trailing space), a 16-bit image in a JPEG as its high byte. ``data`` is uint8.
+    """
+    info = _ENCODINGS.get(encoding)
+    if info is None or compression not in COMPRESSIONS:
+        raise ValueError(f'cannot compress {encoding!r} as {compression!r}')
+    image = np.asarray(pixels)
+    target = ''
+    if info.channels > 1:
+        image = image[:, :, :3] if info.color_order == 'bgr' else image[:, :, 2::-1]
+        target = 'bgr8'
+    if compression == 'jpeg':
+        if image.dtype == np.uint16:
+            image = (image >> 8).astype(np.uint8)
+        params = [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)]
+    else:
+        params = [cv2.IMWRITE_PNG_COMPRESSION, int(png_level)]
+    ok, data = cv2.imencode('.jpg' if compression == 'jpeg' else '.png',
+                            np.ascontiguousarray(image), params)
+    if not ok:
+        raise ValueError(f'OpenCV could not encode a {image.shape} {image.dtype} image')
+    return f'{encoding}; {compression} compressed {target}', data.reshape(-1)
 
 
 def _data_length(data: Any) -> int:

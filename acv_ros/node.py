@@ -1,11 +1,14 @@
-"""``stereo_node``: dense disparity, depth and confidence from a rectified stereo pair.
+"""``stereo_node``: dense disparity, depth, confidence and points from a stereo pair.
 
-A drop-in replacement for ``stereo_image_proc``'s disparity node.
+A drop-in replacement for ``stereo_image_proc``'s disparity node (and its point cloud node).
 
 Subscribes (relative, remappable): ``left/image_rect``, ``left/camera_info``,
-``right/image_rect``, ``right/camera_info``. Publishes ``disparity``
+``right/image_rect``, ``right/camera_info``; with ``rectify`` the raw ``left/image_raw`` and
+``right/image_raw`` instead, and with ``image_transport`` ``compressed`` the
+``sensor_msgs/CompressedImage`` topics ``<image topic>/compressed``. Publishes ``disparity``
 (``stereo_msgs/DisparityImage``), ``depth`` and ``confidence`` (``sensor_msgs/Image``
-32FC1) with the left image's header, and a status on ``/diagnostics``.
+32FC1) and, with ``publish_points``, ``points2`` (``sensor_msgs/PointCloud2``) with the left
+image's header, and a status on ``/diagnostics``.
 
 The subscription callbacks only pair images and hand the newest pair to a worker thread
 (:class:`~acv_ros.sync.LatestPairWorker`); inference never blocks the executor, so parameter
@@ -32,7 +35,7 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.signals import SignalHandlerOptions
-from sensor_msgs.msg import CameraInfo, Image
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
 from stereo_msgs.msg import DisparityImage
 
 from acv_core.errors import AcvError
@@ -47,6 +50,7 @@ from acv_ros.pipeline import (
     confidence_message,
     depth_message,
     disparity_message,
+    points_message,
 )
 from acv_ros.sync import LatestPairWorker, StereoFrame, StereoSynchronizer
 
@@ -59,13 +63,15 @@ _LOG_PERIOD_S = 5.0
 #: Images of one side arriving without a new pair before diagnostics warn that none form.
 UNPAIRED_IMAGES = 3
 # Drop reasons logged as errors (the sender is wrong); the others are warnings.
-_INPUT_ERRORS = frozenset({'bad_encoding', 'bad_step', 'short_data', 'bad_input', 'bad_message'})
+_INPUT_ERRORS = frozenset({'bad_encoding', 'bad_step', 'short_data', 'bad_input', 'bad_message',
+                           'bad_format', 'undecodable', 'bad_calibration'})
 _WORKER_STOP_TIMEOUT_S = 10.0
 _RUNTIME_FIELDS = {
     'max_disparity': 'max_disparity_px',
     'min_disparity': 'min_disparity',
     'input_scale': 'input_scale',
     'confidence_threshold': 'confidence_threshold',
+    'points_max_depth': 'points_max_depth_m',
 }
 
 
@@ -129,6 +135,9 @@ class StereoNode(Node):
         self.confidence_pub = self.create_publisher(
             Image, 'confidence', qos.output_qos(), qos_overriding_options=overriding
         )
+        self.points_pub = self.create_publisher(
+            PointCloud2, 'points2', qos.output_qos(), qos_overriding_options=overriding
+        )
         self.diagnostics_pub = self.create_publisher(
             DiagnosticArray, '/diagnostics', qos.DIAGNOSTICS_QOS
         )
@@ -143,9 +152,16 @@ class StereoNode(Node):
         system_default = values['use_system_default_qos']
         input_qos = qos.input_qos(use_system_default=system_default)
         overridden: list[str] = []
+        image_topics: list[str] = []
+        transport, rectify = values['image_transport'], values['rectify']
+        image_kind = CompressedImage if transport == 'compressed' else Image
+        left_topic, right_topic = (
+            node_params.image_topic(side, rectify=rectify, transport=transport)
+            for side in ('left', 'right')
+        )
         for kind, topic, callback in (
-            (Image, 'left/image_rect', self._on_left),
-            (Image, 'right/image_rect', self._on_right),
+            (image_kind, left_topic, self._on_left),
+            (image_kind, right_topic, self._on_right),
             (CameraInfo, 'left/camera_info', self._on_left_info),
             (CameraInfo, 'right/camera_info', self._on_right_info),
         ):
@@ -155,6 +171,8 @@ class StereoNode(Node):
             )
             if subscription.qos_profile != input_qos:
                 overridden.append(f'{subscription.topic_name} {_describe_qos(subscription)}')
+            if kind is image_kind:
+                image_topics.append(subscription.topic_name)
         # Steady time: diagnostics keep coming with use_sim_time and a paused or looping bag.
         self.create_timer(
             values['diagnostics_period_seconds'], self._publish_diagnostics,
@@ -162,6 +180,8 @@ class StereoNode(Node):
         )
         self.get_logger().info(
             f'ready: {_describe_matcher(self.matcher)}, max_disparity {values["max_disparity"]}, '
+            f'{transport} {"raw images rectified here" if rectify else "rectified images"} on '
+            f'{" and ".join(image_topics)}, '
             f'{"approximate" if values["approximate_sync"] else "exact"} sync, '
             f'{"system default" if values["use_system_default_qos"] else "SensorData"} '
             'input QoS' + (f' (overridden: {"; ".join(overridden)})' if overridden else '')
@@ -268,6 +288,8 @@ class StereoNode(Node):
             self.depth_pub.publish(depth_message(result))
         if self.get_parameter('publish_confidence').value:
             self.confidence_pub.publish(confidence_message(result))
+        if self.get_parameter('publish_points').value:
+            self.points_pub.publish(points_message(result))
         now_ns = self.get_clock().now().nanoseconds
         self.stats.inference_ms.add(result.inference_ms)
         self.stats.count_published(

@@ -20,11 +20,13 @@ from dataclasses import dataclass
 from typing import Any
 
 __all__ = [
+    'IMAGE_TRANSPORTS',
     'MAX_DISPARITY_LIMIT_PX',
     'PARAMETERS',
     'ParamSpec',
     'defaults',
     'descriptor',
+    'image_topic',
     'spec',
     'validate',
 ]
@@ -32,7 +34,12 @@ __all__ = [
 # The largest disparity search range accepted; the cost volumes grow linearly with it.
 MAX_DISPARITY_LIMIT_PX = 512
 
+# The largest points_max_depth accepted, in metres (0 is "no limit").
+MAX_POINTS_DEPTH_M = 1e6
+
 VARIANT_CHOICES = ('acvnet_fast', 'acvnet')
+#: Values of ``image_transport``: the input message kind, named as image_transport's plugins.
+IMAGE_TRANSPORTS = ('raw', 'compressed')
 PRECISION_CHOICES = ('auto', 'fp32', 'bf16', 'fp16')
 _DEVICE_PATTERN = re.compile(r'^(auto|cpu|cuda(:\d+)?)$')
 
@@ -112,6 +119,24 @@ PARAMETERS: tuple[ParamSpec, ...] = (
         read_only=True,
     ),
     ParamSpec(
+        'image_transport',
+        'raw',
+        'Input images: raw (sensor_msgs/Image) or compressed (sensor_msgs/CompressedImage, '
+        'JPEG or PNG, on the image topics + /compressed as image_transport names them, e.g. '
+        'left/image_rect/compressed).',
+        read_only=True,
+        choices=IMAGE_TRANSPORTS,
+    ),
+    ParamSpec(
+        'rectify',
+        False,
+        'The inputs are raw camera images (left/image_raw, right/image_raw): rectify them '
+        'first from each camera_info (K, D, R, P; plumb_bob, rational_polynomial or '
+        'equidistant), the maps computed once per calibration; false: they are rectified '
+        'already (left/image_rect, right/image_rect).',
+        read_only=True,
+    ),
+    ParamSpec(
         'max_disparity',
         192,
         'Largest disparity searched, in input pixels (x_left - x_right); applies to the next '
@@ -158,6 +183,20 @@ PARAMETERS: tuple[ParamSpec, ...] = (
         read_only=False,
     ),
     ParamSpec(
+        'publish_points',
+        False,
+        'Publish an organised point cloud (sensor_msgs/PointCloud2, H x W, fields x y z rgb '
+        'in the left optical frame, NaN where invalid) on points2.',
+        read_only=False,
+    ),
+    ParamSpec(
+        'points_max_depth',
+        0.0,
+        'Points of points2 farther than this (metres) are NaN; 0 keeps every valid point.',
+        read_only=False,
+        float_range=(0.0, MAX_POINTS_DEPTH_M),
+    ),
+    ParamSpec(
         'approximate_sync',
         False,
         'Pair left and right images whose stamps differ (by at most '
@@ -197,6 +236,14 @@ PARAMETERS: tuple[ParamSpec, ...] = (
 )
 
 _BY_NAME = {p.name: p for p in PARAMETERS}
+
+
+def image_topic(side: str, *, rectify: bool, transport: str) -> str:
+    """The node's relative input topic of one side's images, as stereo_image_proc and
+    image_transport name it: ``left/image_rect``, ``left/image_raw`` (``rectify``), each with
+    ``/compressed`` for the compressed transport."""
+    base = f'{side}/{"image_raw" if rectify else "image_rect"}'
+    return f'{base}/compressed' if transport == 'compressed' else base
 
 
 def spec(name: str) -> ParamSpec:

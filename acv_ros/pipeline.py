@@ -1,9 +1,13 @@
 """The stereo pipeline shared by the live node and offline bag processing.
 
-``(left Image, right Image, left CameraInfo, right CameraInfo) -> PipelineResult``: the
-messages are duck-typed (rclpy messages and rosbags dataclasses both work), the result is
-NumPy arrays plus every ``stereo_msgs/DisparityImage`` field, computed as the ROS
-conventions say:
+``(left image, right image, left CameraInfo, right CameraInfo) -> PipelineResult``: the
+messages are duck-typed (rclpy messages and rosbags dataclasses both work), each image an
+``Image`` or a JPEG / PNG ``CompressedImage`` (decoded by
+:func:`~acv_ros.conversions.image_to_array`; one side may be raw and the other compressed).
+With ``rectify`` the decoded images are raw camera images, remapped into the rectified frame
+of their camera_info (:class:`~acv_ros.camera.Rectifier`) before matching; everything after
+that is as if rectified images had come in. The result is NumPy arrays plus every
+``stereo_msgs/DisparityImage`` field, computed as the ROS conventions say:
 
 - ``f = fx`` and ``t = -Tx / fx`` from the *right* projection matrix; ``Z = f t / d``.
 - ``d = d_net - (cx_L - cx_R)``: the network's pixel disparity moved into the rectified
@@ -15,6 +19,9 @@ conventions say:
 - ``max_disparity = max_disparity_px - (cx_L - cx_R)`` at output scale, ``delta_d`` the
   sub-pixel step (> 0), ``valid_window`` the whole image once its size is known (the network
   computes every pixel).
+- The point cloud (:func:`point_cloud`, :func:`points_message`) back-projects every pixel with
+  the left ``P``: ``Z`` is the depth, ``X = (u - cx) Z / fx``, ``Y = (v - cy) Z / fy``, NaN
+  where the depth is (and beyond ``points_max_depth_m``), coloured from the left image.
 
 The rclpy message builders at the bottom import the message packages lazily, so the bag tools
 can use the pipeline where rclpy is not installed.
@@ -32,12 +39,13 @@ from typing import Any, Protocol
 import numpy as np
 
 from acv_core.errors import InputError
-from acv_ros.camera import CameraWarning, StereoCamera
+from acv_ros.camera import CameraWarning, Rectifier, StereoCamera
 from acv_ros.conversions import FrameError, float_image_fields, image_to_array, to_uint8_buffer
 from acv_ros.diagnostics import KeyedThrottle
 
 __all__ = [
     'DELTA_D_NET_PX',
+    'POINT_FIELDS',
     'PipelineConfig',
     'PipelineResult',
     'StereoPipeline',
@@ -48,12 +56,17 @@ __all__ = [
     'depth_message',
     'disparity_message',
     'float_image_message',
+    'point_cloud',
+    'points_message',
 ]
 
 # The network regresses a continuous disparity (soft-argmin over the cost volume); this is
 # the step reported as ``delta_d`` at network scale, the same sub-pixel resolution as
 # OpenCV's block matchers (4 fractional bits).
 DELTA_D_NET_PX = 1.0 / 16.0
+#: The float32 fields of each ``points2`` point, in order (``rgb`` holds 0x00RRGGBB's bits),
+#: at byte offsets 0, 4, 8, 12: stereo_image_proc's layout without padding.
+POINT_FIELDS = ('x', 'y', 'z', 'rgb')
 
 _LOG = logging.getLogger('acv_ros.pipeline')
 
@@ -80,6 +93,8 @@ class PipelineConfig:
     min_disparity: int = 0
     input_scale: float = 1.0
     confidence_threshold: float = 0.0
+    #: Points farther than this are NaN in the point cloud; 0: no limit.
+    points_max_depth_m: float = 0.0
 
     def __post_init__(self) -> None:
         if self.max_disparity_px <= 0:
@@ -89,6 +104,10 @@ class PipelineConfig:
         if not 0.0 <= self.confidence_threshold <= 1.0:
             raise ValueError(
                 f'confidence_threshold must be in [0, 1], got {self.confidence_threshold}'
+            )
+        if not (math.isfinite(self.points_max_depth_m) and self.points_max_depth_m >= 0.0):
+            raise ValueError(
+                f'points_max_depth_m must be >= 0, got {self.points_max_depth_m}'
             )
 
 
@@ -101,7 +120,8 @@ class PipelineResult:
     ``confidence`` (float32, 0..1) is the network's own, unmasked.
     ``valid_window`` is ``(x_offset, y_offset, width, height)``. ``network_max_disparity``
     is the range the network ran over, in input pixels (the request, or the wider range its
-    weights were trained over).
+    weights were trained over). ``left_pixels`` is the left image as matched (decoded and,
+    with ``rectify``, rectified), in ``color_order``.
     """
 
     header: Any
@@ -121,6 +141,8 @@ class PipelineResult:
     inference_ms: float
     processing_ms: float
     network_max_disparity: float
+    left_pixels: np.ndarray
+    color_order: str
     warnings: tuple[CameraWarning, ...] = field(default=())
 
     @property
@@ -140,7 +162,8 @@ class StereoPipeline:
     """Converts, matches and post-processes stereo frames; one call per frame, one thread.
 
     ``on_warning(key, message)`` receives camera_info warnings; by default they are logged
-    through :mod:`logging`, throttled per key.
+    through :mod:`logging`, throttled per key. ``rectify`` (fixed for the pipeline's life)
+    takes raw camera images and rectifies them from their camera_info first.
     """
 
     def __init__(
@@ -149,10 +172,12 @@ class StereoPipeline:
         *,
         config: PipelineConfig | None = None,
         on_warning: Callable[[str, str], None] | None = None,
+        rectify: bool = False,
     ) -> None:
         self.matcher = matcher
         self._config = config if config is not None else PipelineConfig()
         self._on_warning = on_warning if on_warning is not None else _ThrottledLog().warn
+        self.rectifier = Rectifier() if rectify else None
 
     @property
     def config(self) -> PipelineConfig:
@@ -179,9 +204,10 @@ class StereoPipeline:
     ) -> PipelineResult:
         """Process one frame; raises :class:`~acv_ros.conversions.FrameError` with a reason.
 
-        Images the matcher refuses (e.g. below its minimum size) raise ``'bad_input'``;
-        other errors from the matcher (device failures) propagate as they are, and the node
-        counts them as ``'inference_error'``.
+        Images the matcher refuses (e.g. below its minimum size) raise ``'bad_input'``, a
+        calibration that cannot rectify ``'bad_calibration'``; other errors from the matcher
+        (device failures) propagate as they are, and the node counts them as
+        ``'inference_error'``.
         """
         started = time.perf_counter()
         cfg = config if config is not None else self._config
@@ -199,6 +225,11 @@ class StereoPipeline:
                 f'left image is {left_image.encoding}, right is {right_image.encoding}',
             )
         height, width = left_image.pixels.shape[:2]
+        left_pixels, right_pixels = left_image.pixels, right_image.pixels
+        if self.rectifier is not None:
+            left_pixels, right_pixels = self.rectifier.rectify(
+                left_pixels, right_pixels, left_info, right_info
+            )
         camera = StereoCamera.from_camera_info(left_info, right_info, image_size=(width, height))
         for warning in camera.warnings:
             self._on_warning(warning.key, warning.message)
@@ -206,18 +237,20 @@ class StereoPipeline:
         color_order = 'bgr' if left_image.color_order == 'bgr' else 'rgb'
         try:
             matched = self.matcher.match(
-                left_image.pixels,
-                right_image.pixels,
+                left_pixels,
+                right_pixels,
                 color_order=color_order,
                 max_disparity_px=cfg.max_disparity_px,
                 input_scale=cfg.input_scale,
             )
         except InputError as exc:  # e.g. smaller than the network's minimum size
             raise FrameError('bad_input', str(exc)) from exc
-        return self._finish(left, camera, cfg, matched, started)
+        return self._finish(left, camera, cfg, matched, started, left_pixels=left_pixels,
+                            color_order=left_image.color_order)
 
     def _finish(
-        self, left: Any, camera: StereoCamera, cfg: PipelineConfig, matched: Any, started: float
+        self, left: Any, camera: StereoCamera, cfg: PipelineConfig, matched: Any, started: float,
+        *, left_pixels: np.ndarray, color_order: str,
     ) -> PipelineResult:
         d_net = np.asarray(matched.disparity, dtype=np.float32)
         confidence = np.asarray(matched.confidence, dtype=np.float32)
@@ -263,6 +296,8 @@ class StereoPipeline:
             network_max_disparity=float(
                 getattr(matched, 'network_max_disparity_px', max_disparity_px)
             ),
+            left_pixels=left_pixels,
+            color_order=color_order,
             warnings=camera.warnings,
         )
 
@@ -277,6 +312,7 @@ def config_from_parameters(values: Mapping[str, Any]) -> PipelineConfig:
         min_disparity=int(merged['min_disparity']),
         input_scale=float(merged['input_scale']),
         confidence_threshold=float(merged['confidence_threshold']),
+        points_max_depth_m=float(merged['points_max_depth']),
     )
 
 
@@ -312,10 +348,13 @@ def build_pipeline(
 
     ``matcher`` replaces the one :func:`build_matcher` would build.
     """
+    from acv_ros.params import defaults
+
     return StereoPipeline(
         build_matcher(values) if matcher is None else matcher,
         config=config_from_parameters(values),
         on_warning=on_warning,
+        rectify=bool({**defaults(), **values}['rectify']),
     )
 
 
@@ -328,6 +367,47 @@ class _ThrottledLog:
         if allowed:
             more = f' ({suppressed} more since last report)' if suppressed else ''
             _LOG.warning('%s%s', message, more)
+
+
+def point_cloud(result: PipelineResult) -> np.ndarray:
+    """``(H, W, 4)`` little-endian float32 ``x, y, z, rgb`` (:data:`POINT_FIELDS`) of a result.
+
+    Metres in the left optical frame: ``Z`` is the depth (``f t / d``), ``X = (u - cx) Z / fx``
+    and ``Y = (v - cy) Z / fy`` with the left ``P``'s intrinsics; all three NaN where the depth
+    is NaN, beyond ``points_max_depth_m`` (when > 0) or without usable intrinsics. ``rgb``
+    holds the bits of ``0x00RRGGBB`` from the left image (grey for mono, the high byte of
+    16-bit), at every pixel, as stereo_image_proc's point cloud does.
+    """
+    camera, cfg = result.camera, result.config
+    height, width = result.height, result.width
+    cloud = np.empty((height, width, 4), dtype='<f4')
+    depth = cloud[:, :, 2]
+    depth[...] = result.depth
+    fx, fy, cx, cy = (camera.left_fx_px, camera.left_fy_px, camera.left_cx_px,
+                      camera.left_cy_px)
+    if not (all(math.isfinite(v) for v in (fx, fy, cx, cy)) and fx > 0.0 and fy > 0.0):
+        depth[...] = np.nan
+    if cfg.points_max_depth_m > 0.0:
+        depth[depth > np.float32(cfg.points_max_depth_m)] = np.nan
+    columns = np.arange(width, dtype=np.float32) - np.float32(cx)
+    rows = np.arange(height, dtype=np.float32) - np.float32(cy)
+    np.multiply(columns[np.newaxis, :], depth / np.float32(fx), out=cloud[:, :, 0])
+    np.multiply(rows[:, np.newaxis], depth / np.float32(fy), out=cloud[:, :, 1])
+    cloud.view('<u4')[:, :, 3] = _packed_rgb(result.left_pixels, result.color_order)
+    return cloud
+
+
+def _packed_rgb(pixels: np.ndarray, color_order: str) -> np.ndarray:
+    """``(H, W)`` uint32 ``0x00RRGGBB`` of an ``(H, W)`` or ``(H, W, 3)`` image."""
+    if pixels.dtype == np.uint16:
+        pixels = pixels >> 8
+    if pixels.ndim == 2:
+        red = green = blue = pixels
+    else:
+        red, green, blue = (pixels[:, :, i] for i in ((2, 1, 0) if color_order == 'bgr'
+                                                       else (0, 1, 2)))
+    return ((red.astype(np.uint32) << 16) | (green.astype(np.uint32) << 8)
+            | blue.astype(np.uint32))
 
 
 def _stamp_ns(msg: Any) -> int:
@@ -386,3 +466,27 @@ def depth_message(result: PipelineResult, header: Any | None = None) -> Any:
 def confidence_message(result: PipelineResult, header: Any | None = None) -> Any:
     """The network's confidence (0..1) as ``32FC1``, left header unless given."""
     return float_image_message(result.confidence, result.header if header is None else header)
+
+
+def points_message(result: PipelineResult, header: Any | None = None) -> Any:
+    """The organised ``sensor_msgs/msg/PointCloud2`` (H x W, :func:`point_cloud`) of a result.
+
+    Fields ``x``, ``y``, ``z``, ``rgb`` (FLOAT32, offsets 0, 4, 8, 12), ``point_step`` 16,
+    ``row_step`` 16 W, little-endian, ``is_dense`` False; left header unless given.
+    """
+    from sensor_msgs.msg import PointCloud2, PointField
+
+    cloud = point_cloud(result)
+    msg = PointCloud2()
+    msg.header = result.header if header is None else header
+    msg.height, msg.width = result.height, result.width
+    msg.fields = [
+        PointField(name=name, offset=4 * index, datatype=PointField.FLOAT32, count=1)
+        for index, name in enumerate(POINT_FIELDS)
+    ]
+    msg.is_bigendian = False
+    msg.point_step = 4 * len(POINT_FIELDS)
+    msg.row_step = msg.point_step * result.width
+    msg.data = to_uint8_buffer(cloud)
+    msg.is_dense = False
+    return msg

@@ -27,7 +27,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Generic, TypeVar
 
-from acv_ros.conversions import ConversionError, check_image, stamp_to_ns
+from acv_ros.conversions import ConversionError, ImageLayout, check_input, stamp_to_ns
 
 __all__ = [
     'DROP_REASONS',
@@ -51,6 +51,9 @@ DROP_REASONS: tuple[str, ...] = (
     'short_data',
     'empty_image',
     'bad_message',
+    'bad_format',
+    'undecodable',
+    'bad_calibration',
     'superseded',
     'bad_input',
     'inference_error',
@@ -310,14 +313,20 @@ class StereoSynchronizer:
 
 
 def _pair_problem(left: Any, right: Any) -> tuple[str, str] | None:
-    """``(reason, message)`` for a pair whose images cannot be matched together, or None."""
+    """``(reason, message)`` for a pair whose images cannot be matched together, or None.
+
+    Compressed images are checked as far as their ``format`` goes; their size and decoded
+    encoding are compared by the pipeline once decoded.
+    """
     layouts = []
     for side, msg in (('left', left), ('right', right)):
         try:
-            layouts.append(check_image(msg))
+            layouts.append(check_input(msg))
         except ConversionError as exc:
             return exc.reason, f'{side} image: {exc}'
     left_layout, right_layout = layouts
+    if not (isinstance(left_layout, ImageLayout) and isinstance(right_layout, ImageLayout)):
+        return None
     if (left_layout.width, left_layout.height) != (right_layout.width, right_layout.height):
         return 'size_mismatch', (
             f'left image is {left_layout.width}x{left_layout.height}, '

@@ -11,6 +11,8 @@
     precision: auto                 # auto | fp32 | bf16 | fp16 (fp16: CUDA only)
     threads: 0                      # PyTorch CPU threads; 0 keeps the PyTorch default
     sgbm_fusion: true               # keep SGBM's disparity where the weights' fitted choice says
+    image_transport: raw            # raw | compressed (CompressedImage on <image topic>/compressed)
+    rectify: false                  # true: raw camera images on left|right/image_raw, rectified here
     approximate_sync: false         # false: left and right stamps must be identical
     approximate_sync_tolerance_seconds: 0.0   # with approximate_sync; 0: closest partner
     queue_size: 5                   # images waiting per side for a partner, 1..100
@@ -24,3 +26,5 @@
     confidence_threshold: 0.0       # 0..1; less confident pixels are published as invalid
     publish_confidence: true
     publish_depth: true
+    publish_points: false           # organised PointCloud2 (x y z rgb) on points2
+    points_max_depth: 0.0           # metres; farther points are NaN in points2; 0: no limit

@@ -35,7 +35,7 @@ def test_parameter_table_is_consistent() -> None:
     runtime = {p.name for p in params.PARAMETERS if not p.read_only}
     assert runtime == {
         'max_disparity', 'min_disparity', 'input_scale', 'confidence_threshold',
-        'publish_confidence', 'publish_depth',
+        'publish_confidence', 'publish_depth', 'publish_points', 'points_max_depth',
     }
     for p in params.PARAMETERS:
         assert p.description.endswith('.'), p.name
@@ -131,8 +131,8 @@ def test_launch_file_is_valid_python_with_every_topic_remappable() -> None:
         and any(isinstance(t, ast.Name) and t.id == 'TOPICS' for t in node.targets)
     )
     assert {topic for _, topic, _ in topics} == {
-        'left/image_rect', 'right/image_rect', 'left/camera_info', 'right/camera_info',
-        'disparity', 'depth', 'confidence',
+        'left/image_rect', 'right/image_rect', 'left/image_raw', 'right/image_raw',
+        'left/camera_info', 'right/camera_info', 'disparity', 'depth', 'confidence', 'points2',
     }
     assert "'stereo_node.yaml'" in LAUNCH.read_text()
     compile(LAUNCH.read_text(), str(LAUNCH), 'exec')
@@ -218,12 +218,24 @@ def test_launch_file_runs_against_recording_stubs(
     (node,) = made('Node')
     assert node.kwargs['package'] == 'acv_ros'
     assert node.kwargs['executable'] == 'stereo_node'
-    remapped = {source: target.args[0] for source, target in node.kwargs['remappings']}
-    assert remapped['right/camera_info'] == 'right_camera_info'
-    assert len(remapped) == 7
+    def shown(target: Any) -> str:  # a launch argument's name, and a literal suffix
+        parts = target if isinstance(target, list) else [target]
+        return ''.join(p if isinstance(p, str) else f'${p.args[0]}' for p in parts)
+
+    remapped = {source: shown(target) for source, target in node.kwargs['remappings']}
+    assert remapped['right/camera_info'] == '$right_camera_info'
+    assert remapped['points2'] == '$points'
+    # A compressed topic follows its image argument, as image_transport names it.
+    assert remapped['left/image_rect/compressed'] == '$left_image/compressed'
+    assert remapped['right/image_raw/compressed'] == '$right_image_raw/compressed'
+    assert len(remapped) == 14
+    assert arguments['left_image_raw'] == 'left/image_raw'
+    assert (arguments['image_transport'], arguments['rectify'],
+            arguments['publish_points']) == ('raw', 'false', 'false')
     params_file, overrides = node.kwargs['parameters']
     assert params_file.args == ('params_file',)
-    assert overrides['use_sim_time'].args == ('use_sim_time',)
+    for name in ('use_sim_time', 'image_transport', 'rectify', 'publish_points'):
+        assert overrides[name].args == (name,)
     (description,) = made('LaunchDescription')
     assert node in description.args[0]
     profiles = {r.args[0]: r.args[1] for r in made('SetEnvironmentVariable')}
