@@ -41,6 +41,7 @@ setup(
             'ros-std-msgs',
             'ros-rcl-interfaces',
             'ros-diagnostic-msgs',
+            'ros-rosgraph-msgs',
             'ros-rmw-fastrtps-cpp',
         ],
         'test': ['pytest', 'pytest-timeout', 'ruff', 'mypy'],

@@ -36,11 +36,13 @@ from rosbags.typesys import Stores, get_typestore
 from rosbags.typesys.store import Typestore
 
 from acv_core.errors import AcvError
+from acv_ros.params import image_topic
 
 if TYPE_CHECKING:
     from typing import Self
 
 __all__ = [
+    'IMAGE_TYPES',
     'MESSAGE_TYPES',
     'STORAGES',
     'TYPESTORE',
@@ -66,9 +68,13 @@ STORAGES: dict[str, StoragePlugin] = {'mcap': StoragePlugin.MCAP, 'sqlite3': Sto
 #: The message types the stereo tools decode or write.
 MESSAGE_TYPES = (
     'sensor_msgs/msg/Image',
+    'sensor_msgs/msg/CompressedImage',
     'sensor_msgs/msg/CameraInfo',
+    'sensor_msgs/msg/PointCloud2',
     'stereo_msgs/msg/DisparityImage',
 )
+#: The types an input image topic may have (raw, or image_transport's compressed).
+IMAGE_TYPES = ('sensor_msgs/msg/Image', 'sensor_msgs/msg/CompressedImage')
 
 #: rosbag2 format version written (the newest that rosbags writes, read by Jazzy and later).
 BAG_VERSION: Literal[9] = 9
@@ -90,15 +96,30 @@ class TopicNames:
     right_info: str = '/right/camera_info'
 
     @classmethod
-    def from_args(cls, args: argparse.Namespace) -> TopicNames:
-        return cls(args.left_topic, args.right_topic, args.left_info_topic, args.right_info_topic)
+    def for_inputs(cls, *, rectify: bool = False, compressed: bool = False) -> TopicNames:
+        """The node's default names (``/left/image_raw/compressed`` with both set)."""
+        transport = 'compressed' if compressed else 'raw'
+        left, right = (f'/{image_topic(side, rectify=rectify, transport=transport)}'
+                       for side in ('left', 'right'))
+        return cls(left, right)
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace, *, images: tuple[str, str] | None = None
+                  ) -> TopicNames:
+        """The topics given on the command line; image topics not given are ``images``."""
+        left, right = images if images is not None else (cls.left, cls.right)
+        return cls(args.left_topic or left, args.right_topic or right, args.left_info_topic,
+                   args.right_info_topic)
 
     def as_tuple(self) -> tuple[str, str, str, str]:
         return (self.left, self.right, self.left_info, self.right_info)
 
 
-def add_topic_arguments(parser: argparse.ArgumentParser) -> None:
-    """``--left-topic``, ``--right-topic``, ``--left-info-topic``, ``--right-info-topic``."""
+def add_topic_arguments(parser: argparse.ArgumentParser, *, image_default: str = '') -> None:
+    """``--left-topic``, ``--right-topic``, ``--left-info-topic``, ``--right-info-topic``.
+
+    The image topics default to None (the command chooses; ``image_default`` says how).
+    """
     defaults = TopicNames()
     group = parser.add_argument_group('topics')
     for option, value in (
@@ -107,7 +128,10 @@ def add_topic_arguments(parser: argparse.ArgumentParser) -> None:
         ('--left-info-topic', defaults.left_info),
         ('--right-info-topic', defaults.right_info),
     ):
-        group.add_argument(option, default=value, metavar='TOPIC', help=f'({value})')
+        image = option in ('--left-topic', '--right-topic')
+        shown = f'{value}{image_default}' if image else value
+        group.add_argument(option, default=None if image else value, metavar='TOPIC',
+                           help=f'({shown})')
 
 
 def default_typestore() -> Typestore:

@@ -3,7 +3,11 @@
 The recording is read in log-time order and fed to the same
 :class:`~acv_ros.sync.StereoSynchronizer` and :class:`~acv_ros.pipeline.StereoPipeline` as
 ``stereo_node`` uses, with the node's parameter defaults; the results are built by the
-node's message builders and stored as their serialized CDR. What differs from the live node
+node's message builders and stored as their serialized CDR. Each input image topic may hold
+``sensor_msgs/Image`` or JPEG / PNG ``sensor_msgs/CompressedImage`` (told apart by its type;
+one side raw and the other compressed works too); ``--rectify`` takes raw camera images and
+rectifies them from their camera_info, as the node's ``rectify`` parameter does; ``--points``
+also writes the node's ``points2`` cloud. What differs from the live node
 is only that no pair is ever dropped for being late: every pair is processed, so a run is
 deterministic and does not depend on the machine's speed.
 
@@ -30,6 +34,7 @@ from typing import Any
 from acv_core.cli import EXIT_INTERRUPTED
 from acv_ros import params as node_params
 from acv_ros.bag_io import (
+    IMAGE_TYPES,
     STORAGES,
     BagError,
     BagMessage,
@@ -46,6 +51,7 @@ from acv_ros.pipeline import (
     confidence_message,
     depth_message,
     disparity_message,
+    points_message,
 )
 from acv_ros.sync import StereoFrame, StereoSynchronizer
 
@@ -54,6 +60,7 @@ __all__ = [
     'ProcessSummary',
     'build_pipeline',
     'configure_parser',
+    'input_topics',
     'process_bag',
     'run',
 ]
@@ -61,6 +68,7 @@ __all__ = [
 IMAGE_TYPE = 'sensor_msgs/msg/Image'
 INFO_TYPE = 'sensor_msgs/msg/CameraInfo'
 DISPARITY_TYPE = 'stereo_msgs/msg/DisparityImage'
+POINTS_TYPE = 'sensor_msgs/msg/PointCloud2'
 #: The QoS recorded for the outputs: the node's publishers (reliable, keep last 1).
 OUTPUT_QOS = qos_profile(reliable=True, depth=1)
 
@@ -72,6 +80,10 @@ class OutputTopics:
     disparity: str = '/disparity'
     confidence: str | None = None
     depth: str | None = None
+    points: str | None = None
+
+    def as_tuple(self) -> tuple[str | None, ...]:
+        return (self.disparity, self.confidence, self.depth, self.points)
 
 
 @dataclass
@@ -190,15 +202,31 @@ def _stop_on_signals(stop: _StopRequest) -> Iterator[None]:
 
 def _check_types(bag: BagReader, topics: TopicNames) -> None:
     have = bag.topics
+    images = ' or '.join(IMAGE_TYPES)
     expected = {
-        topics.left: IMAGE_TYPE,
-        topics.right: IMAGE_TYPE,
-        topics.left_info: INFO_TYPE,
-        topics.right_info: INFO_TYPE,
+        topics.left: (IMAGE_TYPES, images),
+        topics.right: (IMAGE_TYPES, images),
+        topics.left_info: ((INFO_TYPE,), INFO_TYPE),
+        topics.right_info: ((INFO_TYPE,), INFO_TYPE),
     }
-    wrong = [f'{t} is {have[t]}, expected {m}' for t, m in expected.items() if have[t] != m]
+    wrong = [f'{t} is {have[t]}, expected {shown}' for t, (types, shown) in expected.items()
+             if have[t] not in types]
     if wrong:
         raise BagError(f'{bag.path}: {"; ".join(wrong)}')
+
+
+def input_topics(bag: BagReader, args: argparse.Namespace) -> TopicNames:
+    """The command line's input topics; an image topic not given is the node's default for
+    ``--rectify`` (``/left/image_rect`` or ``/left/image_raw``), or its ``/compressed`` twin
+    when only that one is in the bag."""
+    raw = TopicNames.for_inputs(rectify=args.rectify)
+    compressed = TopicNames.for_inputs(rectify=args.rectify, compressed=True)
+    have = bag.topics
+    images = tuple(
+        twin if base not in have and twin in have else base
+        for base, twin in ((raw.left, compressed.left), (raw.right, compressed.right))
+    )
+    return TopicNames.from_args(args, images=(images[0], images[1]))
 
 
 def _check_paths(in_path: Path, out_path: Path) -> None:
@@ -236,14 +264,14 @@ class _Processor:
         return list(self.bag.topics) if self.copy_inputs else list(self.topics.as_tuple())
 
     def declare(self) -> None:
-        produced = [t for t in (self.outputs.disparity, self.outputs.confidence,
-                                self.outputs.depth) if t is not None]
+        produced = [t for t in self.outputs.as_tuple() if t is not None]
         if self.copy_inputs:
             clash = [t for t in produced if t in self.bag.topics]
             if clash:
                 raise BagError(
                     f'{self.bag.path} already has {", ".join(clash)}; with --copy-inputs '
-                    'choose other output topics (--disparity-topic, --confidence, --depth)'
+                    'choose other output topics (--disparity-topic, --confidence, --depth, '
+                    '--points)'
                 )
             for topic, msgtype in self.bag.topics.items():
                 self.writer.add_topic(topic, msgtype, qos=self.bag.offered_qos(topic))
@@ -251,6 +279,8 @@ class _Processor:
         for extra in (self.outputs.confidence, self.outputs.depth):
             if extra is not None:
                 self.writer.add_topic(extra, IMAGE_TYPE, qos=[OUTPUT_QOS])
+        if self.outputs.points is not None:
+            self.writer.add_topic(self.outputs.points, POINTS_TYPE, qos=[OUTPUT_QOS])
 
     def feed(self, message: BagMessage) -> bool:
         """Handle one input message; True when it was a left image (progress)."""
@@ -307,6 +337,8 @@ class _Processor:
             self._write(self.outputs.confidence, log_time_ns, confidence_message(result, header))
         if self.outputs.depth is not None:
             self._write(self.outputs.depth, log_time_ns, depth_message(result, header))
+        if self.outputs.points is not None:
+            self._write(self.outputs.points, log_time_ns, points_message(result, header))
         self.summary.processed += 1
         self.summary.inference_ms_total += result.inference_ms
         self.summary.disparity_ranges[
@@ -422,7 +454,8 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     defaults = node_params.defaults()
     parser.add_argument('input', type=Path, help='rosbag2 directory, .mcap or .db3 file')
     parser.add_argument('output', type=Path, help='rosbag2 directory to create')
-    add_topic_arguments(parser)
+    add_topic_arguments(parser, image_default=' or /compressed as in the bag; image_raw with '
+                        '--rectify')
     model = parser.add_argument_group('network (stereo_node parameters of the same name)')
     model.add_argument('--model', choices=node_params.spec('model').choices,
                        default=defaults['model'])
@@ -445,6 +478,9 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     model.add_argument('--no-sgbm-fusion', action='store_true',
                        help="the network alone (sgbm_fusion: false): without the choice of "
                             "SGBM's disparity the weights may hold")
+    model.add_argument('--rectify', action='store_true',
+                       help='the images are raw camera images: rectify them from their '
+                            'camera_info first (rectify: true)')
     sync = parser.add_argument_group('synchronisation (as stereo_node)')
     sync.add_argument('--approximate-sync', action='store_true',
                       default=defaults['approximate_sync'])
@@ -459,6 +495,12 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
                      help='also write the confidence map (on /confidence by default)')
     out.add_argument('--depth', nargs='?', const='/depth', metavar='TOPIC',
                      help='also write depth in metres (on /depth by default)')
+    out.add_argument('--points', nargs='?', const='/points2', metavar='TOPIC',
+                     help='also write the point cloud, sensor_msgs/PointCloud2 (on /points2 '
+                          'by default)')
+    out.add_argument('--points-max-depth', type=float, metavar='METRES',
+                     default=defaults['points_max_depth'],
+                     help='points farther than this are NaN (points_max_depth; 0: no limit)')
     out.add_argument('--copy-inputs', action='store_true',
                      help='copy every topic of the input (ground truth included) into the output')
     out.add_argument('--overwrite', action='store_true', help='replace an existing output bag')
@@ -475,6 +517,8 @@ def parameter_values(args: argparse.Namespace) -> dict[str, Any]:
         precision=args.precision,
         threads=args.threads,
         sgbm_fusion=not args.no_sgbm_fusion,
+        rectify=args.rectify,
+        points_max_depth=args.points_max_depth,
         max_disparity=args.max_disparity,
         min_disparity=args.min_disparity,
         input_scale=args.input_scale,
@@ -494,15 +538,15 @@ def run(args: argparse.Namespace) -> int:
     # Fail on the bag (missing topics, existing output) before loading a network.
     _check_paths(args.input, args.output)
     with BagReader(args.input) as bag:
-        topics = TopicNames.from_args(args)
+        topics = input_topics(bag, args)
         bag.require_topics(topics.as_tuple())
         _check_types(bag, topics)
     if args.output.exists() and not args.overwrite:
         raise BagError(f'{args.output}: exists already; pass --overwrite to replace it')
     if not args.output.parent.is_dir():
         raise BagError(f'{args.output}: parent directory {args.output.parent} does not exist')
-    outputs = OutputTopics(args.disparity_topic, args.confidence, args.depth)
-    for topic in (outputs.disparity, outputs.confidence, outputs.depth):
+    outputs = OutputTopics(args.disparity_topic, args.confidence, args.depth, args.points)
+    for topic in outputs.as_tuple():
         if topic is not None and not topic.startswith('/'):
             raise BagError(f'output topic {topic!r} must be absolute (start with /)')
 

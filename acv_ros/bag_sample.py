@@ -12,6 +12,11 @@ The images are rendered with pixel disparity ``d_img = x_L - x_R``; in the recti
 the disparity is ``d = d_img - (cx_L - cx_R) = d_img + CX_SHIFT_PX``, and that is what
 ``/gt/disparity`` holds, so that ``Z = f t / d`` is the true depth. Everything is fixed by
 ``--seed``.
+
+``--compressed jpeg|png`` writes the images as ``sensor_msgs/CompressedImage`` on
+``/left/image_rect/compressed`` and ``/right/image_rect/compressed``, encoded as
+image_transport's compressed publisher does (:func:`acv_ros.conversions.compress_image`); the
+ground truth stays lossless.
 """
 
 from __future__ import annotations
@@ -28,13 +33,14 @@ import numpy as np
 from acv_core.errors import InputError
 from acv_core.synthetic import VALIDATION_SEED_BASE, SceneConfig, generate_pair
 from acv_ros.bag_io import STORAGES, BagError, BagWriter, TopicNames, add_topic_arguments
-from acv_ros.conversions import float_image_fields
+from acv_ros.conversions import COMPRESSIONS, compress_image, float_image_fields
 
 __all__ = [
     'CX_SHIFT_PX',
     'SAMPLE_ENCODINGS',
     'SampleCamera',
     'camera_info_message',
+    'compressed_image_message',
     'configure_parser',
     'disparity_image_message',
     'image_message',
@@ -134,6 +140,14 @@ def image_message(ts: Any, pixels: np.ndarray, encoding: str, stamp_ns: int,
     )
 
 
+def compressed_image_message(ts: Any, pixels: np.ndarray, encoding: str, stamp_ns: int,
+                             frame_id: str, *, compression: str) -> Any:
+    """A rosbags ``sensor_msgs/msg/CompressedImage`` of ``pixels``, as image_transport writes."""
+    fmt, data = compress_image(pixels, encoding, compression)
+    return ts.types['sensor_msgs/msg/CompressedImage'](
+        header=_header(ts, stamp_ns, frame_id), format=fmt, data=data)
+
+
 def camera_info_message(ts: Any, camera: SampleCamera, side: str, stamp_ns: int) -> Any:
     """A rosbags ``sensor_msgs/msg/CameraInfo`` of one view of a rectified pair."""
     p = camera.projection(side)
@@ -223,8 +237,13 @@ def write_sample(
     topics: TopicNames | None = None,
     overwrite: bool = False,
     progress: bool = False,
+    compression: str | None = None,
 ) -> SampleCamera:
-    """Write a sample bag; returns its calibration. ``max_disparity_px`` defaults to width/5."""
+    """Write a sample bag; returns its calibration. ``max_disparity_px`` defaults to width/5.
+
+    ``compression`` (``'jpeg'`` or ``'png'``) stores the images as CompressedImage, by default
+    on ``/left/image_rect/compressed`` and ``/right/image_rect/compressed``.
+    """
     if not 1 <= pairs <= SEEDS_PER_SAMPLE:
         raise BagError(f'--pairs must be between 1 and {SEEDS_PER_SAMPLE}, got {pairs}')
     if seed < 0:
@@ -233,11 +252,22 @@ def write_sample(
         raise BagError(f'--rate must be > 0, got {rate_hz}')
     if encoding not in SAMPLE_ENCODINGS:
         _encode(np.zeros((1, 1, 3), np.uint8), encoding)
+    if compression is not None and compression not in COMPRESSIONS:
+        raise BagError(f'--compressed must be one of {", ".join(COMPRESSIONS)}, got '
+                       f'{compression!r}')
     width, height = size
     max_disp = float(max_disparity_px) if max_disparity_px is not None else round(width / 5.0)
     if not 1.0 <= max_disp < width:
         raise BagError(f'--max-disparity must be in [1, width), got {max_disp:g}')
-    names = topics or TopicNames()
+    names = topics or TopicNames.for_inputs(compressed=compression is not None)
+    image_type = 'sensor_msgs/msg/Image' if compression is None else (
+        'sensor_msgs/msg/CompressedImage')
+
+    def image(pixels: np.ndarray, stamp: int, frame_id: str) -> Any:
+        if compression is None:
+            return image_message(ts, pixels, encoding, stamp, frame_id)
+        return compressed_image_message(ts, pixels, encoding, stamp, frame_id,
+                                        compression=compression)
     camera = SampleCamera.for_size(width, height)
     config = SceneConfig.validation()
     period_ns = round(1e9 / rate_hz)
@@ -245,8 +275,8 @@ def write_sample(
         ts = writer.typestore
         writer.add_topic(names.left_info, 'sensor_msgs/msg/CameraInfo')
         writer.add_topic(names.right_info, 'sensor_msgs/msg/CameraInfo')
-        writer.add_topic(names.left, 'sensor_msgs/msg/Image')
-        writer.add_topic(names.right, 'sensor_msgs/msg/Image')
+        writer.add_topic(names.left, image_type)
+        writer.add_topic(names.right, image_type)
         writer.add_topic(GT_TOPIC, 'stereo_msgs/msg/DisparityImage')
         writer.add_topic(NOC_TOPIC, 'sensor_msgs/msg/Image')
         frames = range(pairs)
@@ -267,10 +297,9 @@ def write_sample(
                 'left_info': (names.left_info, camera_info_message(ts, camera, 'left', stamp)),
                 'right_info': (names.right_info,
                                camera_info_message(ts, camera, 'right', stamp)),
-                'left': (names.left, image_message(ts, _encode(scene.left, encoding), encoding,
-                                                   stamp, LEFT_FRAME)),
-                'right': (names.right, image_message(ts, _encode(scene.right, encoding),
-                                                     encoding, stamp, RIGHT_FRAME)),
+                'left': (names.left, image(_encode(scene.left, encoding), stamp, LEFT_FRAME)),
+                'right': (names.right, image(_encode(scene.right, encoding), stamp,
+                                             RIGHT_FRAME)),
                 'gt': (GT_TOPIC, disparity_image_message(
                     ts, gt, camera, stamp, max_disparity=max_disp - camera.cx_offset_px)),
                 'noc': (NOC_TOPIC, image_message(ts, noc, 'mono8', stamp, LEFT_FRAME)),
@@ -286,17 +315,21 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--size', default='320x192', metavar='WxH',
                         help='image size (320x192)')
     parser.add_argument('--encoding', choices=SAMPLE_ENCODINGS, default='rgb8')
+    parser.add_argument('--compressed', choices=COMPRESSIONS, metavar='jpeg|png',
+                        help='write the images as sensor_msgs/CompressedImage (on '
+                             '.../image_rect/compressed by default), as image_transport does')
     parser.add_argument('--storage', choices=tuple(STORAGES), default='mcap')
     parser.add_argument('--seed', type=int, default=0, help='fixes every scene (0)')
     parser.add_argument('--max-disparity', type=float, metavar='PX',
                         help='largest image disparity of the scenes (default width/5)')
     parser.add_argument('--rate', type=float, default=10.0, metavar='HZ',
                         help='frame rate of the stamps (10)')
-    add_topic_arguments(parser)
+    add_topic_arguments(parser, image_default=', or .../compressed with --compressed')
     parser.add_argument('--overwrite', action='store_true', help='replace an existing bag')
 
 
 def run(args: argparse.Namespace) -> int:
+    defaults = TopicNames.for_inputs(compressed=args.compressed is not None)
     camera = write_sample(
         args.out,
         pairs=args.pairs,
@@ -306,13 +339,15 @@ def run(args: argparse.Namespace) -> int:
         seed=args.seed,
         max_disparity_px=args.max_disparity,
         rate_hz=args.rate,
-        topics=TopicNames.from_args(args),
+        topics=TopicNames.from_args(args, images=(defaults.left, defaults.right)),
         overwrite=args.overwrite,
         progress=True,
+        compression=args.compressed,
     )
     print(
         f'acv-bag sample: wrote {args.pairs} {camera.width}x{camera.height} {args.encoding} '
-        f'pairs to {args.out} (f = {camera.focal_px:g} px, baseline = {camera.baseline_m:g} m, '
+        f'{args.compressed.upper() + " " if args.compressed else ""}pairs to {args.out} '
+        f'(f = {camera.focal_px:g} px, baseline = {camera.baseline_m:g} m, '
         f'cx_L - cx_R = {camera.cx_offset_px:g} px)',
         file=sys.stderr,
     )
