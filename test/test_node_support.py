@@ -17,6 +17,7 @@ from pathlib import Path
 from types import SimpleNamespace
 from typing import Any
 
+import cv2
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
@@ -113,6 +114,89 @@ def ros_infos(width: int, height: int, ns: int = 0, **kwargs: Any) -> tuple[Any,
         msg.p = [float(v) for v in src.p]
         out.append(msg)
     return out[0], out[1]
+
+
+# --- raw camera images: a known calibration, and images distorted through it ---------------
+
+#: Distortion coefficients of the raw test cameras, per ROS distortion model.
+DISTORTIONS = {
+    'plumb_bob': (-0.15, 0.05, 0.002, -0.001, 0.0),
+    'rational_polynomial': (-0.1, 0.02, 0.001, 0.001, 0.0, 0.05, 0.01, 0.0),
+    'equidistant': (-0.05, 0.01, 0.0, 0.0),
+}
+
+
+def raw_infos(
+    width: int, height: int, *, model: str = 'plumb_bob', fx: float = FX,
+    baseline_m: float = BASELINE_M, cx_left: float = CX_LEFT, cx_right: float = CX_RIGHT,
+    cy: float = CY,
+) -> tuple[SimpleNamespace, SimpleNamespace]:
+    """CameraInfo-likes of a raw stereo camera: each view rotated and distorted (``model``),
+    with intrinsics K other than its rectified P; the P matrices are those of
+    :func:`plain_infos`."""
+    rotations = {'left': (0.6, -0.8, 0.3), 'right': (-0.5, 0.7, -0.2)}  # degrees
+    intrinsics = {'left': (1.04, 1.03, 3.0, -2.0), 'right': (1.02, 1.05, -2.0, 1.5)}
+    out = []
+    for side, cx, tx in (('left', cx_left, 0.0), ('right', cx_right, -fx * baseline_m)):
+        r = cv2.Rodrigues(np.radians(rotations[side]))[0]
+        sx, sy, dx, dy = intrinsics[side]
+        k = np.array([fx * sx, 0.0, cx + dx, 0.0, fx * sy, cy + dy, 0.0, 0.0, 1.0])
+        out.append(SimpleNamespace(
+            header=header(0, f'{side}_optical'), width=width, height=height,
+            distortion_model=model, d=np.array(DISTORTIONS[model]), k=k, r=r.reshape(-1),
+            p=np.array(projection(cx, tx, fx=fx, cy=cy)), binning_x=0, binning_y=0,
+        ))
+    return out[0], out[1]
+
+
+def distort(rectified: np.ndarray, info: Any) -> np.ndarray:
+    """The raw camera image whose rectification through ``info`` is ``rectified``.
+
+    Each raw pixel takes the rectified pixel it maps to (``cv2.undistortPoints`` with ``R`` and
+    ``P``: the inverse of the rectification maps), so rectifying gives ``rectified`` back up to
+    interpolation and the border.
+    """
+    height, width = rectified.shape[:2]
+    k, r = np.reshape(info.k, (3, 3)), np.reshape(info.r, (3, 3))
+    p = np.reshape(info.p, (3, 4))[:, :3]
+    u, v = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
+    raw = np.stack([u, v], axis=-1).reshape(-1, 1, 2)
+    undistort = cv2.fisheye.undistortPoints if info.distortion_model == 'equidistant' else (
+        cv2.undistortPoints)
+    where = undistort(raw, k, np.asarray(info.d), R=r, P=p).reshape(height, width, 2)
+    where = where.astype(np.float32)
+    return cv2.remap(rectified, where[..., 0], where[..., 1], cv2.INTER_LINEAR,
+                     borderMode=cv2.BORDER_REFLECT)
+
+
+def ros_info(plain: Any, ns: int) -> Any:
+    """An rclpy ``CameraInfo`` with every field of a CameraInfo-like ``plain``."""
+    from sensor_msgs.msg import CameraInfo
+
+    msg = CameraInfo()
+    msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(ns, 1_000_000_000)
+    msg.header.frame_id = plain.header.frame_id
+    msg.width, msg.height = plain.width, plain.height
+    msg.distortion_model = plain.distortion_model
+    msg.d = [float(v) for v in plain.d]
+    for name in ('k', 'r', 'p'):
+        setattr(msg, name, [float(v) for v in getattr(plain, name)])
+    return msg
+
+
+def ros_compressed(pixels: np.ndarray, encoding: str, compression: str, ns: int,
+                   frame_id: str = 'left_optical') -> Any:
+    """An rclpy ``sensor_msgs/msg/CompressedImage`` as image_transport would publish it."""
+    from sensor_msgs.msg import CompressedImage
+
+    from acv_ros.conversions import compress_image, to_uint8_buffer
+
+    fmt, data = compress_image(pixels, encoding, compression)
+    msg = CompressedImage(format=fmt)
+    msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(ns, 1_000_000_000)
+    msg.header.frame_id = frame_id
+    msg.data = to_uint8_buffer(data)
+    return msg
 
 
 def textured_pair(
