@@ -185,7 +185,7 @@ def test_identity_calibration_leaves_rectified_images_unchanged() -> None:
 
 
 def test_16_bit_and_mono_images_keep_their_type() -> None:
-    left, right = smooth_pair()
+    left, _ = smooth_pair()
     infos = raw_infos(RAW_W, RAW_H)
     mono16 = left[:, :, 0].astype(np.uint16) * 257
     out_left, _ = Rectifier().rectify(mono16, mono16, *infos)

@@ -293,13 +293,13 @@ def test_bare_formats_of_older_publishers(fmt: str, pixels: np.ndarray, encoding
 
 
 def test_declared_mono_of_a_colour_image_and_colour_of_a_grey_one() -> None:
-    ok, colour = cv2.imencode('.png', SMOOTH)
+    _, colour = cv2.imencode('.png', SMOOTH)
     # No 'compressed bgr' in the format: the stored channels are read as RGB.
     out = image_to_array(compressed('mono8; png compressed ', colour))
     np.testing.assert_array_equal(out.pixels, cv2.cvtColor(SMOOTH, cv2.COLOR_RGB2GRAY))
     out = image_to_array(compressed('mono8; png compressed bgr8', colour))
     np.testing.assert_array_equal(out.pixels, cv2.cvtColor(SMOOTH, cv2.COLOR_BGR2GRAY))
-    ok, grey = cv2.imencode('.png', SMOOTH[:, :, 1])
+    _, grey = cv2.imencode('.png', SMOOTH[:, :, 1])
     out = image_to_array(compressed('rgb8; png compressed bgr8', grey))
     assert out.pixels.shape == SMOOTH.shape
     np.testing.assert_array_equal(out.pixels[:, :, 2], SMOOTH[:, :, 1])

@@ -55,6 +55,15 @@ def plain_image(
     )
 
 
+def plain_compressed(pixels: np.ndarray, encoding: str, compression: str, ns: int = 0,
+                     ) -> SimpleNamespace:
+    """A duck-typed CompressedImage (like a rosbags dataclass), as image_transport writes it."""
+    from acv_ros.conversions import compress_image
+
+    fmt, data = compress_image(pixels, encoding, compression)
+    return SimpleNamespace(header=header(ns), format=fmt, data=data)
+
+
 def projection(cx: float, tx: float, *, fx: float = FX, cy: float = CY) -> list[float]:
     return [fx, 0.0, cx, tx, 0.0, fx, cy, 0.0, 0.0, 0.0, 1.0, 0.0]
 
