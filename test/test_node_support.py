@@ -382,10 +382,13 @@ class DdsPeer:
     """The test side of a stereo node: input publishers, output subscribers, parameter clients.
 
     ``namespace`` is the node's namespace and ``node_name`` its name; ``extra_nodes`` are
-    spun by the same background executor (a StereoNode in this process).
+    spun by the same background executor (a StereoNode in this process). ``image_topics``
+    are the node's two image inputs (CompressedImage where they end in ``/compressed``,
+    written with ``compression`` by :meth:`publish_pair`); ``calibration``, when set, is the
+    pair of CameraInfo-likes :meth:`publish_pair` publishes.
     """
 
-    OUTPUTS = ('disparity', 'depth', 'confidence')
+    OUTPUTS = ('disparity', 'depth', 'confidence', 'points2')
 
     def __init__(
         self,
@@ -394,6 +397,8 @@ class DdsPeer:
         node_name: str = 'stereo_node',
         *,
         extra_nodes: tuple[Any, ...] = (),
+        image_topics: tuple[str, str] = ('left/image_rect', 'right/image_rect'),
+        compression: str = 'jpeg',
     ) -> None:
         import threading
 
@@ -402,7 +407,7 @@ class DdsPeer:
         from rcl_interfaces.srv import GetParameters, SetParameters
         from rclpy.executors import SingleThreadedExecutor
         from rclpy.qos import qos_profile_sensor_data
-        from sensor_msgs.msg import CameraInfo, Image
+        from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
         from stereo_msgs.msg import DisparityImage
 
         self.namespace = namespace
@@ -416,16 +421,21 @@ class DdsPeer:
             topic: [] for topic in (*self.OUTPUTS, 'diagnostics')
         }
         self.published_stamps: list[int] = []
+        self.image_topics = image_topics
+        self.compression = compression
+        self.calibration: tuple[Any, Any] | None = None
+        image_kind = CompressedImage if image_topics[0].endswith('/compressed') else Image
         self.pubs = {
             topic: self.node.create_publisher(
                 kind, f'{namespace}/{topic}', qos_profile_sensor_data
             )
             for topic, kind in (
-                ('left/image_rect', Image), ('right/image_rect', Image),
+                (image_topics[0], image_kind), (image_topics[1], image_kind),
                 ('left/camera_info', CameraInfo), ('right/camera_info', CameraInfo),
             )
         }
-        for topic, kind in zip(self.OUTPUTS, (DisparityImage, Image, Image), strict=True):
+        for topic, kind in zip(self.OUTPUTS, (DisparityImage, Image, Image, PointCloud2),
+                               strict=True):
             self.node.create_subscription(kind, f'{namespace}/{topic}', self._keep(topic), 10)
         self.node.create_subscription(
             DiagnosticArray, '/diagnostics', self._keep('diagnostics'), 10
@@ -486,11 +496,22 @@ class DdsPeer:
         height, width = left.shape[:2]
         self.published_stamps.append(ns)
         if infos:
-            left_info, right_info = ros_infos(width, height, ns)
+            if self.calibration is None:
+                left_info, right_info = ros_infos(width, height, ns)
+            else:
+                left_info, right_info = (ros_info(info, ns) for info in self.calibration)
             self.pubs['left/camera_info'].publish(left_info)
             self.pubs['right/camera_info'].publish(right_info)
-        self.pubs['left/image_rect'].publish(ros_image(left, encoding, ns, 'cam_left_optical'))
-        self.pubs['right/image_rect'].publish(ros_image(right, encoding, ns, 'cam_right_optical'))
+        left_topic, right_topic = self.image_topics
+        self.pubs[left_topic].publish(self.image_message(left, encoding, ns, 'cam_left_optical'))
+        self.pubs[right_topic].publish(
+            self.image_message(right, encoding, ns, 'cam_right_optical'))
+
+    def image_message(self, pixels: np.ndarray, encoding: str, ns: int, frame_id: str) -> Any:
+        """An Image, or a CompressedImage when the node takes those."""
+        if self.image_topics[0].endswith('/compressed'):
+            return ros_compressed(pixels, encoding, self.compression, ns, frame_id)
+        return ros_image(pixels, encoding, ns, frame_id)
 
     def publish_until(
         self, predicate: Callable[[], Any], publish: Callable[[int], None],

@@ -68,13 +68,45 @@ class ImageSpec:
 
 
 @dataclass(frozen=True)
+class CompressedSpec:
+    """The fields of a ``sensor_msgs/CompressedImage``, whatever they say (valid or not)."""
+
+    format: str
+    data: bytes
+    frame_id: str = 'cam_left_optical'
+
+    @classmethod
+    def of(cls, pixels: np.ndarray, encoding: str, compression: str,
+           **changes: Any) -> CompressedSpec:
+        """As image_transport compresses ``pixels``, then ``changes`` applied."""
+        from acv_ros.conversions import compress_image
+
+        fmt, data = compress_image(pixels, encoding, compression)
+        fields: dict[str, Any] = {'format': fmt, 'data': data.tobytes()}
+        fields.update(changes)
+        return cls(**fields)
+
+
+@dataclass(frozen=True)
 class InfoSpec:
-    """The fields of a ``sensor_msgs/CameraInfo`` that the pipeline reads."""
+    """The fields of a ``sensor_msgs/CameraInfo`` that the pipeline reads (``k`` None: the
+    left 3x3 of ``p``; the defaults describe a camera without distortion)."""
 
     width: int
     height: int
     p: tuple[float, ...]
     frame_id: str = 'cam_left_optical'
+    distortion_model: str = 'plumb_bob'
+    d: tuple[float, ...] = (0.0,) * 5
+    k: tuple[float, ...] | None = None
+    r: tuple[float, ...] = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
+
+    @property
+    def k_values(self) -> tuple[float, ...]:
+        if self.k is not None:
+            return self.k
+        p = self.p
+        return (p[0], p[1], p[2], p[4], p[5], p[6], p[8], p[9], p[10]) if len(p) == 12 else ()
 
 
 def good_infos(width: int, height: int, *, baseline_m: float = BASELINE_M,
@@ -102,6 +134,23 @@ def rclpy_image(spec: ImageSpec, stamp_ns: int) -> Any:
     return msg
 
 
+def rclpy_compressed(spec: CompressedSpec, stamp_ns: int) -> Any:
+    from sensor_msgs.msg import CompressedImage
+
+    msg = CompressedImage(format=spec.format)
+    msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(int(stamp_ns), NS)
+    msg.header.frame_id = spec.frame_id
+    buffer = array.array('B')
+    buffer.frombytes(spec.data)
+    msg.data = buffer
+    return msg
+
+
+def rclpy_input(spec: ImageSpec | CompressedSpec, stamp_ns: int) -> Any:
+    return rclpy_compressed(spec, stamp_ns) if isinstance(spec, CompressedSpec) else (
+        rclpy_image(spec, stamp_ns))
+
+
 def rclpy_info(spec: InfoSpec, stamp_ns: int) -> Any:
     from sensor_msgs.msg import CameraInfo
 
@@ -109,7 +158,11 @@ def rclpy_info(spec: InfoSpec, stamp_ns: int) -> Any:
     msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(int(stamp_ns), NS)
     msg.header.frame_id = spec.frame_id
     msg.width, msg.height = spec.width, spec.height
-    msg.p = [float(v) for v in spec.p]
+    msg.distortion_model = spec.distortion_model
+    msg.d = [float(v) for v in spec.d]
+    for name, values in (('k', spec.k_values), ('r', spec.r), ('p', spec.p)):
+        if len(values) == {'k': 9, 'r': 9, 'p': 12}[name]:  # rclpy refuses other lengths
+            setattr(msg, name, [float(v) for v in values])
     return msg
 
 
@@ -129,15 +182,25 @@ def rosbags_image(ts: Any, spec: ImageSpec, stamp_ns: int) -> Any:
     )
 
 
+def rosbags_compressed(ts: Any, spec: CompressedSpec, stamp_ns: int) -> Any:
+    return ts.types['sensor_msgs/msg/CompressedImage'](
+        header=_rosbags_header(ts, stamp_ns, spec.frame_id), format=spec.format,
+        data=np.frombuffer(spec.data, dtype=np.uint8).copy(),
+    )
+
+
 def rosbags_info(ts: Any, spec: InfoSpec, stamp_ns: int) -> Any:
     roi = ts.types['sensor_msgs/msg/RegionOfInterest'](
         x_offset=0, y_offset=0, height=0, width=0, do_rectify=False)
-    p = np.array(spec.p, dtype=np.float64)
+    def fixed(values: tuple[float, ...], size: int) -> np.ndarray:
+        # A fixed-size CDR array: what rclpy refuses is sent as zeros by both paths.
+        return np.array(values if len(values) == size else (0.0,) * size, dtype=np.float64)
+
     return ts.types['sensor_msgs/msg/CameraInfo'](
         header=_rosbags_header(ts, stamp_ns, spec.frame_id), height=spec.height,
-        width=spec.width, distortion_model='plumb_bob', d=np.zeros(5),
-        k=np.array([p[0], 0.0, p[2], 0.0, p[5], p[6], 0.0, 0.0, 1.0]),
-        r=np.eye(3).reshape(-1), p=p, binning_x=0, binning_y=0, roi=roi,
+        width=spec.width, distortion_model=spec.distortion_model,
+        d=np.array(spec.d, dtype=np.float64), k=fixed(spec.k_values, 9), r=fixed(spec.r, 9),
+        p=fixed(spec.p, 12), binning_x=0, binning_y=0, roi=roi,
     )
 
 
@@ -150,8 +213,8 @@ class FrameSpec:
 
     name: str
     stamp_ns: int
-    left: ImageSpec | None
-    right: ImageSpec | None
+    left: ImageSpec | CompressedSpec | None
+    right: ImageSpec | CompressedSpec | None
     infos: tuple[InfoSpec, InfoSpec] | None = None
     expect: str = 'output'
     right_stamp_ns: int | None = None
@@ -164,17 +227,26 @@ Extra = Callable[[Any, int], None]
 
 
 def write_frames_bag(path: Path, frames: list[FrameSpec], *, storage: str = 'mcap',
-                     damage: Damage | None = None, extra: Extra | None = None) -> None:
-    """The frames as a bag on the default topics, log times in list order."""
+                     damage: Damage | None = None, extra: Extra | None = None) -> Any:
+    """The frames as a bag on the default topics, log times in list order; returns the topics.
+
+    A side whose images are CompressedSpec goes to ``/left/image_rect/compressed`` (or right)
+    as ``sensor_msgs/CompressedImage``.
+    """
     from acv_ros.bag_io import BagWriter, TopicNames
 
-    topics = TopicNames()
+    compressed = [any(isinstance(getattr(f, side), CompressedSpec) for f in frames)
+                  for side in ('left', 'right')]
+    raw, packed = TopicNames(), TopicNames.for_inputs(compressed=True)
+    topics = TopicNames(packed.left if compressed[0] else raw.left,
+                        packed.right if compressed[1] else raw.right)
     with BagWriter(path, storage=storage) as writer:
         ts = writer.typestore
         for topic in (topics.left_info, topics.right_info):
             writer.add_topic(topic, 'sensor_msgs/msg/CameraInfo')
-        for topic in (topics.left, topics.right):
-            writer.add_topic(topic, 'sensor_msgs/msg/Image')
+        for topic, is_compressed in zip((topics.left, topics.right), compressed, strict=True):
+            writer.add_topic(topic, 'sensor_msgs/msg/CompressedImage' if is_compressed
+                             else 'sensor_msgs/msg/Image')
         log_ns = 1_000 * NS
         for frame in frames:
             log_ns += NS // 10
@@ -189,11 +261,16 @@ def write_frames_bag(path: Path, frames: list[FrameSpec], *, storage: str = 'mca
                     ('right', frame.right, right_stamp, topics.right, 4)):
                 if spec is None:
                     continue
-                raw = writer.serialize(rosbags_image(ts, spec, stamp), 'sensor_msgs/msg/Image')
-                writer.write_raw(topic, log_ns + delay, raw if damage is None else damage(
-                    side, raw))
+                if isinstance(spec, CompressedSpec):
+                    cdr = writer.serialize(rosbags_compressed(ts, spec, stamp),
+                                           'sensor_msgs/msg/CompressedImage')
+                else:
+                    cdr = writer.serialize(rosbags_image(ts, spec, stamp), 'sensor_msgs/msg/Image')
+                writer.write_raw(topic, log_ns + delay, cdr if damage is None else damage(
+                    side, cdr))
             if extra is not None:
                 extra(writer, log_ns + 5)
+    return topics
 
 
 # --- an in-process StereoNode with its DDS peer -------------------------------------------
@@ -206,13 +283,18 @@ class NodeHarness(DdsPeer):
         from rclpy.parameter import Parameter
 
         from acv_ros.node import StereoNode
+        from acv_ros.params import image_topic
 
         self.matcher = matcher
         self.stereo = StereoNode(
             name, matcher=matcher, context=context, namespace=f'/{name}_ns',
             parameter_overrides=[Parameter(k, value=v) for k, v in params.items()],
         )
-        super().__init__(context, f'/{name}_ns', name, extra_nodes=(self.stereo,))
+        topics = tuple(image_topic(side, rectify=bool(params.get('rectify', False)),
+                                   transport=str(params.get('image_transport', 'raw')))
+                       for side in ('left', 'right'))
+        super().__init__(context, f'/{name}_ns', name, extra_nodes=(self.stereo,),
+                         image_topics=(topics[0], topics[1]))
         self.lefts_sent = 0
         self.rights_sent = 0
         assert self.wait(self.connected, 30.0), 'the node and its peer did not meet'
@@ -237,6 +319,8 @@ class NodeHarness(DdsPeer):
         return all(
             msg is not None and msg.width == spec.width
             and np.array_equal(np.asarray(msg.p), np.asarray(spec.p), equal_nan=True)
+            and msg.distortion_model == spec.distortion_model
+            and np.array_equal(np.asarray(msg.d), np.asarray(spec.d), equal_nan=True)
             for msg, spec in zip(have, infos, strict=True)
         )
 
@@ -249,12 +333,13 @@ class NodeHarness(DdsPeer):
             # A pair that waited for camera_info may be in inference now.
             assert self.wait(self.accounted, timeout_s), (frame.name, self.summary())
         right_stamp = frame.stamp_ns if frame.right_stamp_ns is None else frame.right_stamp_ns
+        left_topic, right_topic = self.image_topics
         if frame.left is not None:
             self.lefts_sent += 1
-            self.pubs['left/image_rect'].publish(rclpy_image(frame.left, frame.stamp_ns))
+            self.pubs[left_topic].publish(rclpy_input(frame.left, frame.stamp_ns))
         if frame.right is not None:
             self.rights_sent += 1
-            self.pubs['right/image_rect'].publish(rclpy_image(frame.right, right_stamp))
+            self.pubs[right_topic].publish(rclpy_input(frame.right, right_stamp))
         assert self.wait(self.accounted, timeout_s), (frame.name, self.summary())
 
     def close(self) -> None:
