@@ -161,3 +161,78 @@ def test_topic_specs():
     for bad in ('a', '/a='):
         with pytest.raises(BagError):
             parse_topic_specs([bad])
+
+
+def test_compressed_images_are_played_unchanged(tmp_path):
+    bag = tmp_path / 'jpeg'
+    write_sample(bag, pairs=3, size=(64, 48), max_disparity_px=12, compression='jpeg')
+    topics = ['/left/image_rect/compressed', '/right/image_rect/compressed']
+    env = dds_environment(random_domain_id())
+    out, recorder = _record(tmp_path, env, [f'{t}=sensor_msgs/msg/CompressedImage'
+                                            for t in topics], '--qos', 'reliable')
+    try:
+        assert recorder.wait_for(f'recording {topics[1]}', START_TIMEOUT_S), recorder.text()
+        player = _play(tmp_path, env, bag, '--topics', *topics, '--rate', '2')
+        assert player.wait(120) == 0, player.text()
+    finally:
+        assert recorder.stop(signal.SIGINT) == 0, recorder.text()
+    for topic in topics:
+        original, recorded = read_topic(bag, topic), read_topic(out, topic)
+        assert len(recorded) == len(original) == 3
+        for (_t, got, raw), (_u, sent, sent_raw) in zip(recorded, original, strict=True):
+            assert raw[: len(sent_raw)] == sent_raw
+            assert got.format == sent.format == 'rgb8; jpeg compressed bgr8'
+
+
+def test_clock_publishes_the_bag_time_as_it_plays(sample):
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.node import Node
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from rosgraph_msgs.msg import Clock
+    from sensor_msgs.msg import CameraInfo
+    from test_reliability_support import make_context
+
+    with BagReader(sample) as bag:
+        first_ns = min(m.log_time_ns for m in bag.messages(['/left/camera_info']))
+        last_ns = max(m.log_time_ns for m in bag.messages(['/left/camera_info']))
+    context = make_context(random_domain_id())
+    player = Node('player_with_clock', context=context)
+    listener = Node('clock_listener', context=context)
+    received: list[int] = []
+    listener.create_subscription(  # as a node's time source subscribes
+        Clock, '/clock', lambda m: received.append(m.clock.sec * 1_000_000_000 + m.clock.nanosec),
+        QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT))
+    # Something to wait for: once it is matched, so is /clock (same participants).
+    listener.create_subscription(CameraInfo, '/left/camera_info', lambda m: None, 10)
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(listener)
+    done = threading.Event()
+    spinner = threading.Thread(target=lambda: [executor.spin_once(timeout_sec=0.02)
+                                               for _ in iter(done.is_set, True)], daemon=True)
+    spinner.start()
+    try:
+        with pytest.raises(BagError, match='--clock must be in'):
+            play(sample, node=player, clock_hz=0.0)
+        started = time.monotonic()
+        stats = play(sample, node=player, topics=['/left/camera_info'], rate=0.5, clock_hz=50.0,
+                     wait_for_subscribers=10.0)
+        elapsed = time.monotonic() - started
+        time.sleep(0.2)
+    finally:
+        done.set()
+        spinner.join(5)
+        executor.shutdown()
+        player.destroy_node()
+        listener.destroy_node()
+        rclpy.try_shutdown(context=context)
+    # 0.4 s of recording at half speed: 0.8 s of ticks at 50 Hz.
+    assert 35 <= stats.clock_ticks <= 45, stats.clock_ticks
+    assert len(received) >= 0.8 * stats.clock_ticks
+    assert received == sorted(received)
+    assert 0 <= received[0] - first_ns < 5_000_000  # it starts at the first message's time
+    assert first_ns < received[-1] <= last_ns + 50_000_000
+    # The bag time runs at half the wall clock's speed.
+    assert (received[-1] - received[0]) / 1e9 == pytest.approx((last_ns - first_ns) / 1e9,
+                                                               abs=0.05)
+    assert elapsed < 10.0
