@@ -307,5 +307,8 @@ def _side_maps(msg: Any, side: str, size: tuple[int, int]) -> tuple[np.ndarray, 
         raise _bad(f'{side} camera_info binning {binning[0]}x{binning[1]} is not supported')
     init = cv2.fisheye.initUndistortRectifyMap if model == 'equidistant' else (
         cv2.initUndistortRectifyMap)
-    map1, map2 = init(k, d, r, p[:, :3], size, cv2.CV_16SC2)
+    try:
+        map1, map2 = init(k, d, r, p[:, :3], size, cv2.CV_16SC2)
+    except cv2.error as exc:  # a degenerate K or P that the checks above let through
+        raise _bad(f'{side} camera_info cannot rectify: {" ".join(str(exc).split())}') from None
     return map1, map2

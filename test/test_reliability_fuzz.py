@@ -4,7 +4,10 @@ test_sync_fuzz.py drives the conversion, synchroniser and pipeline functions dir
 the same kind of stream goes through the two programs users run: the live node (over DDS,
 in this process) and ``acv-bag process`` (through a bag, with corrupt CDR records mixed in).
 In both no exception escapes, every left image is accounted for (inputs = outputs + drops
-by reason), and for the same stream both count exactly the same drops by reason.
+by reason), and for the same stream both count exactly the same drops by reason. A second
+stream does the same for JPEG / PNG CompressedImage raw camera images rectified from random
+calibrations (valid, corrupt, truncated, mislabelled data; unknown distortion models,
+degenerate matrices).
 """
 
 from __future__ import annotations
@@ -20,6 +23,7 @@ import pytest
 from test_bag_support import fake_pipeline, keep_torch_threads, read_topic  # noqa: F401
 from test_reliability_support import (
     NS,
+    CompressedSpec,
     FrameSpec,
     ImageSpec,
     InfoSpec,
@@ -99,6 +103,67 @@ def random_frames(seed: int = SEED, count: int = FRAMES) -> list[FrameSpec]:
         offset = int(rng.choice([0] * 12 + [1_000_000, -3_000_000]))
         frames.append(FrameSpec(f'frame {index}', stamp, left, right, infos,
                                 right_stamp_ns=stamp + offset if offset else None))
+    return frames
+
+
+#: Format strings a compressed stream may carry instead of its own ({} is an encoding).
+FORMATS = ('{}; jpeg compressed bgr8', '{}; png compressed ', 'jpeg', 'png', 'tiff', '',
+           '16UC1; compressedDepth png', '{}; webp compressed bgr8', 'yuv422; png compressed ')
+DISTORTION_MODELS = ('equidistant', 'rational_polynomial', 'fov', '')
+
+
+def random_compressed(rng: np.random.Generator, encoding: str) -> CompressedSpec:
+    """Mostly a valid JPEG or PNG of the frame's encoding; otherwise truncated, corrupted,
+    random, of another size or labelled with another (often unsupported) format."""
+    compression = 'jpeg' if rng.random() < 0.5 else 'png'
+    width = 12 if rng.random() < 0.93 else int(rng.choice([11, 13]))
+    channels = 1 if encoding.startswith(('mono', '8UC1')) else 3
+    high = 65536 if encoding == 'mono16' else 256
+    pixels = rng.integers(0, high, size=(8, width, channels)[:3 if channels == 3 else 2],
+                          dtype=np.uint16 if high > 256 else np.uint8)
+    spec = CompressedSpec.of(pixels, encoding, compression)
+    fmt, data = spec.format, bytearray(spec.data)
+    damage = rng.random()
+    if damage < 0.05:
+        data = data[: int(rng.integers(0, len(data)))]
+    elif damage < 0.10:
+        for _ in range(int(rng.integers(1, 8))):
+            data[int(rng.integers(0, len(data)))] = int(rng.integers(0, 256))
+    elif damage < 0.13:
+        data = bytearray(rng.bytes(int(rng.integers(0, 200))))
+    if rng.random() < 0.08:
+        fmt = str(rng.choice(FORMATS)).format(rng.choice(SUPPORTED_ENCODINGS))
+    return CompressedSpec(fmt, bytes(data))
+
+
+def random_calibration(rng: np.random.Generator) -> tuple[InfoSpec, InfoSpec]:
+    """Mostly a good calibration with random distortion; otherwise :func:`random_infos`, an
+    unknown distortion model, too many coefficients or a matrix R that is no rotation."""
+    left, right = good_infos(12, 8) if rng.random() < 0.8 else random_infos(rng)
+    out = []
+    for info in (left, right):
+        model = 'plumb_bob' if rng.random() < 0.8 else str(rng.choice(DISTORTION_MODELS))
+        count = {'equidistant': 4, 'rational_polynomial': 8}.get(model, 5)
+        if rng.random() < 0.05:
+            count = 9
+        d = tuple(float(v) for v in rng.uniform(-0.05, 0.05, count))
+        r = info.r if rng.random() < 0.95 else tuple(float(v) for v in rng.uniform(-1, 1, 9))
+        out.append(InfoSpec(info.width, info.height, info.p, info.frame_id, model, d, None, r))
+    return out[0], out[1]
+
+
+def random_camera_frames(seed: int = SEED + 3, count: int = 400) -> list[FrameSpec]:
+    rng = np.random.default_rng(seed)
+    frames: list[FrameSpec] = []
+    stamp = 50 * NS
+    for index in range(count):
+        stamp += int(rng.integers(1, 40)) * 1_000_000
+        infos = random_calibration(rng) if index in (5, 40) or (
+            index > 5 and rng.random() < 0.06) else None
+        encoding = str(rng.choice(SUPPORTED_ENCODINGS))
+        left = random_compressed(rng, encoding) if rng.random() < 0.95 else None
+        right = random_compressed(rng, encoding) if rng.random() < 0.95 else None
+        frames.append(FrameSpec(f'frame {index}', stamp, left, right, infos))
     return frames
 
 
@@ -200,6 +265,42 @@ def test_node_fuzz_counts_exactly_what_the_offline_processor_counts(
     write_frames_bag(source, frames)
     offline = process_bag(source, tmp_path / 'out', pipeline=fake_pipeline(),
                           queue_size=3)
+    expected = Counter(summary.drops)
+    expected['no_partner'] += queued
+    assert dict(offline.skipped) == dict(expected)
+    assert offline.processed == summary.published
+
+
+@pytest.fixture
+def camera_harness(context: Any) -> Iterator[NodeHarness]:
+    factory = harness_factory(context)
+    yield next(factory)(queue_size=3, image_transport='compressed', rectify=True)
+    next(factory, None)  # closes it
+
+
+@pytest.mark.ros
+@pytest.mark.usefixtures('keep_torch_threads')
+@pytest.mark.timeout(300)
+def test_camera_fuzz_node_and_offline_processor_count_the_same(
+    camera_harness: NodeHarness, tmp_path: Path
+) -> None:
+    frames = random_camera_frames()
+    harness = camera_harness
+    for frame in frames:
+        harness.send(frame)
+    summary = harness.summary()
+    queued = harness.stereo._sync.queued
+    assert summary.left_images == sum(f.left is not None for f in frames)
+    assert summary.left_images == summary.published + summary.dropped + queued
+    for reason in ('undecodable', 'bad_format', 'bad_encoding', 'bad_calibration',
+                   'size_mismatch', 'encoding_mismatch', 'no_camera_info', 'no_partner'):
+        assert summary.drops.get(reason, 0) > 0, (reason, summary.drops)
+    assert summary.published > 80
+
+    source = tmp_path / 'cameras'
+    topics = write_frames_bag(source, frames, rectify=True)
+    offline = process_bag(source, tmp_path / 'out', pipeline=fake_pipeline(rectify=True),
+                          topics=topics, queue_size=3)
     expected = Counter(summary.drops)
     expected['no_partner'] += queued
     assert dict(offline.skipped) == dict(expected)

@@ -7,21 +7,29 @@ mismatch, no camera_info yet, stamps going back a little (stale) and a lot (rese
 that never come or never match. Calibrations that are suspicious but usable (camera_info of
 another size, zero or negative baseline, NaN in P) still give a disparity, with depth
 disabled where it cannot be computed.
+
+A second table does the same for compressed raw camera images rectified in the node:
+corrupt, truncated, empty, oversized and mislabelled JPEG / PNG data, unsupported formats and
+encodings, and calibrations that cannot rectify.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import struct
 from collections import Counter
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 import pytest
 from test_bag_support import fake_pipeline, keep_torch_threads, read_topic  # noqa: F401
 from test_node_support import BASELINE_M, plain_image, plain_infos
 from test_reliability_support import (
     NS,
+    CompressedSpec,
     FrameSpec,
     ImageSpec,
     InfoSpec,
@@ -343,3 +351,119 @@ def test_node_on_a_short_loop_keeps_publishing(make_harness: Any) -> None:
     summary = harness.summary()
     assert (summary.published, summary.drops) == (16, {'stale': 8})
     assert harness.stereo._sync.resets == 2
+
+
+# --- compressed and raw camera inputs -------------------------------------------------------
+
+
+def _jpeg(seed: int, encoding: str = 'bgr8', channels: int = 3) -> CompressedSpec:
+    return CompressedSpec.of(_pixels(seed, channels), encoding, 'jpeg')
+
+
+def _png(pixels: np.ndarray, encoding: str) -> CompressedSpec:
+    return CompressedSpec.of(pixels, encoding, 'png')
+
+
+def _forged_png(width: int, height: int) -> CompressedSpec:
+    """A PNG whose header claims ``width`` x ``height`` pixels."""
+    spec = _png(_pixels(1), 'bgr8')
+    raw = bytearray(spec.data)
+    raw[16:24] = struct.pack('>II', width, height)
+    return CompressedSpec(spec.format, bytes(raw))
+
+
+def camera_frames() -> list[FrameSpec]:
+    """Compressed raw camera images, rectified: good ones, bad data, bad calibrations.
+
+    For a node with ``image_transport: compressed`` and ``rectify: true`` and ``acv-bag
+    process --rectify`` on the ``image_raw/compressed`` topics.
+    """
+    infos = good_infos(W, H)  # no distortion: the rectification maps are the identity
+    left, right = _jpeg(1), _jpeg(2)
+    mono16 = _pixels(3, 1, np.uint16)
+    frames: list[FrameSpec] = []
+    stamp = T0
+
+    def add(name: str, left_spec: CompressedSpec, right_spec: CompressedSpec, expect: str,
+            cal: tuple[InfoSpec, InfoSpec] = infos) -> None:
+        nonlocal stamp
+        stamp += STEP_NS
+        frames.append(FrameSpec(name, stamp, left_spec, right_spec, cal, expect))
+
+    def right_info(**changes: Any) -> tuple[InfoSpec, InfoSpec]:
+        return infos[0], dataclasses.replace(infos[1], **changes)
+
+    add('good jpeg bgr8', left, right, 'output')
+    add('good png rgb8', _png(_pixels(4), 'rgb8'), _png(_pixels(5), 'rgb8'), 'output')
+    add('good png mono16', _png(mono16, 'mono16'), _png(mono16[:, ::-1], 'mono16'), 'output')
+    add('good jpeg mono8', _jpeg(6, 'mono8', 1), _jpeg(7, 'mono8', 1), 'output')
+    bare = cv2.imencode('.jpg', _pixels(8))[1].tobytes()
+    add('bare jpeg of older publishers', CompressedSpec('jpeg', bare),
+        CompressedSpec('jpeg', bare), 'output')
+    add('truncated jpeg', dataclasses.replace(left, data=left.data[: len(left.data) // 2]),
+        right, 'undecodable')
+    add('random bytes as png', left, CompressedSpec('bgr8; png compressed bgr8',
+                                                    bytes(range(256)) * 4), 'undecodable')
+    add('no data', CompressedSpec(left.format, b''), right, 'undecodable')
+    add('declares 100000x90000 pixels', _forged_png(100_000, 90_000), right, 'undecodable')
+    add('16-bit png declared mono8',
+        CompressedSpec('mono8; png compressed ', _png(mono16, 'mono16').data),
+        _jpeg(9, 'mono8', 1), 'undecodable')
+    add('compressedDepth', CompressedSpec('16UC1; compressedDepth png', left.data), right,
+        'bad_format')
+    add('tiff', CompressedSpec('tiff', b'II*\x00' * 10), right, 'bad_format')
+    add('declared yuv422', CompressedSpec('yuv422; jpeg compressed bgr8', left.data), right,
+        'bad_encoding')
+    add('left/right size mismatch', left, CompressedSpec.of(_pixels(2)[:, : W - 8], 'bgr8',
+                                                            'jpeg'), 'size_mismatch')
+    add('left/right encoding mismatch', left, _jpeg(2, 'mono8', 1), 'encoding_mismatch')
+    add('unknown distortion model', left, right, 'bad_calibration',
+        right_info(distortion_model='fov'))
+    add('too many plumb_bob coefficients', left, right, 'bad_calibration',
+        right_info(d=(0.1,) * 9))
+    add('R not a rotation', left, right, 'bad_calibration', right_info(r=(0.0,) * 9))
+    add('camera_info of another size', left, right, 'bad_calibration', good_infos(2 * W, H))
+    add('zero focal length', left, right, 'bad_calibration', good_infos(W, H, fx=0.0))
+    add('good again', left, right, 'output')
+    return frames
+
+
+def test_the_camera_table_covers_every_new_check() -> None:
+    drops = expected_drops(camera_frames())
+    for reason in ('undecodable', 'bad_format', 'bad_encoding', 'size_mismatch',
+                   'encoding_mismatch', 'bad_calibration'):
+        assert drops.get(reason, 0) >= 1, reason
+
+
+@pytest.mark.usefixtures('keep_torch_threads')
+def test_offline_processor_accounts_for_every_bad_camera_frame(tmp_path: Path) -> None:
+    frames = camera_frames()
+    source = tmp_path / 'cameras'
+    topics = write_frames_bag(source, frames, rectify=True)
+    assert topics.left == '/left/image_raw/compressed'
+    summary = process_bag(source, tmp_path / 'out', pipeline=fake_pipeline(rectify=True),
+                          topics=topics)
+    assert summary.pairs_found == len(frames)
+    assert dict(summary.skipped) == expected_drops(frames)
+    assert summary.processed == len(output_stamps(frames))
+    assert not summary.right_unpaired
+    assert "'fov'" in summary.examples['bad_calibration']
+    outputs = read_topic(tmp_path / 'out', '/disparity')
+    assert [_stamp(m) for _t, m, _r in outputs] == output_stamps(frames)
+
+
+@pytest.mark.ros
+@pytest.mark.timeout(180)
+def test_node_accounts_for_every_bad_camera_frame(make_harness: Any) -> None:
+    frames = camera_frames()
+    harness = make_harness(image_transport='compressed', rectify=True)
+    assert harness.image_topics == ('left/image_raw/compressed', 'right/image_raw/compressed')
+    for frame in frames:
+        harness.send(frame)
+    summary = harness.summary()
+    assert summary.drops == expected_drops(frames)
+    assert summary.published == len(output_stamps(frames))
+    assert summary.left_images == summary.published + summary.dropped
+    assert harness.wait(lambda: harness.count('disparity') == len(output_stamps(frames)), 10.0)
+    assert [_stamp(m) for m in harness.messages('disparity')] == output_stamps(frames)
+    assert len(harness.matcher.calls) == len(output_stamps(frames))

@@ -227,17 +227,20 @@ Extra = Callable[[Any, int], None]
 
 
 def write_frames_bag(path: Path, frames: list[FrameSpec], *, storage: str = 'mcap',
-                     damage: Damage | None = None, extra: Extra | None = None) -> Any:
+                     damage: Damage | None = None, extra: Extra | None = None,
+                     rectify: bool = False) -> Any:
     """The frames as a bag on the default topics, log times in list order; returns the topics.
 
     A side whose images are CompressedSpec goes to ``/left/image_rect/compressed`` (or right)
-    as ``sensor_msgs/CompressedImage``.
+    as ``sensor_msgs/CompressedImage``; with ``rectify``, ``image_raw`` instead of
+    ``image_rect``.
     """
     from acv_ros.bag_io import BagWriter, TopicNames
 
     compressed = [any(isinstance(getattr(f, side), CompressedSpec) for f in frames)
                   for side in ('left', 'right')]
-    raw, packed = TopicNames(), TopicNames.for_inputs(compressed=True)
+    raw = TopicNames.for_inputs(rectify=rectify)
+    packed = TopicNames.for_inputs(rectify=rectify, compressed=True)
     topics = TopicNames(packed.left if compressed[0] else raw.left,
                         packed.right if compressed[1] else raw.right)
     with BagWriter(path, storage=storage) as writer:
@@ -320,7 +323,9 @@ class NodeHarness(DdsPeer):
             msg is not None and msg.width == spec.width
             and np.array_equal(np.asarray(msg.p), np.asarray(spec.p), equal_nan=True)
             and msg.distortion_model == spec.distortion_model
-            and np.array_equal(np.asarray(msg.d), np.asarray(spec.d), equal_nan=True)
+            and all(np.array_equal(np.asarray(getattr(msg, name)), np.asarray(want),
+                                   equal_nan=True)
+                    for name, want in (('d', spec.d), ('k', spec.k_values), ('r', spec.r)))
             for msg, spec in zip(have, infos, strict=True)
         )
 
