@@ -30,7 +30,7 @@ from acv_ros.bag_cli import main
 from acv_ros.bag_eval import disparity_to_array, float_image_to_array
 from acv_ros.bag_info import describe
 from acv_ros.bag_io import BagReader, BagWriter, TopicNames
-from acv_ros.bag_process import build_pipeline, process_bag
+from acv_ros.bag_process import OutputTopics, build_pipeline, process_bag
 from acv_ros.bag_sample import SampleCamera, camera_info_message, write_sample
 from acv_ros.conversions import compress_image, image_to_array
 from acv_ros.pipeline import POINT_FIELDS
@@ -78,7 +78,7 @@ def write_foreign_jpeg_bag(path: Path, frames: int, *, broken: int) -> list[tupl
             stamp = 50 * NS + index * NS // 15
             texture = cv2.GaussianBlur(
                 rng.integers(0, 256, (SIZE[1], SIZE[0] + 4, 3), dtype=np.uint8), (0, 0), 1.5)
-            left, right = texture[:, 4:], texture[:, :-4]
+            left, right = texture[:, :-4], texture[:, 4:]  # x_L - x_R = 4 px
             messages = []
             for side, pixels in (('left', left), ('right', right)):
                 fmt, data = compress_image(pixels, 'bgr8', 'jpeg')
@@ -123,6 +123,28 @@ def test_a_foreign_jpeg_bag_gives_one_disparity_per_good_pair(tmp_path, capsys, 
         decoded = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
         np.testing.assert_allclose(disparity_to_array(msg), _fake_disparity(decoded),
                                    rtol=1e-6)
+
+
+def test_a_foreign_jpeg_bag_through_the_shipped_network_gives_the_true_disparity(tmp_path):
+    """The texture moves 4 px between the views; the sample calibration's cx_L - cx_R is
+    -2 px, so the rectified disparity is 6 px everywhere and the depth f t / 6."""
+    source = tmp_path / 'foreign'
+    write_foreign_jpeg_bag(source, 4, broken=2)
+    values = {**bag_process.node_params.defaults(), 'device': 'cpu', 'precision': 'fp32',
+              'threads': 1, 'max_disparity': 32}
+    out = tmp_path / 'out'
+    summary = process_bag(source, out, pipeline=build_pipeline(values), topics=FOREIGN,
+                          outputs=OutputTopics(points='/points2'))
+    assert (summary.processed, dict(summary.skipped)) == (3, {'undecodable': 1})
+    camera = SampleCamera.for_size(*SIZE)
+    interior = (slice(8, -8), slice(8, -8))
+    for (_t, msg, _r), (_u, cloud, _s) in zip(read_topic(out, '/disparity'),
+                                              read_topic(out, '/points2'), strict=True):
+        disparity = disparity_to_array(msg)[interior]
+        assert np.abs(disparity - 6.0).mean() < 0.5
+        z = np.frombuffer(bytes(cloud.data), '<f4').reshape(SIZE[1], SIZE[0], 4)[:, :, 2]
+        assert np.abs(np.median(z[interior]) - camera.focal_px * camera.baseline_m / 6.0) < (
+            0.05 * camera.focal_px * camera.baseline_m / 6.0)
 
 
 def test_compressed_topics_are_found_by_type_and_a_mixed_bag_works(tmp_path, capsys,
