@@ -93,8 +93,10 @@ class _BagClock:
             self._message.clock.sec, self._message.clock.nanosec = divmod(bag_ns, 1_000_000_000)
             self._publisher.publish(self._message)
             self._stats.clock_ticks += 1
-            # Late ticks are not caught up: the next one is a period from now at the latest.
-            self._next_s = max(self._next_s + self._period_s, now)
+            # Ticks missed while a message was being published are not caught up.
+            self._next_s += self._period_s
+            if self._next_s <= now:
+                self._next_s = now + self._period_s
         return self._next_s - now
 
 

@@ -236,3 +236,30 @@ def test_clock_publishes_the_bag_time_as_it_plays(sample):
     assert (received[-1] - received[0]) / 1e9 == pytest.approx((last_ns - first_ns) / 1e9,
                                                                abs=0.05)
     assert elapsed < 10.0
+
+
+def test_clock_ticks_keep_their_rate_and_skip_what_they_missed(monkeypatch):
+    from types import SimpleNamespace
+
+    from acv_ros import bag_play
+
+    published: list[int] = []
+    publisher = SimpleNamespace(
+        publish=lambda m: published.append(m.clock.sec * 1_000_000_000 + m.clock.nanosec))
+    node = SimpleNamespace(create_publisher=lambda *args, **kwargs: publisher)
+    now = [100.0]
+    monkeypatch.setattr(bag_play.time, 'monotonic', lambda: now[0])
+    stats = bag_play.PlayStats()
+    clock = bag_play._BagClock(node, 10.0, 2.0, stats)  # 10 Hz, the bag at twice the speed
+    assert clock.tick() == float('inf')  # nothing before the first message
+    clock.start(5_000_000_000, 100.0)
+    assert published == [5_000_000_000]
+    now[0] = 100.05
+    assert clock.tick() == pytest.approx(0.05) and len(published) == 1
+    now[0] = 100.1
+    assert clock.tick() == pytest.approx(0.1)
+    assert published[-1] == 5_200_000_000  # 0.1 s of wall time is 0.2 s of bag time
+    now[0] = 100.55  # a long publish: four ticks were missed
+    assert clock.tick() == pytest.approx(0.1)  # one now, the next a period later
+    assert published[-1] == 6_100_000_000 and stats.clock_ticks == 3
+    assert clock.tick() == pytest.approx(0.1) and stats.clock_ticks == 3

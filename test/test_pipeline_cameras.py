@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import array
 import math
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -22,6 +23,7 @@ from test_node_support import (
     FX,
     RampMatcher,
     distort,
+    header,
     plain_compressed,
     plain_image,
     plain_infos,
@@ -100,11 +102,10 @@ def test_one_raw_and_one_compressed_side() -> None:
 @pytest.mark.parametrize(('right', 'reason'), [
     (plain_compressed(RGB[:, :-8], 'bgr8', 'png', NS), 'size_mismatch'),
     (plain_compressed(RGB[:, :, 0], 'mono8', 'png', NS), 'encoding_mismatch'),
-    (plain_compressed(RGB, 'bgr8', 'jpeg', NS).__class__(
-        header=None, format='bgr8; jpeg compressed bgr8', data=b'\xff\xd8\xff\xe0 broken'),
-     'undecodable'),
-    (plain_compressed(RGB, 'bgr8', 'png', NS).__class__(
-        header=None, format='16UC1; compressedDepth png', data=b'\x89PNG'), 'bad_format'),
+    (SimpleNamespace(header=header(NS), format='bgr8; jpeg compressed bgr8',
+                     data=b'\xff\xd8\xff\xe0 broken'), 'undecodable'),
+    (SimpleNamespace(header=header(NS), format='16UC1; compressedDepth png', data=b'\x89PNG'),
+     'bad_format'),
 ])
 def test_compressed_pairs_that_cannot_be_matched(right, reason: str) -> None:
     with pytest.raises(FrameError) as info:
