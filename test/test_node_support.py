@@ -17,6 +17,7 @@ from pathlib import Path
 from types import SimpleNamespace
 from typing import Any
 
+import cv2
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
@@ -52,6 +53,15 @@ def plain_image(
         step=raw.strides[0] if step is None else step,
         data=raw.reshape(-1).view(np.uint8) if data is None else data,
     )
+
+
+def plain_compressed(pixels: np.ndarray, encoding: str, compression: str, ns: int = 0,
+                     ) -> SimpleNamespace:
+    """A duck-typed CompressedImage (like a rosbags dataclass), as image_transport writes it."""
+    from acv_ros.conversions import compress_image
+
+    fmt, data = compress_image(pixels, encoding, compression)
+    return SimpleNamespace(header=header(ns), format=fmt, data=data)
 
 
 def projection(cx: float, tx: float, *, fx: float = FX, cy: float = CY) -> list[float]:
@@ -113,6 +123,89 @@ def ros_infos(width: int, height: int, ns: int = 0, **kwargs: Any) -> tuple[Any,
         msg.p = [float(v) for v in src.p]
         out.append(msg)
     return out[0], out[1]
+
+
+# --- raw camera images: a known calibration, and images distorted through it ---------------
+
+#: Distortion coefficients of the raw test cameras, per ROS distortion model.
+DISTORTIONS = {
+    'plumb_bob': (-0.15, 0.05, 0.002, -0.001, 0.0),
+    'rational_polynomial': (-0.1, 0.02, 0.001, 0.001, 0.0, 0.05, 0.01, 0.0),
+    'equidistant': (-0.05, 0.01, 0.0, 0.0),
+}
+
+
+def raw_infos(
+    width: int, height: int, *, model: str = 'plumb_bob', fx: float = FX,
+    baseline_m: float = BASELINE_M, cx_left: float = CX_LEFT, cx_right: float = CX_RIGHT,
+    cy: float = CY,
+) -> tuple[SimpleNamespace, SimpleNamespace]:
+    """CameraInfo-likes of a raw stereo camera: each view rotated and distorted (``model``),
+    with intrinsics K other than its rectified P; the P matrices are those of
+    :func:`plain_infos`."""
+    rotations = {'left': (0.6, -0.8, 0.3), 'right': (-0.5, 0.7, -0.2)}  # degrees
+    intrinsics = {'left': (1.04, 1.03, 3.0, -2.0), 'right': (1.02, 1.05, -2.0, 1.5)}
+    out = []
+    for side, cx, tx in (('left', cx_left, 0.0), ('right', cx_right, -fx * baseline_m)):
+        r = cv2.Rodrigues(np.radians(rotations[side]))[0]
+        sx, sy, dx, dy = intrinsics[side]
+        k = np.array([fx * sx, 0.0, cx + dx, 0.0, fx * sy, cy + dy, 0.0, 0.0, 1.0])
+        out.append(SimpleNamespace(
+            header=header(0, f'{side}_optical'), width=width, height=height,
+            distortion_model=model, d=np.array(DISTORTIONS[model]), k=k, r=r.reshape(-1),
+            p=np.array(projection(cx, tx, fx=fx, cy=cy)), binning_x=0, binning_y=0,
+        ))
+    return out[0], out[1]
+
+
+def distort(rectified: np.ndarray, info: Any) -> np.ndarray:
+    """The raw camera image whose rectification through ``info`` is ``rectified``.
+
+    Each raw pixel takes the rectified pixel it maps to (``cv2.undistortPoints`` with ``R`` and
+    ``P``: the inverse of the rectification maps), so rectifying gives ``rectified`` back up to
+    interpolation and the border.
+    """
+    height, width = rectified.shape[:2]
+    k, r = np.reshape(info.k, (3, 3)), np.reshape(info.r, (3, 3))
+    p = np.reshape(info.p, (3, 4))[:, :3]
+    u, v = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
+    raw = np.stack([u, v], axis=-1).reshape(-1, 1, 2)
+    undistort = cv2.fisheye.undistortPoints if info.distortion_model == 'equidistant' else (
+        cv2.undistortPoints)
+    where = undistort(raw, k, np.asarray(info.d), R=r, P=p).reshape(height, width, 2)
+    where = where.astype(np.float32)
+    return cv2.remap(rectified, where[..., 0], where[..., 1], cv2.INTER_LINEAR,
+                     borderMode=cv2.BORDER_REFLECT)
+
+
+def ros_info(plain: Any, ns: int) -> Any:
+    """An rclpy ``CameraInfo`` with every field of a CameraInfo-like ``plain``."""
+    from sensor_msgs.msg import CameraInfo
+
+    msg = CameraInfo()
+    msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(ns, 1_000_000_000)
+    msg.header.frame_id = plain.header.frame_id
+    msg.width, msg.height = plain.width, plain.height
+    msg.distortion_model = plain.distortion_model
+    msg.d = [float(v) for v in plain.d]
+    for name in ('k', 'r', 'p'):
+        setattr(msg, name, [float(v) for v in getattr(plain, name)])
+    return msg
+
+
+def ros_compressed(pixels: np.ndarray, encoding: str, compression: str, ns: int,
+                   frame_id: str = 'left_optical') -> Any:
+    """An rclpy ``sensor_msgs/msg/CompressedImage`` as image_transport would publish it."""
+    from sensor_msgs.msg import CompressedImage
+
+    from acv_ros.conversions import compress_image, to_uint8_buffer
+
+    fmt, data = compress_image(pixels, encoding, compression)
+    msg = CompressedImage(format=fmt)
+    msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(ns, 1_000_000_000)
+    msg.header.frame_id = frame_id
+    msg.data = to_uint8_buffer(data)
+    return msg
 
 
 def textured_pair(
@@ -289,10 +382,13 @@ class DdsPeer:
     """The test side of a stereo node: input publishers, output subscribers, parameter clients.
 
     ``namespace`` is the node's namespace and ``node_name`` its name; ``extra_nodes`` are
-    spun by the same background executor (a StereoNode in this process).
+    spun by the same background executor (a StereoNode in this process). ``image_topics``
+    are the node's two image inputs (CompressedImage where they end in ``/compressed``,
+    written with ``compression`` by :meth:`publish_pair`); ``calibration``, when set, is the
+    pair of CameraInfo-likes :meth:`publish_pair` publishes.
     """
 
-    OUTPUTS = ('disparity', 'depth', 'confidence')
+    OUTPUTS = ('disparity', 'depth', 'confidence', 'points2')
 
     def __init__(
         self,
@@ -301,6 +397,8 @@ class DdsPeer:
         node_name: str = 'stereo_node',
         *,
         extra_nodes: tuple[Any, ...] = (),
+        image_topics: tuple[str, str] = ('left/image_rect', 'right/image_rect'),
+        compression: str = 'jpeg',
     ) -> None:
         import threading
 
@@ -309,7 +407,7 @@ class DdsPeer:
         from rcl_interfaces.srv import GetParameters, SetParameters
         from rclpy.executors import SingleThreadedExecutor
         from rclpy.qos import qos_profile_sensor_data
-        from sensor_msgs.msg import CameraInfo, Image
+        from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
         from stereo_msgs.msg import DisparityImage
 
         self.namespace = namespace
@@ -323,16 +421,21 @@ class DdsPeer:
             topic: [] for topic in (*self.OUTPUTS, 'diagnostics')
         }
         self.published_stamps: list[int] = []
+        self.image_topics = image_topics
+        self.compression = compression
+        self.calibration: tuple[Any, Any] | None = None
+        image_kind = CompressedImage if image_topics[0].endswith('/compressed') else Image
         self.pubs = {
             topic: self.node.create_publisher(
                 kind, f'{namespace}/{topic}', qos_profile_sensor_data
             )
             for topic, kind in (
-                ('left/image_rect', Image), ('right/image_rect', Image),
+                (image_topics[0], image_kind), (image_topics[1], image_kind),
                 ('left/camera_info', CameraInfo), ('right/camera_info', CameraInfo),
             )
         }
-        for topic, kind in zip(self.OUTPUTS, (DisparityImage, Image, Image), strict=True):
+        for topic, kind in zip(self.OUTPUTS, (DisparityImage, Image, Image, PointCloud2),
+                               strict=True):
             self.node.create_subscription(kind, f'{namespace}/{topic}', self._keep(topic), 10)
         self.node.create_subscription(
             DiagnosticArray, '/diagnostics', self._keep('diagnostics'), 10
@@ -393,11 +496,22 @@ class DdsPeer:
         height, width = left.shape[:2]
         self.published_stamps.append(ns)
         if infos:
-            left_info, right_info = ros_infos(width, height, ns)
+            if self.calibration is None:
+                left_info, right_info = ros_infos(width, height, ns)
+            else:
+                left_info, right_info = (ros_info(info, ns) for info in self.calibration)
             self.pubs['left/camera_info'].publish(left_info)
             self.pubs['right/camera_info'].publish(right_info)
-        self.pubs['left/image_rect'].publish(ros_image(left, encoding, ns, 'cam_left_optical'))
-        self.pubs['right/image_rect'].publish(ros_image(right, encoding, ns, 'cam_right_optical'))
+        left_topic, right_topic = self.image_topics
+        self.pubs[left_topic].publish(self.image_message(left, encoding, ns, 'cam_left_optical'))
+        self.pubs[right_topic].publish(
+            self.image_message(right, encoding, ns, 'cam_right_optical'))
+
+    def image_message(self, pixels: np.ndarray, encoding: str, ns: int, frame_id: str) -> Any:
+        """An Image, or a CompressedImage when the node takes those."""
+        if self.image_topics[0].endswith('/compressed'):
+            return ros_compressed(pixels, encoding, self.compression, ns, frame_id)
+        return ros_image(pixels, encoding, ns, frame_id)
 
     def publish_until(
         self, predicate: Callable[[], Any], publish: Callable[[int], None],
