@@ -34,6 +34,7 @@ MAX_DISPARITY_LIMIT_PX = 512
 
 VARIANT_CHOICES = ('acvnet_fast', 'acvnet')
 PRECISION_CHOICES = ('auto', 'fp32', 'bf16', 'fp16')
+BACKEND_CHOICES = ('torch', 'onnxruntime', 'openvino', 'auto')
 _DEVICE_PATTERN = re.compile(r'^(auto|cpu|cuda(:\d+)?)$')
 
 ParamValue = bool | int | float | str
@@ -95,6 +96,15 @@ PARAMETERS: tuple[ParamSpec, ...] = (
         'Inference precision: auto, fp32, bf16 or fp16 (fp16 on CUDA only).',
         read_only=True,
         choices=PRECISION_CHOICES,
+    ),
+    ParamSpec(
+        'backend',
+        'torch',
+        "Where the network's forward runs: torch, onnxruntime, openvino (CPU, fp32) or auto "
+        '(the fastest installed). The runtimes export the network on the first pair of each '
+        'image size and max disparity (a minute or more) and cache the export.',
+        read_only=True,
+        choices=BACKEND_CHOICES,
     ),
     ParamSpec(
         'threads',

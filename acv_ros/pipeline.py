@@ -300,6 +300,7 @@ def build_matcher(values: Mapping[str, Any]) -> Any:
         input_scale=float(merged['input_scale']),
         threads=int(merged['threads']) or None,
         sgbm_fusion=bool(merged['sgbm_fusion']),
+        backend=str(merged['backend']),
     )
 
 

@@ -42,6 +42,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     'train-fusion': ('acv_core.cli.train_fusion',
                      "fit the choice between the network's disparity and SGBM's"),
     'bench': ('acv_core.cli.bench', 'measure inference latency per stage against SGBM'),
+    'export': ('acv_core.cli.export', 'write the network as an ONNX or OpenVINO model'),
 }
 
 EXIT_USAGE_OR_INPUT = 2

@@ -55,6 +55,7 @@ from acv_core.evaluation.evaluate import (
     format_table,
     ranges_json,
 )
+from acv_core.inference.backends import BACKENDS
 from acv_core.inference.sgbm import sgbm_disparity
 
 __all__ = [
@@ -78,6 +79,8 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--precision', default='auto',
                         help="network arithmetic: 'auto', 'fp32', 'bf16' or 'fp16'")
     parser.add_argument('--threads', type=int, default=None, help='torch CPU threads')
+    parser.add_argument('--backend', choices=BACKENDS, default='torch',
+                        help="where the network's forward runs: torch, onnxruntime, openvino or auto (the fastest installed; exports are cached, see docs/performance.md) (default: torch)")
     parser.add_argument('--no-sgbm-fusion', action='store_true',
                         help="the network alone, without the choice of SGBM's disparity the "
                              'weights may hold (acv_core.inference.fusion)')
@@ -144,7 +147,8 @@ def run(args: argparse.Namespace) -> int:
 
         matcher = StereoMatcher(args.model, weights=args.weights, device=args.device,
                                 precision=args.precision, max_disparity_px=args.max_disparity,
-                                threads=args.threads, sgbm_fusion=not args.no_sgbm_fusion)
+                                threads=args.threads, sgbm_fusion=not args.no_sgbm_fusion,
+                                backend=args.backend)
         if matcher.metadata is not None:
             fusion_off = (args.no_sgbm_fusion
                           and FUSION_METADATA_KEY in matcher.metadata.extra)

@@ -12,6 +12,7 @@ from pathlib import Path
 
 from acv_core.datasets.files import DISPARITY_SUFFIXES, read_image, write_color, write_disparity
 from acv_core.errors import InputError
+from acv_core.inference.backends import BACKENDS
 from acv_core.inference.session import PRECISIONS, StereoMatcher
 
 __all__ = [
@@ -69,6 +70,8 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         '--threads', type=int, default=None, help='CPU threads for PyTorch (default: all)'
     )
+    parser.add_argument('--backend', choices=BACKENDS, default='torch',
+                        help="where the network's forward runs: torch, onnxruntime, openvino or auto (the fastest installed; exports are cached, see docs/performance.md) (default: torch)")
     parser.add_argument(
         '--no-sgbm-fusion', action='store_true',
         help="the network alone, without the choice of SGBM's disparity the weights may hold",
@@ -110,6 +113,7 @@ def run(args: argparse.Namespace) -> int:
         input_scale=args.input_scale,
         threads=args.threads,
         sgbm_fusion=not args.no_sgbm_fusion,
+        backend=args.backend,
     )
     result = matcher.match(left, right, color_order='rgb')
     write_disparity(args.output, result.disparity, result.valid)
@@ -125,7 +129,7 @@ def run(args: argparse.Namespace) -> int:
         f'{args.output}: {width}x{height} disparity {span}, {valid_pct:.1f} % valid, '
         f'max disparity {result.max_disparity_px:g} px (network over '
         f'{result.network_max_disparity_px:g} px), '
-        f'{matcher.variant} on {matcher.device} ({matcher.precision})'
+        f'{matcher.variant} on {matcher.device} ({matcher.precision}, {matcher.backend})'
         f'{sgbm_share} in {result.inference_ms:.0f} ms'
     )
     return 0

@@ -44,6 +44,7 @@ from torch import Tensor, nn
 from torch.profiler import record_function
 
 from acv_core.errors import DeviceError, InputError
+from acv_core.inference.backends import RuntimeForward, resolve_backend
 from acv_core.inference.fusion import SgbmFusion
 from acv_core.inference.rewrites import InferenceOptions, optimize_for_inference
 from acv_core.inference.weights import (
@@ -281,7 +282,14 @@ class StereoMatcher:
             :func:`~acv_core.inference.rewrites.optimize_for_inference` (``True``: the default
             rewrites; an :class:`~acv_core.inference.rewrites.InferenceOptions` chooses them;
             ``False`` runs ``model`` itself). The copy is made here: weights changed in
-            ``model`` later do not reach it.
+            ``model`` later do not reach it. Applies to the ``torch`` backend.
+        sgbm_fusion: apply the SGBM fusion the weights hold (:mod:`acv_core.inference.fusion`).
+        backend: where the network's forward runs (:mod:`acv_core.inference.backends`):
+            ``'torch'``, ``'onnxruntime'``, ``'openvino'`` or ``'auto'``; everything around
+            the forward (normalisation, ``input_scale``, padding, the disparity range, the
+            confidence, the fusion) is the same code for each. The runtimes export the
+            network on first use of an image size and range and cache the export in
+            ``cache_dir`` (default :func:`acv_core.inference.backends.cache_dir`).
     """
 
     def __init__(
@@ -297,6 +305,8 @@ class StereoMatcher:
         model: nn.Module | None = None,
         optimize: bool | InferenceOptions = True,
         sgbm_fusion: bool = True,
+        backend: str = 'torch',
+        cache_dir: str | os.PathLike[str] | None = None,
     ) -> None:
         if threads is not None:
             if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
@@ -306,6 +316,8 @@ class StereoMatcher:
         self._precision = resolve_precision(precision, self._device)
         self._max_disparity_px = _check_max_disparity(max_disparity_px)
         self._input_scale = _check_input_scale(input_scale)
+        #: The backend the network's forward runs in (``auto`` resolved).
+        self.backend: str = resolve_backend(backend, self._device, self._precision)
         metadata: WeightsMetadata | None = None
         given = model
         if model is None:
@@ -325,8 +337,13 @@ class StereoMatcher:
         self.trained_ranges: tuple[int, ...] = _trained_ranges(
             variant, metadata, given if weights is None else None)
         self.model: nn.Module = model.to(self._device).eval()
-        if optimize is False:
+        self._runtime: RuntimeForward | None = None
+        if self.backend != 'torch':
+            self._runtime = RuntimeForward(self.model, self.backend, threads=threads,
+                                           folder=cache_dir)
             self._network: nn.Module = self.model
+        elif optimize is False:
+            self._network = self.model
         else:
             options = optimize if isinstance(optimize, InferenceOptions) else None
             self._network = optimize_for_inference(self.model, options)
@@ -382,7 +399,7 @@ class StereoMatcher:
         return (
             f'StereoMatcher(variant={self.variant!r}, device={str(self._device)!r}, '
             f'precision={self._precision!r}, max_disparity_px={self._max_disparity_px}, '
-            f'input_scale={self._input_scale:g})'
+            f'input_scale={self._input_scale:g}, backend={self.backend!r})'
         )
 
     # -- per frame --------------------------------------------------------------------------
@@ -455,9 +472,13 @@ class StereoMatcher:
                         right_t, size=size, mode='bilinear', align_corners=False, antialias=True
                     )
             network_disp = self.network_disparity_px(run_max_disp)
-            with self._autocast():
-                out = run_network(self._network, left_t, right_t,
-                                  max_disparity_px=network_disp)
+            if self._runtime is not None:
+                with record_function('network'):
+                    out = self._runtime(left_t, right_t, max_disparity_px=network_disp)
+            else:
+                with self._autocast():
+                    out = run_network(self._network, left_t, right_t,
+                                      max_disparity_px=network_disp)
             with record_function('postprocess'):
                 disparity = out.disparity.float()
                 confidence = out.confidence.float()

@@ -64,6 +64,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from acv_core.nets.volumes import exporting
+
 __all__ = [
     'CORRELATION_VARIANCE_FLOOR',
     'CORRELATION_WINDOW_PX',
@@ -183,8 +185,13 @@ def _candidates(disparity: Tensor) -> Tensor:
 def _window_sum(x: Tensor) -> Tensor:
     """Sum over the :data:`CORRELATION_WINDOW_PX` square about each pixel, zeros outside the
     image: shifted slices added along the rows, then along the columns (on a CPU faster than
-    pooling or depthwise convolutions, and as exact)."""
+    pooling or depthwise convolutions, and as exact). Its export form
+    (:func:`acv_core.nets.volumes.exporting`) is one zero-padded average pooling times the
+    window's area: one operator instead of twelve slices and additions."""
     size, half = CORRELATION_WINDOW_PX, CORRELATION_WINDOW_PX // 2
+    if exporting():
+        return F.avg_pool2d(x, size, stride=1, padding=half, count_include_pad=True) * (
+            size * size)
     height, width = x.shape[-2:]
     padded = F.pad(x, (half, half))
     rows = padded[..., :width].clone()

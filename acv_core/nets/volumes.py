@@ -5,7 +5,9 @@ disparity axis they need. Shapes ``(B, C, D, H, W)``, D the disparity (or hypoth
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import contextlib
+from collections.abc import Iterator, Sequence
+from contextvars import ContextVar
 
 import torch
 import torch.nn.functional as F
@@ -15,6 +17,8 @@ from acv_core.errors import InputError
 
 __all__ = [
     'adaptive_patch_matching',
+    'export_forms',
+    'exporting',
     'concat_volume',
     'groupwise_correlation_volume',
     'patch_conv',
@@ -23,6 +27,61 @@ __all__ = [
     'sparse_concat_volume',
     'uniform_hypotheses',
 ]
+
+# --------------------------------------------------------------------------------------
+# Export-friendly forms
+
+_EXPORT_FORMS: ContextVar[bool] = ContextVar('acv_export_forms', default=False)
+
+
+@contextlib.contextmanager
+def export_forms(enabled: bool = True) -> Iterator[None]:
+    """Within this block the cost volumes use their export-friendly forms: the same
+    values (float rounding aside), built from pads, slices and a stack, one per disparity,
+    instead of an ``unfold`` view that ONNX and OpenVINO cannot trace. A network exported by
+    :mod:`acv_core.inference.export` is traced inside it."""
+    token = _EXPORT_FORMS.set(enabled)
+    try:
+        yield
+    finally:
+        _EXPORT_FORMS.reset(token)
+
+
+def exporting() -> bool:
+    """Whether the export-friendly forms are in use: inside :func:`export_forms` or while
+    ``torch.onnx.export`` traces."""
+    return _EXPORT_FORMS.get() or bool(torch.onnx.is_in_onnx_export())
+
+
+def _shifted_right(right: Tensor, disparity: int) -> Tensor:
+    """``right[..., x - disparity]``, zeros for x < disparity (B, C, H, W): a pad and a
+    slice, which every exporter takes."""
+    if disparity == 0:
+        return right
+    width = right.shape[-1]
+    return F.pad(right, (disparity, 0))[..., :width]
+
+
+def _groupwise_correlation_stacked(left: Tensor, right: Tensor, num_disparities: int,
+                                   num_groups: int) -> Tensor:
+    """:func:`groupwise_correlation_volume`'s export form: one group-wise mean of products
+    per disparity, stacked."""
+    batch, channels, height, width = left.shape
+    per_group = channels // num_groups
+    planes = [
+        (left * _shifted_right(right, d)).view(batch, num_groups, per_group, height, width)
+        .mean(2)
+        for d in range(num_disparities)
+    ]
+    return torch.stack(planes, dim=2)
+
+
+def _concat_stacked(left: Tensor, right: Tensor, num_disparities: int) -> Tensor:
+    """:func:`concat_volume`'s export form: the shifted right features stacked."""
+    shifted = torch.stack([_shifted_right(right, d) for d in range(num_disparities)], dim=2)
+    repeated = left.unsqueeze(2).expand(-1, -1, num_disparities, -1, -1)
+    return torch.cat((repeated, shifted), dim=1)
+
 
 # --------------------------------------------------------------------------------------
 # Cost volumes
@@ -62,6 +121,8 @@ def groupwise_correlation_volume(
     dtype = torch.promote_types(left.dtype, torch.float32)
     left = left.to(dtype)
     right = right.to(dtype)
+    if exporting():
+        return _groupwise_correlation_stacked(left, right, num_disparities, num_groups)
     left_groups = left.view(batch, num_groups, per_group, 1, height, width)
     # (B, G, per_group, D, H, W) view, disparity order reversed (index j = D - 1 - d).
     shifted = _shifted_right_view(right, num_disparities).permute(0, 1, 3, 2, 4)
@@ -81,6 +142,8 @@ def concat_volume(left: Tensor, right: Tensor, num_disparities: int) -> Tensor:
     Returns:
         (B, 2C, num_disparities, H, W). The left half is never zeroed (official behaviour).
     """
+    if exporting():
+        return _concat_stacked(left, right, num_disparities)
     batch, channels, height, width = left.shape
     volume = left.new_empty((batch, 2 * channels, num_disparities, height, width))
     volume[:, :channels] = left.unsqueeze(2)

@@ -442,6 +442,9 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
                        default=defaults['precision'])
     model.add_argument('--threads', type=int, default=defaults['threads'],
                        help='PyTorch CPU threads (0: PyTorch default)')
+    model.add_argument('--backend', choices=node_params.spec('backend').choices,
+                       default=defaults['backend'],
+                       help="where the network's forward runs (stereo_node's backend)")
     model.add_argument('--no-sgbm-fusion', action='store_true',
                        help="the network alone (sgbm_fusion: false): without the choice of "
                             "SGBM's disparity the weights may hold")
@@ -475,6 +478,7 @@ def parameter_values(args: argparse.Namespace) -> dict[str, Any]:
         precision=args.precision,
         threads=args.threads,
         sgbm_fusion=not args.no_sgbm_fusion,
+        backend=args.backend,
         max_disparity=args.max_disparity,
         min_disparity=args.min_disparity,
         input_scale=args.input_scale,

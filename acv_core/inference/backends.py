@@ -1,0 +1,251 @@
+"""Where the network's forward runs: PyTorch, ONNX Runtime or OpenVINO, on the CPU.
+
+:class:`~acv_core.inference.session.StereoMatcher` normalises, scales, pads, crops, marks
+invalid pixels and fuses with SGBM the same way whatever the backend; a backend replaces
+only ``model(left, right, max_disparity_px=...)`` inside
+:func:`acv_core.nets.builder.run_network` (:class:`RuntimeForward` pads and crops as it does).
+
+- ``torch``: the (rewritten) PyTorch network, any device and precision;
+- ``onnxruntime``: the network exported to ONNX (:mod:`acv_core.inference.export`), run by
+  ONNX Runtime's CPU execution provider, fp32;
+- ``openvino``: the network as OpenVINO IR, run by OpenVINO's CPU plugin, fp32 (inference
+  precision hint ``f32``: no bf16 or fp16 arithmetic);
+- ``auto``: :data:`AUTO_ORDER`, the fastest measured on a 2-core AVX2 EPYC
+  (``acv-stereo bench --backend all``; docs/performance.md), that is installed; PyTorch on
+  a GPU or outside fp32.
+
+Exports are made on first use of a size and disparity range and cached
+(:func:`cache_dir`): one file per weights (:func:`acv_core.inference.export.state_fingerprint`),
+padded size, disparity range, format and versions of the runtime, PyTorch and this package
+(:func:`cache_path`), so a second start only loads them. Nothing is downloaded.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from acv_core import __version__
+from acv_core.errors import InputError
+from acv_core.inference.export import (
+    INPUT_NAMES,
+    export_onnx,
+    export_openvino,
+    state_fingerprint,
+)
+from acv_core.nets.base import StereoNetwork
+from acv_core.nets.builder import StereoOutput, round_max_disparity
+
+__all__ = [
+    'AUTO_ORDER',
+    'BACKENDS',
+    'CACHE_ENV',
+    'RUNTIME_BACKENDS',
+    'RuntimeForward',
+    'available_backends',
+    'backend_version',
+    'cache_dir',
+    'cache_path',
+    'resolve_backend',
+]
+
+BACKENDS = ('torch', 'onnxruntime', 'openvino', 'auto')
+RUNTIME_BACKENDS = ('onnxruntime', 'openvino')
+#: What ``auto`` picks on a CPU in fp32, first installed wins: the order of the measured
+#: latencies at 384x1248 and 256x512 on 2 AVX2 cores (docs/performance.md).
+AUTO_ORDER = ('openvino', 'onnxruntime', 'torch')
+#: Overrides the export cache folder.
+CACHE_ENV = 'ACV_ROS_CACHE_DIR'
+_MODULES = {'onnxruntime': 'onnxruntime', 'openvino': 'openvino'}
+_SUFFIX = {'onnxruntime': '.onnx', 'openvino': '.xml'}
+
+
+def available_backends() -> tuple[str, ...]:
+    """The backends whose runtime is installed (``torch`` always)."""
+    return ('torch', *(name for name in RUNTIME_BACKENDS
+                       if importlib.util.find_spec(_MODULES[name]) is not None))
+
+
+def resolve_backend(backend: str, device: torch.device, precision: str) -> str:
+    """The backend to run: ``backend`` checked against the device and precision, or what
+    ``auto`` picks. InputError for an unknown name, a runtime that is not installed, a
+    non-CPU device or a precision other than fp32 with a runtime backend."""
+    name = str(backend).strip().lower()
+    if name not in BACKENDS:
+        raise InputError(f'unknown backend {backend!r}: expected one of {", ".join(BACKENDS)}')
+    if name == 'auto':
+        if device.type != 'cpu' or precision != 'fp32':
+            return 'torch'
+        installed = available_backends()
+        return next(b for b in AUTO_ORDER if b in installed)
+    if name == 'torch':
+        return name
+    if name not in available_backends():
+        raise InputError(f'backend {name!r}: the {_MODULES[name]} package is not installed '
+                         '(pip install acv_ros[runtimes])')
+    if device.type != 'cpu':
+        raise InputError(f'backend {name!r} runs on the CPU here (device is {device}); '
+                         "use backend 'torch' on a GPU (docs/performance.md#gpus)")
+    if precision != 'fp32':
+        raise InputError(f'backend {name!r} runs fp32 only (precision {precision!r} asked for)')
+    return name
+
+
+def backend_version(backend: str) -> str:
+    """Version of a runtime backend's package."""
+    module = __import__(_MODULES[backend])
+    return str(getattr(module, '__version__', 'unknown')).split('-')[0]
+
+
+def cache_dir() -> Path:
+    """The export cache: ``$ACV_ROS_CACHE_DIR``, else ``$XDG_CACHE_HOME/acv_stereo``, else
+    ``~/.cache/acv_stereo``."""
+    override = os.environ.get(CACHE_ENV)
+    if override:
+        return Path(override)
+    base = os.environ.get('XDG_CACHE_HOME') or str(Path.home() / '.cache')
+    return Path(base) / 'acv_stereo'
+
+
+def cache_path(folder: Path, variant: str, fingerprint: str, height: int, width: int,
+               max_disparity_px: int, backend: str) -> Path:
+    """The cached export of one weights, size, range and backend (its versions in the name:
+    a new runtime, PyTorch or package version exports afresh)."""
+    versions = (f'{backend}{backend_version(backend)}-torch{torch.__version__.split("+")[0]}'
+                f'-acv{__version__}')
+    name = (f'{variant}-{fingerprint[:16]}-{height}x{width}-d{max_disparity_px}-'
+            f'{versions}{_SUFFIX[backend]}')
+    return folder / name
+
+
+class _Session:
+    """One loaded export: ``run(left, right) -> (disparity, confidence)`` NumPy arrays."""
+
+    def __init__(self, backend: str, path: Path, threads: int) -> None:
+        self.backend = backend
+        self._run: Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
+        if backend == 'onnxruntime':
+            import onnxruntime as ort
+
+            options = ort.SessionOptions()
+            options.intra_op_num_threads = threads
+            options.inter_op_num_threads = 1
+            options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+            session = ort.InferenceSession(str(path), options,
+                                           providers=['CPUExecutionProvider'])
+
+            def run_ort(left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                disparity, confidence = session.run(
+                    None, {INPUT_NAMES[0]: left, INPUT_NAMES[1]: right})
+                return disparity, confidence
+
+            self._run = run_ort
+        else:
+            import openvino as ov
+
+            core = ov.Core()
+            compiled = core.compile_model(core.read_model(str(path)), 'CPU', {
+                'INFERENCE_NUM_THREADS': threads, 'INFERENCE_PRECISION_HINT': 'f32',
+                'PERFORMANCE_HINT': 'LATENCY', 'NUM_STREAMS': 1})
+            request = compiled.create_infer_request()
+
+            def run_ov(left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                request.infer({0: left, 1: right})
+                return (np.array(request.get_output_tensor(0).data, copy=True),
+                        np.array(request.get_output_tensor(1).data, copy=True))
+
+            self._run = run_ov
+
+    def run(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return self._run(left, right)
+
+
+class RuntimeForward:
+    """The network's forward by an exported model: :func:`run_network`'s contract (pad to
+    the stride, run over the rounded range, crop, mark pixels above the request invalid)
+    with the forward itself in ONNX Runtime or OpenVINO.
+
+    Args:
+        network: the eval-mode network as loaded (exported on first use of each size).
+        backend: ``'onnxruntime'`` or ``'openvino'``.
+        threads: CPU threads of the runtime; None: PyTorch's current number.
+        folder: export cache (default :func:`cache_dir`).
+    """
+
+    def __init__(self, network: nn.Module, backend: str, *, threads: int | None = None,
+                 folder: str | os.PathLike[str] | None = None) -> None:
+        if not isinstance(network, StereoNetwork):
+            raise InputError(f'expected an acv_core network, got {type(network).__name__}')
+        if backend not in RUNTIME_BACKENDS:
+            raise InputError(f'not a runtime backend: {backend!r}')
+        self.network = network
+        self.backend = backend
+        self.threads = threads
+        self.folder = Path(folder) if folder is not None else cache_dir()
+        self.fingerprint = state_fingerprint(network)
+        self._sessions: dict[tuple[int, int, int], _Session] = {}
+        self._lock = threading.Lock()
+        #: Seconds each (size, range) took to export (0: loaded from the cache), for logs.
+        self.export_seconds: dict[tuple[int, int, int], float] = {}
+
+    def model_path(self, height: int, width: int, max_disparity_px: int) -> Path:
+        """The cached export for a padded size and a rounded range."""
+        return cache_path(self.folder, self.network.variant, self.fingerprint, height, width,
+                          max_disparity_px, self.backend)
+
+    def session(self, height: int, width: int, max_disparity_px: int) -> _Session:
+        """The loaded export for a padded size and rounded range: from the cache, else
+        exported now."""
+        key = (height, width, max_disparity_px)
+        with self._lock:
+            found = self._sessions.get(key)
+            if found is not None:
+                return found
+            path = self.model_path(*key)
+            start = time.perf_counter()
+            if not path.exists():
+                export = export_onnx if self.backend == 'onnxruntime' else export_openvino
+                network = self.network
+                export(network, path, height=height, width=width,
+                       max_disparity_px=max_disparity_px)
+                self.export_seconds[key] = time.perf_counter() - start
+            else:
+                self.export_seconds[key] = 0.0
+            threads = self.threads if self.threads is not None else torch.get_num_threads()
+            created = _Session(self.backend, path, threads)
+            self._sessions[key] = created
+            return created
+
+    def __call__(self, left: Tensor, right: Tensor, *, max_disparity_px: int) -> StereoOutput:
+        network = self.network
+        assert isinstance(network, StereoNetwork)
+        run_disp = round_max_disparity(network.variant, max_disparity_px)
+        height, width = left.shape[-2:]
+        top = -height % network.stride
+        right_pad = -width % network.stride
+        if top or right_pad:
+            left = F.pad(left, (0, right_pad, top, 0))
+            right = F.pad(right, (0, right_pad, top, 0))
+        session = self.session(int(left.shape[-2]), int(left.shape[-1]), run_disp)
+        disparity_np, confidence_np = session.run(
+            np.ascontiguousarray(left.detach().float().cpu().numpy()),
+            np.ascontiguousarray(right.detach().float().cpu().numpy()))
+        disparity = torch.from_numpy(disparity_np)[:, top:, :width].float()
+        confidence = torch.from_numpy(confidence_np)[:, top:, :width].float()
+        valid = torch.isfinite(disparity) & (disparity <= max_disparity_px)
+        return StereoOutput(disparity=disparity, confidence=confidence, valid=valid)
+
+    def describe(self) -> dict[str, Any]:
+        """The backend, its version and the cache, for reports."""
+        return {'backend': self.backend, 'version': backend_version(self.backend),
+                'cache_dir': str(self.folder)}

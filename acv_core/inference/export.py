@@ -1,0 +1,242 @@
+"""Export a network, with its full-resolution refinement, to ONNX or OpenVINO IR.
+
+The exported graph is the network's eval-mode forward at one input size and one disparity
+range, both fixed in the file (the networks size their volumes, attention windows and
+sampling grids from the input shape, and the TorchScript exporter records those sizes as
+constants) and stated in its metadata (:func:`read_metadata`):
+
+========== ============= ====================================================================
+ name       dtype, shape  meaning
+========== ============= ====================================================================
+ left       float32,      left view, RGB, ``(pixel / 255 - mean) / std`` with the ImageNet
+            1x3xHxW       mean (0.485, 0.456, 0.406) and std (0.229, 0.224, 0.225), H and W
+                          multiples of the network's stride (32), padded with zeros after
+                          normalisation at the top and on the right
+ right      float32,      the right view, the same way
+            1x3xHxW
+ disparity  float32,      left-view disparity in pixels of the (padded) input
+            1xHxW
+ confidence float32,      the network's confidence in [0, 1]
+            1xHxW
+========== ============= ====================================================================
+
+:class:`acv_core.inference.session.StereoMatcher` (``backend='onnxruntime'`` or
+``'openvino'``) does the padding, cropping, scaling and SGBM fusion around the exported
+graph exactly as around the PyTorch network; :mod:`acv_core.inference.backends` caches the
+exports. The cost volumes are traced in their export-friendly forms
+(:func:`acv_core.nets.volumes.export_forms`).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import tempfile
+import warnings
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from acv_core import __version__
+from acv_core.errors import InputError
+from acv_core.nets.base import StereoNetwork
+from acv_core.nets.builder import round_max_disparity
+from acv_core.nets.heads import DisparityPrediction
+from acv_core.nets.volumes import export_forms
+
+__all__ = [
+    'EXPORT_FORMATS',
+    'INPUT_NAMES',
+    'METADATA_PREFIX',
+    'OPSET',
+    'OUTPUT_NAMES',
+    'ExportedNetwork',
+    'export_metadata',
+    'export_network',
+    'export_onnx',
+    'export_openvino',
+    'padded_size',
+    'read_metadata',
+    'state_fingerprint',
+]
+
+EXPORT_FORMATS = ('onnx', 'openvino')
+INPUT_NAMES = ('left', 'right')
+OUTPUT_NAMES = ('disparity', 'confidence')
+#: ONNX opset of the exports (GridSample needs 16).
+OPSET = 17
+#: Prefix of the metadata keys (ONNX ``metadata_props``, OpenVINO ``rt_info``).
+METADATA_PREFIX = 'acv_'
+
+
+class ExportedNetwork(nn.Module):
+    """``forward(left, right) -> (disparity, confidence)`` of an eval-mode network at a fixed
+    disparity range: the graph the exports hold."""
+
+    def __init__(self, network: StereoNetwork, max_disparity_px: int) -> None:
+        super().__init__()
+        self.network = network
+        self.max_disparity_px = round_max_disparity(network.variant, max_disparity_px)
+
+    def forward(self, left: Tensor, right: Tensor) -> tuple[Tensor, Tensor]:
+        prediction = self.network(left, right, max_disparity_px=self.max_disparity_px)
+        if not isinstance(prediction, DisparityPrediction):
+            raise InputError('export needs an eval-mode network')
+        return prediction.disparity.float(), prediction.confidence.float()
+
+
+def padded_size(network: nn.Module, height: int, width: int) -> tuple[int, int]:
+    """The size the network runs at for an image of ``height`` x ``width``: the next
+    multiples of its stride (:func:`acv_core.nets.builder.run_network` pads to it)."""
+    stride = int(getattr(network, 'stride', 1))
+    if height < 32 or width < 32:
+        raise InputError(f'export size must be at least 32 x 32, got {height} x {width}')
+    return -(-height // stride) * stride, -(-width // stride) * stride
+
+
+def state_fingerprint(network: nn.Module) -> str:
+    """SHA-256 of a network's state dict (names, dtypes, shapes and values): the weights'
+    identity in the export cache, whatever file (or none) they came from."""
+    digest = hashlib.sha256()
+    for name, tensor in sorted(network.state_dict().items()):
+        data = tensor.detach().cpu().contiguous().reshape(-1)
+        digest.update(f'{name}:{data.dtype}:{tuple(data.shape)};'.encode())
+        digest.update(data.view(torch.uint8).numpy().tobytes() if data.numel() else b'')
+    return digest.hexdigest()
+
+
+def export_metadata(network: StereoNetwork, height: int, width: int, max_disparity_px: int,
+                    fmt: str, extra: Mapping[str, str] | None = None) -> dict[str, str]:
+    """The metadata an export carries (all strings, keys without :data:`METADATA_PREFIX`)."""
+    return {
+        'variant': network.variant,
+        'height': str(height),
+        'width': str(width),
+        'max_disparity_px': str(max_disparity_px),
+        'stride': str(network.stride),
+        'full_refinement': str(getattr(network, 'refine_full', None) is not None).lower(),
+        'weights_sha256': state_fingerprint(network),
+        'inputs': json.dumps({name: 'float32 1x3xHxW, RGB, (pixel/255 - ImageNet mean) / std'
+                              for name in INPUT_NAMES}),
+        'outputs': json.dumps({'disparity': 'float32 1xHxW, px', 'confidence': 'float32 1xHxW'}),
+        'format': fmt,
+        'acv_core': __version__,
+        'torch': torch.__version__,
+        **dict(extra or {}),
+    }
+
+
+def _check_network(network: nn.Module) -> StereoNetwork:
+    if not isinstance(network, StereoNetwork):
+        raise InputError(f'export: expected an acv_core network, got {type(network).__name__}')
+    return network
+
+
+def _example(height: int, width: int) -> tuple[Tensor, Tensor]:
+    generator = torch.Generator().manual_seed(0)
+    left = torch.randn(1, 3, height, width, generator=generator)
+    return left, torch.roll(left, shifts=-4, dims=3)
+
+
+def export_onnx(network: nn.Module, output: str | os.PathLike[str], *, height: int,
+                width: int, max_disparity_px: int,
+                extra: Mapping[str, str] | None = None) -> dict[str, str]:
+    """Write the network as ONNX at ``height`` x ``width`` (rounded up to its stride) over
+    ``max_disparity_px`` (rounded up to its step); return the metadata written."""
+    import onnx
+
+    net = _check_network(network)
+    height, width = padded_size(net, height, width)
+    disparity = round_max_disparity(net.variant, max_disparity_px)
+    was_training = net.training
+    net.eval()
+    wrapper = ExportedNetwork(net, disparity).eval()
+    target = Path(output)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    metadata = export_metadata(net, height, width, disparity, 'onnx', extra)
+    handle, tmp_name = tempfile.mkstemp(suffix='.onnx', dir=target.parent)
+    os.close(handle)
+    tmp = Path(tmp_name)
+    try:
+        with torch.no_grad(), export_forms(), warnings.catch_warnings():
+            warnings.simplefilter('ignore')
+            torch.onnx.export(wrapper, _example(height, width), str(tmp), dynamo=False,
+                              opset_version=OPSET, input_names=list(INPUT_NAMES),
+                              output_names=list(OUTPUT_NAMES), do_constant_folding=True)
+        model = onnx.load(str(tmp))
+        for key, value in metadata.items():
+            entry = model.metadata_props.add()
+            entry.key, entry.value = METADATA_PREFIX + key, value
+        onnx.save(model, str(tmp))
+        os.replace(tmp, target)
+    finally:
+        tmp.unlink(missing_ok=True)
+        net.train(was_training)
+    return metadata
+
+
+def export_openvino(network: nn.Module, output: str | os.PathLike[str], *, height: int,
+                    width: int, max_disparity_px: int,
+                    extra: Mapping[str, str] | None = None) -> dict[str, str]:
+    """Write the network as OpenVINO IR (``output`` ``.xml`` and its ``.bin``), full fp32
+    weights, by way of the ONNX export; return the metadata written."""
+    import openvino as ov
+
+    net = _check_network(network)
+    target = Path(output)
+    if target.suffix != '.xml':
+        raise InputError(f'an OpenVINO model is an .xml file (and its .bin): got {target}')
+    target.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=target.parent) as tmp_dir:
+        onnx_file = Path(tmp_dir) / 'network.onnx'
+        metadata = export_onnx(net, onnx_file, height=height, width=width,
+                               max_disparity_px=max_disparity_px,
+                               extra={**dict(extra or {}), 'format': 'openvino'})
+        model = ov.convert_model(str(onnx_file))
+        for key, value in metadata.items():
+            model.set_rt_info(value, ['acv', key])
+        tmp_xml = Path(tmp_dir) / 'network.xml'
+        ov.save_model(model, str(tmp_xml), compress_to_fp16=False)
+        os.replace(tmp_xml.with_suffix('.bin'), target.with_suffix('.bin'))
+        os.replace(tmp_xml, target)
+    return metadata
+
+
+def export_network(network: nn.Module, output: str | os.PathLike[str], *, fmt: str,
+                   height: int, width: int, max_disparity_px: int,
+                   extra: Mapping[str, str] | None = None) -> dict[str, str]:
+    """:func:`export_onnx` or :func:`export_openvino` by ``fmt``."""
+    if fmt == 'onnx':
+        return export_onnx(network, output, height=height, width=width,
+                           max_disparity_px=max_disparity_px, extra=extra)
+    if fmt == 'openvino':
+        return export_openvino(network, output, height=height, width=width,
+                               max_disparity_px=max_disparity_px, extra=extra)
+    raise InputError(f'unknown export format {fmt!r}: expected one of {EXPORT_FORMATS}')
+
+
+def read_metadata(path: str | os.PathLike[str]) -> dict[str, str]:
+    """The metadata of an export (keys without :data:`METADATA_PREFIX`)."""
+    file = Path(path)
+    found: dict[str, Any] = {}
+    if file.suffix == '.onnx':
+        import onnx
+
+        model = onnx.load(str(file), load_external_data=False)
+        found = {p.key[len(METADATA_PREFIX):]: p.value for p in model.metadata_props
+                 if p.key.startswith(METADATA_PREFIX)}
+    elif file.suffix == '.xml':
+        import openvino as ov
+
+        info = ov.Core().read_model(str(file)).get_rt_info()
+        if 'acv' in info.keys():
+            section = info['acv']
+            found = ({key: value.astype(str) if hasattr(value, 'astype') else value
+                      for key, value in section.items()} if isinstance(section, dict) else {})
+    else:
+        raise InputError(f'not an ONNX (.onnx) or OpenVINO (.xml) file: {file}')
+    return {str(k): str(v) for k, v in found.items()}
