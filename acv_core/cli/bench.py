@@ -5,13 +5,16 @@ there). The ROS pipeline, DDS and bag processing are timed by ``acv-bag bench``.
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import sys
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
 
 from acv_core.evaluation.bench import format_report, run_benchmark
+from acv_core.inference.backends import BACKENDS
 from acv_core.inference.session import PRECISIONS
 from acv_core.nets.builder import VARIANTS
 
@@ -27,7 +30,10 @@ _SWITCHES = (
     ('--compile', 'torch.compile the network (it compiles during the warm-up)'),
     ('--no-sgbm', 'skip OpenCV SGBM'),
     ('--no-flops', 'skip the FLOP count'),
+    ('--no-reference', 'skip the official Fast-ACVNet timing reference'),
 )
+#: The rows of ``--markdown`` (the README's performance table): height, width, input scale.
+MARKDOWN_ROWS = ((384, 1248, 1.0), (480, 640, 1.0), (384, 1248, 0.5))
 
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:
@@ -51,7 +57,15 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     )
     for flag, help_text in _SWITCHES:
         parser.add_argument(flag, action='store_true', help=help_text)
+    parser.add_argument('--backend', choices=(*BACKENDS, 'all'), default='all',
+                        help="where the network's forward runs; all (default): every "
+                             "installed backend side by side, headline: what auto picks")
+    parser.add_argument('--input-scale', type=float, default=1.0, metavar='S',
+                        help='run the network on images shrunk by S in (0, 1] (1)')
     parser.add_argument('--json', action='store_true', help='print one JSON object')
+    parser.add_argument('--markdown', action='store_true',
+                        help='the README performance table: 384x1248, 640x480 and 384x1248 '
+                             'at input scale 0.5, each one run (overrides the size options)')
 
 
 @contextmanager
@@ -68,7 +82,50 @@ def quiet_stdout(enabled: bool) -> Iterator[None]:
         sys.stdout = saved
 
 
+def _ms(value: float) -> str:
+    return f'{value / 1e3:.2f} s' if value >= 1e3 else f'{value:.0f} ms'
+
+
+def markdown_table(reports: list[dict[str, Any]]) -> str:
+    """The README's performance table of ``--markdown`` reports: per row every backend, the
+    official Fast-ACVNet reference of the same run and SGBM."""
+    lines = ['| Input | Run | Latency | fps | Network forward | vs official Fast-ACVNet fp32 '
+             '(same run) |', '|---|---|---:|---:|---:|---:|']
+    for report in reports:
+        size = f'{report["height"]}×{report["width"]}'
+        if report['input_scale'] != 1.0:
+            size += f', input_scale {report["input_scale"]:g}'
+        for name, entry in report['backends'].items():
+            star = ' (`auto`)' if name == report['backend'] else ''
+            forward = entry['stages']['network'] or sum(
+                entry['stages'][k] for k in ('features', 'cost_volumes', 'attention',
+                                             'aggregation', 'regression', 'full_refinement'))
+            lines.append(f'| {size} | ACVNet-Fast, `{name}`{star} | {_ms(entry["median_ms"])} '
+                         f'| {1e3 / entry["median_ms"]:.2f} | {_ms(forward)} | '
+                         f'{entry.get("ratio_to_reference", float("nan")):.2f}× |')
+        if 'reference' in report:
+            ref = report['reference']['median_ms']
+            lines.append(f'| {size} | official Fast-ACVNet fp32 (reference) | {_ms(ref)} | '
+                         f'{1e3 / ref:.2f} | {_ms(ref)} | 1.00× |')
+        if 'sgbm_ms' in report:
+            lines.append(f'| {size} | OpenCV SGBM | {_ms(report["sgbm_ms"])} | '
+                         f'{1e3 / report["sgbm_ms"]:.1f} | | |')
+    return '\n'.join(lines)
+
+
 def run(args: argparse.Namespace) -> int:
+    args.reference = not args.no_reference
+    if args.markdown:
+        reports = []
+        with quiet_stdout(True):
+            for height, width, scale in MARKDOWN_ROWS:
+                row = copy.copy(args)
+                row.height, row.width, row.input_scale = height, width, scale
+                reports.append(run_benchmark(row))
+        print(markdown_table(reports))
+        if args.json:
+            print(json.dumps(reports), file=sys.stderr)
+        return 0
     with quiet_stdout(args.json):
         report = run_benchmark(args)
     if args.json:

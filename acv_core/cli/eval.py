@@ -80,7 +80,9 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
                         help="network arithmetic: 'auto', 'fp32', 'bf16' or 'fp16'")
     parser.add_argument('--threads', type=int, default=None, help='torch CPU threads')
     parser.add_argument('--backend', choices=BACKENDS, default='torch',
-                        help="where the network's forward runs: torch, onnxruntime, openvino or auto (the fastest installed; exports are cached, see docs/performance.md) (default: torch)")
+                        help="where the network's forward runs: torch (default), onnxruntime, "
+                             'openvino or auto (the fastest installed; exports are cached: '
+                             'docs/performance.md)')
     parser.add_argument('--no-sgbm-fusion', action='store_true',
                         help="the network alone, without the choice of SGBM's disparity the "
                              'weights may hold (acv_core.inference.fusion)')

@@ -3,9 +3,10 @@ full-resolution refinement, as an ONNX or OpenVINO IR file at one image size and
 range (:mod:`acv_core.inference.export`, which documents its inputs and outputs).
 
 The size is rounded up to the network's stride (32) and the range to the one the weights run
-at for the requested maximum (:meth:`~acv_core.inference.session.StereoMatcher.network_disparity_px`),
-both written to the file's metadata. The SGBM fusion stays outside the file: it needs
-OpenCV SGBM (``StereoMatcher(backend=...)`` applies it around the exported forward).
+at for the requested maximum
+(:meth:`~acv_core.inference.session.StereoMatcher.network_disparity_px`), both written
+to the file's metadata. The SGBM fusion stays outside the file: it needs OpenCV SGBM
+(``StereoMatcher(backend=...)`` applies it around the exported forward).
 """
 
 from __future__ import annotations

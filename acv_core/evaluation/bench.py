@@ -25,6 +25,18 @@ times untimed, then ``--runs`` times timed. Reported:
   work is not counted), the achieved rate, and its fraction of the CPU's nominal peak
   (threads x 2 FMA units x SIMD fp32 lanes x 2 flops x the ``cpu MHz`` of
   ``/proc/cpuinfo``; on CUDA no peak is assumed);
+- ``backends``: with ``--backend all`` (the default) every installed backend
+  (:mod:`acv_core.inference.backends`: torch, onnxruntime, openvino), each a whole
+  :meth:`~acv_core.inference.session.StereoMatcher.match` with the same pre- and
+  postprocessing and SGBM fusion, timed round by round interleaved with the others and with
+  the reference, with its stages (a runtime's forward is one stage, ``network``) and its
+  ratio to the reference; the top-level figures are those of the backend ``auto`` picks
+  (``backend``). Exports are made during the warm-up (or found in the cache);
+- ``reference``: the official Fast-ACVNet's fp32 forward (:mod:`acv_core.evaluation.reference`,
+  a timing reference with random weights, eager PyTorch as its code runs) on the same pair
+  at the size the network runs at, interleaved with the backends, and ``reference_rewritten``:
+  the same network with this package's inference rewrites, a stricter yardstick;
+  ``ratio_to_reference`` is each backend's median over the reference's;
 - ``sgbm_ms``: OpenCV semi-global matching (:func:`acv_core.inference.sgbm.sgbm_disparity`, the
   evaluation's settings) on the same pair with the same number of threads and runs.
 
@@ -56,8 +68,10 @@ from torch.utils.flop_counter import FlopCounterMode
 
 from acv_core.datasets.synthetic import SceneConfig, generate_pair
 from acv_core.errors import InputError
-from acv_core.inference.rewrites import InferenceOptions
-from acv_core.inference.session import StereoMatcher
+from acv_core.evaluation.reference import ReferenceFastACVNet, reference_forward
+from acv_core.inference.backends import available_backends, resolve_backend
+from acv_core.inference.rewrites import InferenceOptions, optimize_for_inference
+from acv_core.inference.session import StereoMatcher, scaled_size
 from acv_core.inference.weights import build_for_weights, default_weights_path, load_weights
 from acv_core.nets.builder import round_max_disparity, run_network
 
@@ -77,7 +91,7 @@ __all__ = [
 #: Stages in pipeline order: the session's and the networks' record_function ranges.
 NETWORK_STAGES = ('features', 'cost_volumes', 'attention', 'aggregation', 'regression',
                   'full_refinement')
-STAGES = ('preprocess', *NETWORK_STAGES, 'postprocess', 'sgbm_fusion')
+STAGES = ('preprocess', 'network', *NETWORK_STAGES, 'postprocess', 'sgbm_fusion')
 #: Seed of the benchmark scene (a fixed, reproducible pair).
 BENCH_SEED = 20_220_601
 #: FMA units per core assumed for the peak (true for AVX2 / AVX-512 server cores).
@@ -213,6 +227,8 @@ class BenchSetup:
     left: npt.NDArray[np.uint8]
     right: npt.NDArray[np.uint8]
     weights: str
+    #: Every backend timed, by name (the headline ``matcher`` among them).
+    matchers: dict[str, StereoMatcher] | None = None
 
 
 def build_setup(args: argparse.Namespace) -> BenchSetup:
@@ -231,18 +247,26 @@ def build_setup(args: argparse.Namespace) -> BenchSetup:
     optimize: bool | InferenceOptions = False
     if not args.no_optimize:
         optimize = InferenceOptions(channels_last=not args.no_channels_last, compile=args.compile)
-    matcher = StereoMatcher(
-        args.model, weights=weights, device=args.device, precision=args.precision,
-        max_disparity_px=args.max_disparity, threads=args.threads, model=model,
-        optimize=optimize,
-    )
+    requested = getattr(args, 'backend', 'torch')
+    names = (available_backends() if requested == 'all' else (requested,))
+    matchers: dict[str, StereoMatcher] = {}
+    for name in names:
+        matchers[name] = StereoMatcher(
+            args.model, weights=weights, device=args.device, precision=args.precision,
+            max_disparity_px=args.max_disparity, threads=args.threads, model=model,
+            optimize=optimize, backend=name, input_scale=getattr(args, 'input_scale', 1.0),
+        )
+    first = next(iter(matchers.values()))
+    headline = resolve_backend('auto' if requested == 'all' else requested, first.device,
+                               first.precision)
+    matcher = matchers.get(headline, first)
     scene = generate_pair(
         BENCH_SEED, height=args.height, width=args.width,
         max_disparity_px=float(min(args.max_disparity, args.width // 4)),
         config=SceneConfig.validation(),
     )
     return BenchSetup(matcher, scene.left, scene.right,
-                      'random' if weights is None else str(weights))
+                      'random' if weights is None else str(weights), matchers)
 
 
 def run_benchmark(args: argparse.Namespace, setup: BenchSetup | None = None) -> dict[str, Any]:
@@ -250,23 +274,38 @@ def run_benchmark(args: argparse.Namespace, setup: BenchSetup | None = None) -> 
     ``setup`` (from :func:`build_setup`) to time a matcher the caller holds too."""
     setup = build_setup(args) if setup is None else setup
     matcher, left, right = setup.matcher, setup.left, setup.right
+    matchers = setup.matchers or {matcher.backend: matcher}
     threads = torch.get_num_threads()
 
-    def infer() -> Any:
-        return matcher.match(left, right, max_disparity_px=args.max_disparity)
+    def infer_with(m: StereoMatcher) -> Callable[[], Any]:
+        return lambda: m.match(left, right, max_disparity_px=args.max_disparity)
 
+    reference = _reference(args, matcher, left) if getattr(args, 'reference', False) else None
     _warm_profiler()
     rss_before_kib = _status_kib('VmRSS')
     peak_reset = _reset_peak_rss()
     hwm_before_kib = _status_kib('VmHWM')
-    for _ in range(args.warmup):
-        infer()
-    whole: list[float] = []
-    stages: list[dict[str, float]] = []
-    for _ in range(args.runs):
-        whole.append(timed_ms(infer))
-        stages.append(stage_times_ms(infer))
+    for m in matchers.values():  # the first call of a runtime backend exports (or loads)
+        infer_with(m)()
+    for fn in (reference or {}).values():
+        fn()
+    for _ in range(max(0, args.warmup - 1)):
+        for m in matchers.values():
+            infer_with(m)()
+        for fn in (reference or {}).values():
+            fn()
+    times: dict[str, list[float]] = {name: [] for name in (*matchers, *(reference or {}))}
+    profiled: dict[str, list[dict[str, float]]] = {name: [] for name in matchers}
+    for _ in range(args.runs):  # round by round, so that all see the same machine load
+        for name, m in matchers.items():
+            times[name].append(timed_ms(infer_with(m)))
+        for name, fn in (reference or {}).items():
+            times[name].append(timed_ms(fn))
+        for name, m in matchers.items():
+            profiled[name].append(stage_times_ms(infer_with(m)))
     hwm_kib = _status_kib('VmHWM')
+    whole = times[matcher.backend]
+    stages = profiled[matcher.backend]
 
     report: dict[str, Any] = {
         'model': args.model,
@@ -284,6 +323,8 @@ def run_benchmark(args: argparse.Namespace, setup: BenchSetup | None = None) -> 
         'optimized': not args.no_optimize,
         'channels_last': not (args.no_optimize or args.no_channels_last),
         'compiled': bool(args.compile) and not args.no_optimize,
+        'backend': matcher.backend,
+        'input_scale': matcher.input_scale,
         **_stats(whole),
         'stages': {
             name: statistics.median(s[name] for s in stages) for name in (*STAGES, 'other')
@@ -309,10 +350,40 @@ def run_benchmark(args: argparse.Namespace, setup: BenchSetup | None = None) -> 
     }
     if matcher.device.type == 'cuda':
         report['machine']['gpu'] = torch.cuda.get_device_name(matcher.device)
+    report['backends'] = {
+        name: {**_stats(times[name]), 'stages': {
+            stage: statistics.median(s[stage] for s in profiled[name])
+            for stage in (*STAGES, 'other')}}
+        for name in matchers}
+    if reference is not None:
+        for name in reference:
+            report[name] = _stats(times[name])
+        base = report['reference']['median_ms']
+        report['ratio_to_reference'] = report['median_ms'] / base
+        for entry in report['backends'].values():
+            entry['ratio_to_reference'] = entry['median_ms'] / base
+            entry['ratio_to_reference_rewritten'] = (
+                entry['median_ms'] / report['reference_rewritten']['median_ms'])
     _add_flops(report, args, matcher, left, threads)
     if not args.no_sgbm:
         report.update(_sgbm(left, right, args, threads))
     return report
+
+
+def _reference(args: argparse.Namespace, matcher: StereoMatcher,
+               left: npt.NDArray[np.uint8]) -> dict[str, Callable[[], Any]]:
+    """The reference's forward as loaded and rewritten (:mod:`acv_core.evaluation.reference`)
+    at the size and over the range the benchmarked network runs."""
+    height, width = scaled_size(left.shape[0], left.shape[1], matcher.input_scale)
+    stride = ReferenceFastACVNet.stride
+    padded = (1, 3, math.ceil(height / stride) * stride, math.ceil(width / stride) * stride)
+    generator = torch.Generator().manual_seed(BENCH_SEED)
+    images = torch.randn(padded, generator=generator).to(matcher.device)
+    disparity = _network_range(args, matcher) if matcher.variant == 'acvnet_fast' else 192
+    network = ReferenceFastACVNet(disparity).to(matcher.device).eval()
+    rewritten = optimize_for_inference(network)
+    return {'reference': lambda: reference_forward(network, images, images),
+            'reference_rewritten': lambda: reference_forward(rewritten, images, images)}
 
 
 def _network_range(args: argparse.Namespace, matcher: StereoMatcher) -> int:
@@ -375,7 +446,8 @@ def _fmt(value: float | None, unit: str = 'ms') -> str:
 def format_report(report: dict[str, Any]) -> str:
     """The human-readable table of a report."""
     lines = [
-        f'{report["model"]} {report["height"]}x{report["width"]}, {report["precision"]}, '
+        f'{report["model"]} {report["height"]}x{report["width"]} (input scale '
+        f'{report["input_scale"]:g}), backend {report["backend"]}, {report["precision"]}, '
         f'{report["threads"]} threads on {report["device"]} ({report["machine"]["cpu"]}, '
         f'{report["machine"]["cpu_capability"]}), weights: {report["weights"]}',
         f'max disparity {report["max_disparity_px"]} px, the network runs over '
@@ -402,6 +474,14 @@ def format_report(report: dict[str, Any]) -> str:
                 f'  {100 * report["fraction_of_peak"]:.1f}% of a {report["peak_gflops"]:.0f} '
                 f'GFLOP/s peak: {report["peak_assumption"]}'
             )
+    for name, entry in report.get('backends', {}).items():
+        ratio = entry.get('ratio_to_reference')
+        lines.append(f'backend {name:<12} median {_fmt(entry["median_ms"])}'
+                     + ('' if ratio is None else f', {ratio:.2f}x the official Fast-ACVNet'))
+    if 'reference' in report:
+        lines.append(f'official Fast-ACVNet fp32 forward (timing reference, random weights): '
+                     f'median {_fmt(report["reference"]["median_ms"])}; with this package\'s '
+                     f'rewrites {_fmt(report["reference_rewritten"]["median_ms"])}')
     if 'sgbm_ms' in report:
         lines.append(
             f'OpenCV SGBM: median {_fmt(report["sgbm_ms"])}, min {_fmt(report["sgbm_min_ms"])}'

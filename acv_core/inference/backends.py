@@ -40,7 +40,7 @@ from acv_core.errors import InputError
 from acv_core.inference.export import (
     INPUT_NAMES,
     export_onnx,
-    export_openvino,
+    onnx_to_openvino,
     state_fingerprint,
 )
 from acv_core.nets.base import StereoNetwork
@@ -117,15 +117,18 @@ def cache_dir() -> Path:
     return Path(base) / 'acv_stereo'
 
 
-def cache_path(folder: Path, variant: str, fingerprint: str, height: int, width: int,
-               max_disparity_px: int, backend: str) -> Path:
-    """The cached export of one weights, size, range and backend (its versions in the name:
-    a new runtime, PyTorch or package version exports afresh)."""
-    versions = (f'{backend}{backend_version(backend)}-torch{torch.__version__.split("+")[0]}'
-                f'-acv{__version__}')
+def cache_path(folder: Path, variant: str, fingerprint: str, shape: tuple[int, int, int],
+               backend: str) -> Path:
+    """The cached export of one weights, size, range and backend, the versions it depends on
+    in its name (a new PyTorch or package version exports afresh, a new OpenVINO converts
+    afresh): ``<variant>-<weights>-<H>x<W>-d<range>-torch<v>-acv<v>.onnx``, which ONNX
+    Runtime runs and OpenVINO converts, and that name with ``-openvino<v>.xml``."""
+    height, width, max_disparity_px = shape
     name = (f'{variant}-{fingerprint[:16]}-{height}x{width}-d{max_disparity_px}-'
-            f'{versions}{_SUFFIX[backend]}')
-    return folder / name
+            f'torch{torch.__version__.split("+")[0]}-acv{__version__}')
+    if backend == 'openvino':
+        name += f'-openvino{backend_version(backend)}'
+    return folder / f'{name}{_SUFFIX[backend]}'
 
 
 class _Session:
@@ -200,8 +203,8 @@ class RuntimeForward:
 
     def model_path(self, height: int, width: int, max_disparity_px: int) -> Path:
         """The cached export for a padded size and a rounded range."""
-        return cache_path(self.folder, self.network.variant, self.fingerprint, height, width,
-                          max_disparity_px, self.backend)
+        return cache_path(self.folder, self.network.variant, self.fingerprint,
+                          (height, width, max_disparity_px), self.backend)
 
     def session(self, height: int, width: int, max_disparity_px: int) -> _Session:
         """The loaded export for a padded size and rounded range: from the cache, else
@@ -213,14 +216,16 @@ class RuntimeForward:
                 return found
             path = self.model_path(*key)
             start = time.perf_counter()
+            self.export_seconds[key] = 0.0
             if not path.exists():
-                export = export_onnx if self.backend == 'onnxruntime' else export_openvino
-                network = self.network
-                export(network, path, height=height, width=width,
-                       max_disparity_px=max_disparity_px)
+                onnx_file = cache_path(self.folder, self.network.variant, self.fingerprint,
+                                       key, 'onnxruntime')
+                if not onnx_file.exists():
+                    export_onnx(self.network, onnx_file, height=height, width=width,
+                                max_disparity_px=max_disparity_px)
+                if self.backend == 'openvino':
+                    onnx_to_openvino(onnx_file, path)
                 self.export_seconds[key] = time.perf_counter() - start
-            else:
-                self.export_seconds[key] = 0.0
             threads = self.threads if self.threads is not None else torch.get_num_threads()
             created = _Session(self.backend, path, threads)
             self._sessions[key] = created

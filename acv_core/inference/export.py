@@ -59,6 +59,7 @@ __all__ = [
     'export_network',
     'export_onnx',
     'export_openvino',
+    'onnx_to_openvino',
     'padded_size',
     'read_metadata',
     'state_fingerprint',
@@ -110,7 +111,7 @@ def state_fingerprint(network: nn.Module) -> str:
 
 
 def export_metadata(network: StereoNetwork, height: int, width: int, max_disparity_px: int,
-                    fmt: str, extra: Mapping[str, str] | None = None) -> dict[str, str]:
+                    *, fmt: str, extra: Mapping[str, str] | None = None) -> dict[str, str]:
     """The metadata an export carries (all strings, keys without :data:`METADATA_PREFIX`)."""
     return {
         'variant': network.variant,
@@ -157,7 +158,7 @@ def export_onnx(network: nn.Module, output: str | os.PathLike[str], *, height: i
     wrapper = ExportedNetwork(net, disparity).eval()
     target = Path(output)
     target.parent.mkdir(parents=True, exist_ok=True)
-    metadata = export_metadata(net, height, width, disparity, 'onnx', extra)
+    metadata = export_metadata(net, height, width, disparity, fmt='onnx', extra=extra)
     handle, tmp_name = tempfile.mkstemp(suffix='.onnx', dir=target.parent)
     os.close(handle)
     tmp = Path(tmp_name)
@@ -172,6 +173,7 @@ def export_onnx(network: nn.Module, output: str | os.PathLike[str], *, height: i
             entry = model.metadata_props.add()
             entry.key, entry.value = METADATA_PREFIX + key, value
         onnx.save(model, str(tmp))
+        tmp.chmod(0o644)
         os.replace(tmp, target)
     finally:
         tmp.unlink(missing_ok=True)
@@ -184,7 +186,6 @@ def export_openvino(network: nn.Module, output: str | os.PathLike[str], *, heigh
                     extra: Mapping[str, str] | None = None) -> dict[str, str]:
     """Write the network as OpenVINO IR (``output`` ``.xml`` and its ``.bin``), full fp32
     weights, by way of the ONNX export; return the metadata written."""
-    import openvino as ov
 
     net = _check_network(network)
     target = Path(output)
@@ -193,12 +194,23 @@ def export_openvino(network: nn.Module, output: str | os.PathLike[str], *, heigh
     target.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=target.parent) as tmp_dir:
         onnx_file = Path(tmp_dir) / 'network.onnx'
-        metadata = export_onnx(net, onnx_file, height=height, width=width,
-                               max_disparity_px=max_disparity_px,
-                               extra={**dict(extra or {}), 'format': 'openvino'})
-        model = ov.convert_model(str(onnx_file))
-        for key, value in metadata.items():
-            model.set_rt_info(value, ['acv', key])
+        export_onnx(net, onnx_file, height=height, width=width,
+                    max_disparity_px=max_disparity_px, extra=extra)
+        return onnx_to_openvino(onnx_file, target)
+
+
+def onnx_to_openvino(onnx_file: str | os.PathLike[str],
+                     output: str | os.PathLike[str]) -> dict[str, str]:
+    """Convert an export of :func:`export_onnx` to OpenVINO IR (fp32 weights, its metadata
+    kept, ``format`` set to ``openvino``); return the metadata."""
+    import openvino as ov
+
+    target = Path(output)
+    metadata = {**read_metadata(onnx_file), 'format': 'openvino'}
+    model = ov.convert_model(str(onnx_file))
+    for key, value in metadata.items():
+        model.set_rt_info(value, ['acv', key])
+    with tempfile.TemporaryDirectory(dir=target.parent) as tmp_dir:
         tmp_xml = Path(tmp_dir) / 'network.xml'
         ov.save_model(model, str(tmp_xml), compress_to_fp16=False)
         os.replace(tmp_xml.with_suffix('.bin'), target.with_suffix('.bin'))
@@ -233,8 +245,8 @@ def read_metadata(path: str | os.PathLike[str]) -> dict[str, str]:
         import openvino as ov
 
         info = ov.Core().read_model(str(file)).get_rt_info()
-        if 'acv' in info.keys():
-            section = info['acv']
+        section = next((value for key, value in info.items() if key == 'acv'), None)
+        if section is not None:
             found = ({key: value.astype(str) if hasattr(value, 'astype') else value
                       for key, value in section.items()} if isinstance(section, dict) else {})
     else:

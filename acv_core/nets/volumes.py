@@ -17,9 +17,9 @@ from acv_core.errors import InputError
 
 __all__ = [
     'adaptive_patch_matching',
+    'concat_volume',
     'export_forms',
     'exporting',
-    'concat_volume',
     'groupwise_correlation_volume',
     'patch_conv',
     'planar_depthwise_conv',

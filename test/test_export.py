@@ -1,0 +1,155 @@
+"""Export (ONNX, OpenVINO IR) and the runtime backends: the export-friendly forms equal the
+ordinary ones, and ONNX Runtime and OpenVINO give PyTorch's disparities on a textured pair
+through the same :class:`StereoMatcher` code (small sizes, so that the exports stay quick)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from acv_core.cli import main
+from acv_core.datasets.synthetic import generate_pair
+from acv_core.errors import InputError
+from acv_core.inference import backends
+from acv_core.inference.export import padded_size, read_metadata, state_fingerprint
+from acv_core.inference.session import StereoMatcher, StereoResult
+from acv_core.nets import refinement, volumes
+from acv_core.nets.builder import build_model
+
+pytest.importorskip('onnxruntime')
+pytest.importorskip('openvino')
+
+SIZES = ((64, 96), (96, 160))
+MAX_DISPARITY = 64
+
+
+def test_export_forms_equal_the_ordinary_ones() -> None:
+    generator = torch.Generator().manual_seed(0)
+    left = torch.randn(2, 16, 6, 20, generator=generator)
+    right = torch.randn(2, 16, 6, 20, generator=generator)
+    ordinary = volumes.groupwise_correlation_volume(left, right, 8, 4)
+    concat = volumes.concat_volume(left, right, 8)
+    window = refinement._window_sum(left)
+    assert not volumes.exporting()
+    with volumes.export_forms():
+        assert volumes.exporting()
+        exported = volumes.groupwise_correlation_volume(left, right, 8, 4)
+        concat_exported = volumes.concat_volume(left, right, 8)
+        window_exported = refinement._window_sum(left)
+    assert not volumes.exporting()
+    assert exported.shape == ordinary.shape == (2, 4, 8, 6, 20)
+    torch.testing.assert_close(exported, ordinary, rtol=0, atol=1e-6)
+    torch.testing.assert_close(concat_exported, concat, rtol=0, atol=0)
+    torch.testing.assert_close(window_exported, window, rtol=0, atol=1e-5)
+    # zeros left of the shift, as the definition says
+    assert torch.all(exported[:, :, 5, :, :5] == 0)
+
+
+@pytest.fixture(scope='module')
+def cache(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return tmp_path_factory.mktemp('exports')
+
+
+@pytest.fixture(scope='module')
+def pairs() -> list[tuple[np.ndarray, np.ndarray]]:
+    scenes = [generate_pair(11 + i, height=h, width=w, max_disparity_px=24.0)
+              for i, (h, w) in enumerate(SIZES)]
+    return [(s.left, s.right) for s in scenes]
+
+
+@pytest.fixture(scope='module')
+def torch_results(pairs: list[tuple[np.ndarray, np.ndarray]]) -> list[StereoResult]:
+    matcher = StereoMatcher('acvnet_fast', device='cpu', max_disparity_px=MAX_DISPARITY,
+                            backend='torch')
+    return [matcher.match(left, right) for left, right in pairs]
+
+
+@pytest.mark.parametrize('backend', backends.RUNTIME_BACKENDS)
+def test_runtime_backends_match_pytorch(backend: str, cache: Path,
+                                        pairs: list[tuple[np.ndarray, np.ndarray]],
+                                        torch_results: list[StereoResult]) -> None:
+    matcher = StereoMatcher('acvnet_fast', device='cpu', max_disparity_px=MAX_DISPARITY,
+                            backend=backend, cache_dir=cache)
+    assert matcher.backend == backend and matcher.fusion is not None
+    for (left, right), expected in zip(pairs, torch_results, strict=True):
+        got = matcher.match(left, right)
+        assert got.disparity.shape == left.shape[:2]
+        assert float(np.abs(got.disparity - expected.disparity).mean()) <= 0.05
+        assert float(np.abs(got.confidence - expected.confidence).mean()) <= 1e-3
+        assert (got.valid != expected.valid).mean() <= 1e-3
+        assert abs(got.sgbm_pixels - expected.sgbm_pixels) <= 0.002 * got.valid.size
+        assert got.network_max_disparity_px == expected.network_max_disparity_px
+    # input_scale and the rounding of the range go through the same session code
+    left, right = pairs[1]
+    scaled = matcher.match(left, right, input_scale=0.5, max_disparity_px=40)
+    reference = StereoMatcher('acvnet_fast', device='cpu', backend='torch').match(
+        left, right, input_scale=0.5, max_disparity_px=40)
+    assert float(np.abs(scaled.disparity - reference.disparity).mean()) <= 0.05
+    assert np.array_equal(scaled.valid, reference.valid) or (
+        (scaled.valid != reference.valid).mean() <= 1e-3)
+    # the exports are cached: a second matcher loads them and exports nothing
+    again = StereoMatcher('acvnet_fast', device='cpu', max_disparity_px=MAX_DISPARITY,
+                          backend=backend, cache_dir=cache)
+    repeat = again.match(*pairs[0])
+    runtime = again._runtime
+    assert runtime is not None and set(runtime.export_seconds.values()) == {0.0}
+    assert np.array_equal(repeat.disparity, matcher.match(*pairs[0]).disparity)
+    files = sorted(p.name for p in cache.iterdir() if p.suffix in ('.onnx', '.xml'))
+    assert any(backend in name and '64x96-d192' in name for name in files)
+
+
+def test_acvnet_exports_too(tmp_path: Path) -> None:
+    torch.manual_seed(0)
+    model = build_model('acvnet', max_disparity_px=64).eval()
+    scene = generate_pair(5, height=64, width=64, max_disparity_px=16.0)
+    expected = StereoMatcher(model=model, device='cpu', optimize=False).match(
+        scene.left, scene.right, max_disparity_px=64)
+    got = StereoMatcher(model=model, device='cpu', backend='onnxruntime',
+                        cache_dir=tmp_path).match(scene.left, scene.right, max_disparity_px=64)
+    assert float(np.abs(got.disparity - expected.disparity).mean()) <= 0.05
+
+
+def test_export_command_writes_metadata(tmp_path: Path, capsys: pytest.CaptureFixture[str]
+                                        ) -> None:
+    target = tmp_path / 'fast.onnx'
+    assert main(['export', '--format', 'onnx', '--output', str(target), '--height', '50',
+                 '--width', '90', '--max-disparity', '64']) == 0
+    assert 'left/right float32 1x3x64x96' in capsys.readouterr().out
+    meta = read_metadata(target)
+    assert (meta['variant'], meta['height'], meta['width']) == ('acvnet_fast', '64', '96')
+    assert meta['max_disparity_px'] == '192'  # the range the shipped weights run at
+    assert meta['requested_max_disparity_px'] == '64' and meta['full_refinement'] == 'true'
+    matcher = StereoMatcher('acvnet_fast', device='cpu')
+    assert meta['weights_sha256'] == state_fingerprint(matcher.model)
+    assert main(['export', '--format', 'openvino', '--output', str(tmp_path / 'x.onnx')]) == 2
+
+
+def test_backend_choice() -> None:
+    cpu = torch.device('cpu')
+    assert backends.resolve_backend('auto', cpu, 'fp32') == next(
+        b for b in backends.AUTO_ORDER if b in backends.available_backends())
+    assert backends.resolve_backend('auto', cpu, 'bf16') == 'torch'
+    assert backends.resolve_backend('auto', torch.device('cuda'), 'fp16') == 'torch'
+    with pytest.raises(InputError, match='unknown backend'):
+        backends.resolve_backend('tensorrt', cpu, 'fp32')
+    with pytest.raises(InputError, match='fp32 only'):
+        backends.resolve_backend('openvino', cpu, 'bf16')
+    with pytest.raises(InputError, match='on the CPU'):
+        backends.resolve_backend('onnxruntime', torch.device('cuda'), 'fp32')
+
+
+def test_cache_folder(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    monkeypatch.setenv(backends.CACHE_ENV, str(tmp_path / 'mine'))
+    assert backends.cache_dir() == tmp_path / 'mine'
+    monkeypatch.delenv(backends.CACHE_ENV)
+    monkeypatch.setenv('XDG_CACHE_HOME', str(tmp_path))
+    assert backends.cache_dir() == tmp_path / 'acv_stereo'
+    path = backends.cache_path(tmp_path, 'acvnet_fast', 'ab' * 32, (64, 96, 192), 'openvino')
+    assert path.suffix == '.xml' and 'openvino' in path.name and '64x96-d192' in path.name
+    model = build_model('acvnet_fast', max_disparity_px=64)
+    assert padded_size(model, 50, 90) == (64, 96)
+    other = build_model('acvnet_fast', max_disparity_px=64)
+    assert state_fingerprint(model) != state_fingerprint(other)  # different random weights
