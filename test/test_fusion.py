@@ -16,7 +16,13 @@ from torch import Tensor
 from acv_core.cli import main as cli_main
 from acv_core.errors import InputError, WeightsError
 from acv_core.inference import session as session_mod
-from acv_core.inference.fusion import FEATURE_NAMES, METADATA_KEY, SgbmFusion, fusion_features
+from acv_core.inference.fusion import (
+    FEATURE_NAMES,
+    METADATA_KEY,
+    SgbmFusion,
+    fusion_features,
+    fusion_features_at,
+)
 from acv_core.inference.session import StereoMatcher
 from acv_core.inference.sgbm import as_uint8, sgbm_disparity
 from acv_core.inference.weights import (
@@ -51,6 +57,35 @@ def _rule(feature: str, sign: float) -> SgbmFusion:
     weight = [0.0] * count
     weight[NAMES.index(feature)] = 100.0 * sign
     return SgbmFusion(tuple(weight), 0.0, (0.0,) * count, (1.0,) * count)
+
+
+def test_features_at_chosen_pixels_equal_the_whole_image_ones() -> None:
+    """The fusion's measures computed only at the pixels it considers (integral images) are
+    the whole-image features there, also at the image border and out of frame."""
+    from acv_core.datasets.synthetic import generate_pair
+
+    scene = generate_pair(4, height=80, width=144, max_disparity_px=40.0)
+    rng = np.random.default_rng(0)
+    network = (scene.disparity + rng.normal(0, 3, scene.disparity.shape)).astype(np.float32)
+    confidence = rng.random(network.shape).astype(np.float32)
+    sgbm = sgbm_disparity(scene.left, scene.right, max_disparity_px=64)[0]
+    full = fusion_features(scene.left, scene.right, network, confidence, sgbm)
+    ys, xs = np.nonzero(rng.random(network.shape) < 0.2)
+    ys, xs = np.concatenate((ys, [0, 79, 0, 79])), np.concatenate((xs, [0, 143, 143, 0]))
+    at = fusion_features_at(scene.left, scene.right, network, confidence, sgbm, ys, xs)
+    assert at.shape == (ys.size, len(NAMES)) and at.dtype == np.float32
+    np.testing.assert_allclose(at, full[ys, xs], rtol=0, atol=3e-3)
+    # and the fused output equals the choice evaluated on the whole-image features
+    fusion = _rule('correlation_gain', 1.0)
+    fused, fused_confidence, taken = fusion.fuse(scene.left, scene.right, network, confidence,
+                                                max_disparity_px=64)
+    matched = sgbm_disparity(scene.left, scene.right, max_disparity_px=64)[1]
+    considered = matched & (np.abs(network - sgbm) >= fusion.min_gap_px)
+    dense = considered & (fusion.probability(full) > 0.5)
+    assert (taken != dense).mean() < 2e-3 and taken.any()
+    assert np.array_equal(fused[~taken], network[~taken])
+    assert np.array_equal(fused[taken], sgbm[taken])
+    assert np.array_equal(fused_confidence[~taken], confidence[~taken])
 
 
 def test_features_of_a_pair_whose_disparity_is_known() -> None:
