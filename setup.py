@@ -43,6 +43,8 @@ setup(
             'ros-diagnostic-msgs',
             'ros-rmw-fastrtps-cpp',
         ],
+        # ONNX / OpenVINO export and the onnxruntime / openvino backends (docs/performance.md).
+        'runtimes': ['onnx==1.23.2', 'onnxruntime==1.31.1', 'openvino==2026.4.1'],
         'test': ['pytest', 'pytest-timeout', 'ruff', 'mypy'],
     },
     zip_safe=False,

@@ -15,7 +15,8 @@ from torch.profiler import record_function
 from acv_core.cli import main
 from acv_core.evaluation import bench
 
-TINY = ['--height', '64', '--width', '128', '--max-disparity', '64', '--threads', '1']
+TINY = ['--height', '64', '--width', '128', '--max-disparity', '64', '--threads', '1',
+        '--backend', 'torch']
 
 
 def run_json(capsys: pytest.CaptureFixture[str], *extra: str,
@@ -53,10 +54,11 @@ def test_json_report(capsys: pytest.CaptureFixture[str]) -> None:
     assert report['optimized'] is True and report['channels_last'] is True
     assert list(report['stages']) == [*bench.STAGES, 'other']
     assert bench.STAGES == (
-        'preprocess', 'features', 'cost_volumes', 'attention', 'aggregation', 'regression',
+        'preprocess', 'network', 'features', 'cost_volumes', 'attention', 'aggregation', 'regression',
         'full_refinement', 'postprocess', 'sgbm_fusion',
     )
-    for name in bench.STAGES:
+    assert report['stages']['network'] == 0.0  # a runtime backend's forward, one stage
+    for name in bench.STAGES[2:]:
         # random weights have no refinement and no fusion; the shipped ones both
         if name in ('full_refinement', 'sgbm_fusion') and not shipped:
             assert report['stages'][name] == 0.0
@@ -78,13 +80,46 @@ def test_json_report(capsys: pytest.CaptureFixture[str]) -> None:
     assert 'FMA' in report['peak_assumption'] and 'MHz' in report['peak_assumption']
     assert report['machine']['cpu_capability'] == str(torch.backends.cpu.get_cpu_capability())
     assert 'node' not in report and 'bag' not in report
+    assert report['backend'] == 'torch' and list(report['backends']) == ['torch']
+    assert report['backends']['torch']['median_ms'] == report['median_ms']
+    # the official Fast-ACVNet timing reference, in the same run
+    for key in ('reference', 'reference_rewritten'):
+        assert positive(report[key]['median_ms']), key
+    assert report['ratio_to_reference'] == pytest.approx(
+        report['median_ms'] / report['reference']['median_ms'])
+
+
+def test_every_backend_side_by_side(capsys: pytest.CaptureFixture[str], tmp_path: Path,
+                                    monkeypatch: pytest.MonkeyPatch) -> None:
+    pytest.importorskip('onnxruntime')
+    pytest.importorskip('openvino')
+    from acv_core.cli.bench import markdown_table
+    from acv_core.inference.backends import CACHE_ENV, available_backends
+
+    monkeypatch.setenv(CACHE_ENV, str(tmp_path))
+    report = run_json(capsys, '--backend', 'all', '--no-flops', '--no-sgbm')
+    assert list(report['backends']) == list(available_backends())
+    assert report['backend'] == 'openvino'  # what auto picks here
+    for name, entry in report['backends'].items():
+        assert positive(entry['median_ms']) and positive(entry['ratio_to_reference']), name
+        if name != 'torch':
+            assert positive(entry['stages']['network']) and entry['stages']['features'] == 0
+    assert any(p.suffix == '.xml' for p in tmp_path.iterdir())
+    table = markdown_table([report])
+    assert table.count('\n') == 2 + len(report['backends']) and '(`auto`)' in table
+    assert 'official Fast-ACVNet fp32 (reference)' in table
+    saved = tmp_path / 'report.json'
+    saved.write_text(json.dumps(report), encoding='utf-8')
+    assert main(['bench', '--markdown', '--from-json', str(saved)]) == 0
+    assert capsys.readouterr().out.strip() == table
 
 
 def test_json_report_without_extras(capsys: pytest.CaptureFixture[str]) -> None:
-    report = run_json(capsys, '--no-sgbm', '--no-flops', '--no-optimize')
+    report = run_json(capsys, '--no-sgbm', '--no-flops', '--no-optimize', '--no-reference')
     assert 'sgbm_ms' not in report
     assert report['flops'] is None and 'fraction_of_peak' not in report
     assert report['optimized'] is False and report['channels_last'] is False
+    assert 'reference' not in report
 
 
 def test_text_report(capsys: pytest.CaptureFixture[str]) -> None:

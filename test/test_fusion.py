@@ -72,7 +72,7 @@ def test_features_at_chosen_pixels_equal_the_whole_image_ones() -> None:
     full = fusion_features(scene.left, scene.right, network, confidence, sgbm)
     ys, xs = np.nonzero(rng.random(network.shape) < 0.2)
     ys, xs = np.concatenate((ys, [0, 79, 0, 79])), np.concatenate((xs, [0, 143, 143, 0]))
-    at = fusion_features_at(scene.left, scene.right, network, confidence, sgbm, ys, xs)
+    at = fusion_features_at(scene.left, scene.right, network, confidence, sgbm, ys=ys, xs=xs)
     assert at.shape == (ys.size, len(NAMES)) and at.dtype == np.float32
     np.testing.assert_allclose(at, full[ys, xs], rtol=0, atol=3e-3)
     # and the fused output equals the choice evaluated on the whole-image features

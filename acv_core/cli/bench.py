@@ -66,6 +66,9 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--markdown', action='store_true',
                         help='the README performance table: 384x1248, 640x480 and 384x1248 '
                              'at input scale 0.5, each one run (overrides the size options)')
+    parser.add_argument('--from-json', type=Path, nargs='+', default=None, metavar='FILE',
+                        help='with --markdown: the table of saved --json reports instead of '
+                             'new runs (one row set per report)')
 
 
 @contextmanager
@@ -88,9 +91,13 @@ def _ms(value: float) -> str:
 
 def markdown_table(reports: list[dict[str, Any]]) -> str:
     """The README's performance table of ``--markdown`` reports: per row every backend, the
-    official Fast-ACVNet reference of the same run and SGBM."""
-    lines = ['| Input | Run | Latency | fps | Network forward | vs official Fast-ACVNet fp32 '
-             '(same run) |', '|---|---|---:|---:|---:|---:|']
+    official Fast-ACVNet reference of the same run and SGBM. Latency: median (fastest) of
+    the run; the ratios are median over median and fastest over fastest (the least
+    disturbed pass of each, where other work shares the CPU)."""
+    lines = ['| Input | Run | Latency, median (fastest) | Network forward | '
+             'vs official Fast-ACVNet fp32, same run: median (fastest) |',
+             '|---|---|---:|---:|---:|']
+    nan = float('nan')
     for report in reports:
         size = f'{report["height"]}×{report["width"]}'
         if report['input_scale'] != 1.0:
@@ -100,21 +107,31 @@ def markdown_table(reports: list[dict[str, Any]]) -> str:
             forward = entry['stages']['network'] or sum(
                 entry['stages'][k] for k in ('features', 'cost_volumes', 'attention',
                                              'aggregation', 'regression', 'full_refinement'))
-            lines.append(f'| {size} | ACVNet-Fast, `{name}`{star} | {_ms(entry["median_ms"])} '
-                         f'| {1e3 / entry["median_ms"]:.2f} | {_ms(forward)} | '
-                         f'{entry.get("ratio_to_reference", float("nan")):.2f}× |')
+            lines.append(
+                f'| {size} | ACVNet-Fast, `{name}`{star} | {_ms(entry["median_ms"])} '
+                f'({_ms(entry["min_ms"])}) | {_ms(forward)} | '
+                f'{entry.get("ratio_to_reference", nan):.2f}× '
+                f'({entry.get("ratio_to_reference_min", nan):.2f}×) |')
         if 'reference' in report:
-            ref = report['reference']['median_ms']
-            lines.append(f'| {size} | official Fast-ACVNet fp32 (reference) | {_ms(ref)} | '
-                         f'{1e3 / ref:.2f} | {_ms(ref)} | 1.00× |')
+            ref = report['reference']
+            lines.append(f'| {size} | official Fast-ACVNet fp32 (timing reference) | '
+                         f'{_ms(ref["median_ms"])} ({_ms(ref["min_ms"])}) | '
+                         f'{_ms(ref["median_ms"])} | 1.00× |')
         if 'sgbm_ms' in report:
-            lines.append(f'| {size} | OpenCV SGBM | {_ms(report["sgbm_ms"])} | '
-                         f'{1e3 / report["sgbm_ms"]:.1f} | | |')
+            lines.append(f'| {size} | OpenCV SGBM | {_ms(report["sgbm_ms"])} '
+                         f'({_ms(report["sgbm_min_ms"])}) | | |')
     return '\n'.join(lines)
 
 
 def run(args: argparse.Namespace) -> int:
     args.reference = not args.no_reference
+    if args.markdown and args.from_json:
+        saved: list[dict[str, Any]] = []
+        for file in args.from_json:
+            data = json.loads(file.read_text(encoding='utf-8'))
+            saved += data if isinstance(data, list) else [data]
+        print(markdown_table(saved))
+        return 0
     if args.markdown:
         reports = []
         with quiet_stdout(True):

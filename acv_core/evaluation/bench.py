@@ -280,7 +280,8 @@ def run_benchmark(args: argparse.Namespace, setup: BenchSetup | None = None) -> 
     def infer_with(m: StereoMatcher) -> Callable[[], Any]:
         return lambda: m.match(left, right, max_disparity_px=args.max_disparity)
 
-    reference = _reference(args, matcher, left) if getattr(args, 'reference', False) else None
+    reference, reference_flops = (_reference(args, matcher, left)
+                                  if getattr(args, 'reference', False) else (None, None))
     _warm_profiler()
     rss_before_kib = _status_kib('VmRSS')
     peak_reset = _reset_peak_rss()
@@ -358,10 +359,14 @@ def run_benchmark(args: argparse.Namespace, setup: BenchSetup | None = None) -> 
     if reference is not None:
         for name in reference:
             report[name] = _stats(times[name])
+        report['reference_flops'] = reference_flops
         base = report['reference']['median_ms']
         report['ratio_to_reference'] = report['median_ms'] / base
+        # min over min: the least disturbed run of each, where other work shares the CPU
+        report['ratio_to_reference_min'] = report['min_ms'] / report['reference']['min_ms']
         for entry in report['backends'].values():
             entry['ratio_to_reference'] = entry['median_ms'] / base
+            entry['ratio_to_reference_min'] = entry['min_ms'] / report['reference']['min_ms']
             entry['ratio_to_reference_rewritten'] = (
                 entry['median_ms'] / report['reference_rewritten']['median_ms'])
     _add_flops(report, args, matcher, left, threads)
@@ -370,10 +375,11 @@ def run_benchmark(args: argparse.Namespace, setup: BenchSetup | None = None) -> 
     return report
 
 
-def _reference(args: argparse.Namespace, matcher: StereoMatcher,
-               left: npt.NDArray[np.uint8]) -> dict[str, Callable[[], Any]]:
+def _reference(args: argparse.Namespace, matcher: StereoMatcher, left: npt.NDArray[np.uint8]
+               ) -> tuple[dict[str, Callable[[], Any]], int | None]:
     """The reference's forward as loaded and rewritten (:mod:`acv_core.evaluation.reference`)
-    at the size and over the range the benchmarked network runs."""
+    at the size and over the range the benchmarked network runs, and its FLOPs (counted as
+    :func:`count_flops` does; None with ``--no-flops``)."""
     height, width = scaled_size(left.shape[0], left.shape[1], matcher.input_scale)
     stride = ReferenceFastACVNet.stride
     padded = (1, 3, math.ceil(height / stride) * stride, math.ceil(width / stride) * stride)
@@ -382,8 +388,15 @@ def _reference(args: argparse.Namespace, matcher: StereoMatcher,
     disparity = _network_range(args, matcher) if matcher.variant == 'acvnet_fast' else 192
     network = ReferenceFastACVNet(disparity).to(matcher.device).eval()
     rewritten = optimize_for_inference(network)
-    return {'reference': lambda: reference_forward(network, images, images),
-            'reference_rewritten': lambda: reference_forward(rewritten, images, images)}
+    flops = None
+    if not args.no_flops:
+        counter = FlopCounterMode(display=False)
+        with counter:
+            reference_forward(network, images, images)
+        flops = int(counter.get_total_flops())
+    return ({'reference': lambda: reference_forward(network, images, images),
+             'reference_rewritten': lambda: reference_forward(rewritten, images, images)},
+            flops)
 
 
 def _network_range(args: argparse.Namespace, matcher: StereoMatcher) -> int:
@@ -399,7 +412,7 @@ def _add_flops(
     report['flops'] = None
     if args.no_flops:
         return
-    height, width = left.shape[:2]
+    height, width = scaled_size(left.shape[0], left.shape[1], matcher.input_scale)
     stride = int(getattr(matcher.model, 'stride', 1))
     padded = (1, 3, math.ceil(height / stride) * stride, math.ceil(width / stride) * stride)
     zeros = torch.zeros(padded, device=matcher.device)

@@ -144,6 +144,9 @@ class _Session:
             options.intra_op_num_threads = threads
             options.inter_op_num_threads = 1
             options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+            # no busy-waiting threads between frames: they would take the CPU from SGBM,
+            # the fusion and whatever else runs on it
+            options.add_session_config_entry('session.intra_op.allow_spinning', '0')
             session = ort.InferenceSession(str(path), options,
                                            providers=['CPUExecutionProvider'])
 

@@ -172,7 +172,7 @@ def _measures_at(left: FloatImage, right: FloatImage, values: FloatImage,
 
 
 def fusion_features_at(left: npt.NDArray[Any], right: npt.NDArray[Any], disparity: FloatImage,
-                       confidence: FloatImage, sgbm: FloatImage, ys: npt.NDArray[np.intp],
+                       confidence: FloatImage, sgbm: FloatImage, *, ys: npt.NDArray[np.intp],
                        xs: npt.NDArray[np.intp]) -> FloatImage:
     """:func:`fusion_features` at the pixels ``ys, xs`` only (N x features): the same
     values (float rounding aside), the window statistics evaluated only at those pixels
@@ -320,4 +320,4 @@ class _Sgbm:
     def features_at(self, disparity: FloatImage, confidence: FloatImage,
                     ys: npt.NDArray[np.intp], xs: npt.NDArray[np.intp]) -> FloatImage:
         return fusion_features_at(self.left, self.right, disparity, confidence,
-                                  self.disparity, ys, xs)
+                                  self.disparity, ys=ys, xs=xs)
