@@ -54,8 +54,8 @@ def test_json_report(capsys: pytest.CaptureFixture[str]) -> None:
     assert report['optimized'] is True and report['channels_last'] is True
     assert list(report['stages']) == [*bench.STAGES, 'other']
     assert bench.STAGES == (
-        'preprocess', 'network', 'features', 'cost_volumes', 'attention', 'aggregation', 'regression',
-        'full_refinement', 'postprocess', 'sgbm_fusion',
+        'preprocess', 'network', 'features', 'cost_volumes', 'attention', 'aggregation',
+        'regression', 'full_refinement', 'postprocess', 'sgbm_fusion',
     )
     assert report['stages']['network'] == 0.0  # a runtime backend's forward, one stage
     for name in bench.STAGES[2:]:
