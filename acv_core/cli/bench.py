@@ -102,6 +102,7 @@ def markdown_table(reports: list[dict[str, Any]]) -> str:
         size = f'{report["height"]}×{report["width"]}'
         if report['input_scale'] != 1.0:
             size += f', input_scale {report["input_scale"]:g}'
+        ref_min = report['reference']['min_ms'] if 'reference' in report else nan
         for name, entry in report['backends'].items():
             star = ' (`auto`)' if name == report['backend'] else ''
             forward = entry['stages']['network'] or sum(
@@ -111,7 +112,7 @@ def markdown_table(reports: list[dict[str, Any]]) -> str:
                 f'| {size} | ACVNet-Fast, `{name}`{star} | {_ms(entry["median_ms"])} '
                 f'({_ms(entry["min_ms"])}) | {_ms(forward)} | '
                 f'{entry.get("ratio_to_reference", nan):.2f}× '
-                f'({entry.get("ratio_to_reference_min", nan):.2f}×) |')
+                f'({entry["min_ms"] / ref_min:.2f}×) |')
         if 'reference' in report:
             ref = report['reference']
             lines.append(f'| {size} | official Fast-ACVNet fp32 (timing reference) | '
