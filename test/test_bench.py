@@ -107,7 +107,7 @@ def test_every_backend_side_by_side(capsys: pytest.CaptureFixture[str], tmp_path
     assert any(p.suffix == '.xml' for p in tmp_path.iterdir())
     table = markdown_table([report])
     assert table.count('\n') == 2 + len(report['backends']) and '(`auto`)' in table
-    assert 'official Fast-ACVNet fp32 (reference)' in table
+    assert 'official Fast-ACVNet fp32 (timing reference)' in table
     saved = tmp_path / 'report.json'
     saved.write_text(json.dumps(report), encoding='utf-8')
     assert main(['bench', '--markdown', '--from-json', str(saved)]) == 0

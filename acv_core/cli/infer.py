@@ -131,7 +131,7 @@ def run(args: argparse.Namespace) -> int:
         f'{args.output}: {width}x{height} disparity {span}, {valid_pct:.1f} % valid, '
         f'max disparity {result.max_disparity_px:g} px (network over '
         f'{result.network_max_disparity_px:g} px), '
-        f'{matcher.variant} on {matcher.device} ({matcher.precision}, {matcher.backend})'
+        f'{matcher.variant} on {matcher.device} ({matcher.precision}) with {matcher.backend}'
         f'{sgbm_share} in {result.inference_ms:.0f} ms'
     )
     return 0
