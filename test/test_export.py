@@ -98,7 +98,8 @@ def test_runtime_backends_match_pytorch(backend: str, cache: Path,
     assert runtime is not None and set(runtime.export_seconds.values()) == {0.0}
     assert np.array_equal(repeat.disparity, matcher.match(*pairs[0]).disparity)
     files = sorted(p.name for p in cache.iterdir() if p.suffix in ('.onnx', '.xml'))
-    assert any(backend in name and '64x96-d192' in name for name in files)
+    suffix = '.onnx' if backend == 'onnxruntime' else '-openvino'
+    assert any('64x96-d192' in name and suffix in name for name in files)
 
 
 def test_acvnet_exports_too(tmp_path: Path) -> None:
