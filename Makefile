@@ -7,6 +7,8 @@ STAMP := $(VENV)/.installed
 # DDS discovery stays on this machine in every process started from here.
 export ROS_AUTOMATIC_DISCOVERY_RANGE := LOCALHOST
 export RMW_IMPLEMENTATION ?= rmw_fastrtps_cpp
+# OpenVINO's model converter reports usage over the network unless opted out.
+export OPENVINO_TELEMETRY_OPTOUT := 1
 
 .PHONY: all venv test lint typecheck demo clean
 

@@ -41,6 +41,7 @@ VARIANT_CHOICES = ('acvnet_fast', 'acvnet')
 #: Values of ``image_transport``: the input message kind, named as image_transport's plugins.
 IMAGE_TRANSPORTS = ('raw', 'compressed')
 PRECISION_CHOICES = ('auto', 'fp32', 'bf16', 'fp16')
+BACKEND_CHOICES = ('torch', 'onnxruntime', 'openvino', 'auto')
 _DEVICE_PATTERN = re.compile(r'^(auto|cpu|cuda(:\d+)?)$')
 
 ParamValue = bool | int | float | str
@@ -102,6 +103,15 @@ PARAMETERS: tuple[ParamSpec, ...] = (
         'Inference precision: auto, fp32, bf16 or fp16 (fp16 on CUDA only).',
         read_only=True,
         choices=PRECISION_CHOICES,
+    ),
+    ParamSpec(
+        'backend',
+        'torch',
+        "Where the network's forward runs: torch, onnxruntime, openvino (CPU, fp32) or auto "
+        '(the fastest installed). The runtimes export the network on the first pair of each '
+        'image size and max disparity (a minute or more) and cache the export.',
+        read_only=True,
+        choices=BACKEND_CHOICES,
     ),
     ParamSpec(
         'threads',

@@ -5,13 +5,16 @@ there). The ROS pipeline, DDS and bag processing are timed by ``acv-bag bench``.
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import sys
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
 
 from acv_core.evaluation.bench import format_report, run_benchmark
+from acv_core.inference.backends import BACKENDS
 from acv_core.inference.session import PRECISIONS
 from acv_core.nets.builder import VARIANTS
 
@@ -27,7 +30,10 @@ _SWITCHES = (
     ('--compile', 'torch.compile the network (it compiles during the warm-up)'),
     ('--no-sgbm', 'skip OpenCV SGBM'),
     ('--no-flops', 'skip the FLOP count'),
+    ('--no-reference', 'skip the official Fast-ACVNet timing reference'),
 )
+#: The rows of ``--markdown`` (the README's performance table): height, width, input scale.
+MARKDOWN_ROWS = ((384, 1248, 1.0), (480, 640, 1.0), (384, 1248, 0.5))
 
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:
@@ -51,7 +57,18 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     )
     for flag, help_text in _SWITCHES:
         parser.add_argument(flag, action='store_true', help=help_text)
+    parser.add_argument('--backend', choices=(*BACKENDS, 'all'), default='all',
+                        help="where the network's forward runs; all (default): every "
+                             "installed backend side by side, headline: what auto picks")
+    parser.add_argument('--input-scale', type=float, default=1.0, metavar='S',
+                        help='run the network on images shrunk by S in (0, 1] (1)')
     parser.add_argument('--json', action='store_true', help='print one JSON object')
+    parser.add_argument('--markdown', action='store_true',
+                        help='the README performance table: 384x1248, 640x480 and 384x1248 '
+                             'at input scale 0.5, each one run (overrides the size options)')
+    parser.add_argument('--from-json', type=Path, nargs='+', default=None, metavar='FILE',
+                        help='with --markdown: the table of saved --json reports instead of '
+                             'new runs (one row set per report)')
 
 
 @contextmanager
@@ -68,7 +85,57 @@ def quiet_stdout(enabled: bool) -> Iterator[None]:
         sys.stdout = saved
 
 
+def _ms(value: float) -> str:
+    return f'{value / 1e3:.2f} s' if value >= 1e3 else f'{value:.0f} ms'
+
+
+def markdown_table(reports: list[dict[str, Any]]) -> str:
+    """The README's performance table of ``--markdown`` reports: a row per report (input
+    size), a column per backend, then the official Fast-ACVNet reference of the same run and
+    SGBM. Each cell is the fastest pass (the least disturbed where other work shares the CPU)
+    and, for the backends, its ratio to the reference's fastest pass; medians are in
+    ``--json``."""
+    backends = list(dict.fromkeys(name for r in reports for name in r['backends']))
+    chosen = {r['backend'] for r in reports}
+    titles = [f'`{name}`' + (' (`auto`)' if name in chosen else '') for name in backends]
+    lines = ['| Input | ' + ' | '.join(titles) + ' | official Fast-ACVNet fp32 | OpenCV SGBM |',
+             '|---|' + '---:|' * (len(backends) + 2)]
+    for report in reports:
+        size = f'{report["height"]}×{report["width"]}'
+        if report['input_scale'] != 1.0:
+            size += f', input_scale {report["input_scale"]:g}'
+        ref_min = report['reference']['min_ms'] if 'reference' in report else float('nan')
+        cells = []
+        for name in backends:
+            entry = report['backends'].get(name)
+            cells.append('' if entry is None else
+                         f'{_ms(entry["min_ms"])} ({entry["min_ms"] / ref_min:.2f}×)')
+        cells.append(_ms(ref_min) if 'reference' in report else '')
+        cells.append(_ms(report['sgbm_min_ms']) if 'sgbm_min_ms' in report else '')
+        lines.append(f'| {size} | ' + ' | '.join(cells) + ' |')
+    return '\n'.join(lines)
+
+
 def run(args: argparse.Namespace) -> int:
+    args.reference = not args.no_reference
+    if args.markdown and args.from_json:
+        saved: list[dict[str, Any]] = []
+        for file in args.from_json:
+            data = json.loads(file.read_text(encoding='utf-8'))
+            saved += data if isinstance(data, list) else [data]
+        print(markdown_table(saved))
+        return 0
+    if args.markdown:
+        reports = []
+        with quiet_stdout(True):
+            for height, width, scale in MARKDOWN_ROWS:
+                row = copy.copy(args)
+                row.height, row.width, row.input_scale = height, width, scale
+                reports.append(run_benchmark(row))
+        print(markdown_table(reports))
+        if args.json:
+            print(json.dumps(reports), file=sys.stderr)
+        return 0
     with quiet_stdout(args.json):
         report = run_benchmark(args)
     if args.json:
