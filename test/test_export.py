@@ -23,6 +23,9 @@ from acv_core.nets.builder import build_model
 pytest.importorskip('onnxruntime')
 pytest.importorskip('openvino')
 
+#: The runtimes stay out of the main test process (test/conftest.py).
+pytestmark = pytest.mark.isolated
+
 SIZES = ((64, 96), (96, 160))
 MAX_DISPARITY = 64
 
