@@ -8,6 +8,7 @@ import argparse
 from pathlib import Path
 
 from acv_core.cli.args import parse_disparity_ranges, parse_size
+from acv_core.datasets.sources import FORMAT_HELP, parse_source
 from acv_core.errors import InputError
 from acv_core.training.checkpoint import TrainResult, distributed_env, export_best
 from acv_core.training.config import (
@@ -60,6 +61,16 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
                         help="stage kinds that get the paper's learning-rate halvings; short "
                              'stages keep a constant rate (default: %(default)s)')
     parser.add_argument('--seed', type=int, default=d.seed, help='data and init seed')
+    parser.add_argument('--data', action='append', default=[], metavar='SOURCE',
+                        help='a training source, repeatable: ' + FORMAT_HELP + '; e.g. '
+                             '--data kitti2012-train=DIR:1 --data synthetic:0.5 (default: '
+                             'synthetic scenes only)')
+    parser.add_argument('--val-data', default=None, metavar='SOURCE',
+                        help='validate on this dataset source instead of synthetic-val, e.g. '
+                             'kitti2012-val=DIR')
+    parser.add_argument('--val-crop', type=parse_size, default=None, metavar='HxW',
+                        help='with --val-data: score the bottom-centre HxW crop of each pair '
+                             '(default: whole pairs)')
     parser.add_argument('--init-weights', default=None, metavar='PATH',
                         help='start a new run from these weights (.safetensors or a '
                              'checkpoint) instead of a random initialisation; ignored when '
@@ -129,7 +140,9 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         stages=stages, batch_size=args.batch_size,
         accumulate=args.accumulate, crop=crop, lr=args.lr, warmup_steps=args.warmup_steps,
         decay_stages=tuple(k.strip() for k in str(args.decay_stages).split(',') if k.strip()),
-        seed=args.seed, init_weights=args.init_weights, workers=args.workers,
+        seed=args.seed, data=tuple(parse_source(t).text() for t in args.data),
+        val_data=args.val_data, val_crop=args.val_crop,
+        init_weights=args.init_weights, workers=args.workers,
         device=args.device, precision=args.precision,
         threads=args.threads, checkpoint_minutes=args.checkpoint_minutes,
         validate_every=args.validate_every, val_pairs=args.val_pairs, val_size=val_size,

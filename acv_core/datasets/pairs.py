@@ -4,6 +4,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import importlib.util
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
@@ -14,6 +15,8 @@ import numpy as np
 import numpy.typing as npt
 
 from acv_core.datasets.files import read_disparity, read_image
+from acv_core.datasets.record import VAL_EVERY, read_pair
+from acv_core.datasets.sources import SPLITS, detect_family, list_pairs, parse_source
 from acv_core.errors import InputError
 
 __all__ = [
@@ -32,7 +35,16 @@ KITTI_GT_DIRS = ('disp_occ_0', 'disp_noc_0', 'disp_occ', 'disp_noc')
 
 
 #: ``--help`` text for DIR datasets.
-FOLDER_LAYOUTS = """DIR layouts:
+FOLDER_LAYOUTS = """DIR layouts (published datasets, detected; or name one: KIND[-SPLIT]=DIR, KIND
+kitti2012, kitti2015, middlebury, eth3d, sceneflow; SPLIT all, train or val):
+  KITTI 2012:   image_0/ + image_1/ (grey) or colored_0/ + colored_1/, disp_occ/ or disp_noc/
+  KITTI 2015:   image_2/ + image_3/, disp_occ_0/ or disp_noc_0/
+  Middlebury:   <scene>/im0.png, im1.png, disp0.pfm, calib.txt (2014, 2021)
+  ETH3D:        <scene>/im0.png, im1.png, disp0GT.pfm, mask0nocc.png (non-occluded pixels)
+  SceneFlow:    frames_finalpass/ or frames_cleanpass/ + disparity/ (FlyingThings3D, Driving,
+                Monkaa; or a folder of those); val = FlyingThings3D TEST
+  val split of the others: KITTI frames whose number is a multiple of 5; every 5th scene
+other layouts:
   one pair:     left.* + right.* (or im0.* + im1.*) + disp.* / disparity.* / gt.*
                 (or disp0GT.pfm / disp0.pfm)
   many pairs:   sub-folders of that form, sorted by name
@@ -120,9 +132,29 @@ def _motorcycle() -> list[EvalPair]:
     return [_checked_pair('motorcycle', left, right, gt, str(folder))]
 
 
+def _family_pairs(family: str, root: Path, split: str) -> list[EvalPair]:
+    found = []
+    for files in list_pairs(family, root, split):
+        left, right, gt = read_pair(files)
+        found.append(EvalPair(name=files.name, left=left, right=right, disparity=gt))
+    return found
+
+
 def load_dataset(name_or_dir: str | Path, *, pairs: int = 16, size: tuple[int, int] = (256, 512),
-                 max_disparity_px: int = 192) -> list[EvalPair]:
-    """The pairs of a named dataset (:data:`DATASET_NAMES`) or of a folder (module docstring)."""
+                 max_disparity_px: int = 192, split: str = 'all') -> list[EvalPair]:
+    """The pairs of a named dataset (:data:`DATASET_NAMES`), of a source
+    ``KIND[-SPLIT]=DIR`` (:mod:`acv_core.datasets.sources`) or of a folder (module docstring,
+    :data:`FOLDER_LAYOUTS`); ``split`` (``all``, ``train``, ``val``) applies to folders."""
+    if split not in SPLITS:
+        raise InputError(f'split {split!r}: expected one of {", ".join(SPLITS)}')
+    text = str(name_or_dir)
+    if '=' in text and not Path(text).is_dir():
+        spec = parse_source(text)
+        if spec.kind == 'synthetic':
+            raise InputError("dataset 'synthetic': evaluate on synthetic-val")
+        assert spec.root is not None
+        return _family_pairs(spec.family(), Path(spec.root),
+                             spec.split if spec.split != 'all' else split)
     if str(name_or_dir) == 'synthetic-val':
         from acv_core.datasets.synthetic import validation_set
 
@@ -135,6 +167,11 @@ def load_dataset(name_or_dir: str | Path, *, pairs: int = 16, size: tuple[int, i
     if not root.is_dir():
         raise InputError(f'dataset {str(name_or_dir)!r}: not one of {", ".join(DATASET_NAMES)} '
                          'and not a folder')
+    family = None
+    with contextlib.suppress(InputError):  # not a published layout: the generic ones below
+        family = detect_family(root)
+    if family is not None:
+        return _family_pairs(family, root, split)
     if (root / 'image_2').is_dir() and any((root / d).is_dir() for d in KITTI_GT_DIRS):
         found = list(_kitti_pairs(root))
     else:
@@ -147,4 +184,6 @@ def load_dataset(name_or_dir: str | Path, *, pairs: int = 16, size: tuple[int, i
     if not found:
         raise InputError(f'{root}: no stereo pairs with ground truth found '
                          '(expected left.*/right.*/disp.*, see acv-stereo eval --help)')
+    if split != 'all':  # as every_fifth
+        found = [p for i, p in enumerate(found) if (i % VAL_EVERY == 0) == (split == 'val')]
     return found

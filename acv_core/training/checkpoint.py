@@ -103,6 +103,7 @@ class Lineage(NamedTuple):
     iterations: int = 0
     samples: int = 0
     version: str | None = None
+    training_data: str | None = None
 
 
 def lineage_of(metadata: Any) -> Lineage:
@@ -122,7 +123,7 @@ def lineage_of(metadata: Any) -> Lineage:
         return 0
 
     return Lineage(count('total_iterations', 'iterations'), count('total_samples', 'samples'),
-                   metadata.version)
+                   metadata.version, getattr(metadata, 'training_data', None) or None)
 
 
 def run_metadata(cfg: TrainConfig, *, step: int, samples: int, stage: str,
@@ -159,7 +160,11 @@ def run_metadata(cfg: TrainConfig, *, step: int, samples: int, stage: str,
         'stage': stage,
         'validation_set': (f'acv_core.datasets.synthetic.validation_set({cfg.val_pairs}, '
                            f'height={cfg.val_size[0]}, width={cfg.val_size[1]}, '
-                           f'max_disparity_px={cfg.max_disparity_px})'),
+                           f'max_disparity_px={cfg.max_disparity_px})'
+                           if cfg.val_data is None else
+                           f'{_source_label(cfg.val_data)}'
+                           + ('' if cfg.val_crop is None else
+                              f', bottom-centre {cfg.val_crop[0]}x{cfg.val_crop[1]} crops')),
         'acv_core_version': __version__,
         # The ranges the network learnt to run at (acv_core.inference.session runs it at one
         # of them).
@@ -167,12 +172,45 @@ def run_metadata(cfg: TrainConfig, *, step: int, samples: int, stage: str,
     }
     if lineage.version is not None:
         extra['init_version'] = lineage.version
+    synthetic = ('synthetic layered 2.5D scenes '
+                 '(acv_core.datasets.synthetic, SceneConfig.training)')
+    training_data, prefix = synthetic, 'synthetic'
+    if cfg.data:
+        training_data, prefix, licences = data_description(cfg.data, lineage.training_data)
+        extra['training_sources'] = ' '.join(_source_label(t) for t in cfg.data)
+        extra['data_licence'] = licences
     extra.update({k: f'{v:.4f}' for k, v in figures.items()})
     return WeightsMetadata(
         variant=cfg.variant, max_disparity_px=cfg.max_disparity_px,
-        training_data=('synthetic layered 2.5D scenes '
-                       '(acv_core.datasets.synthetic, SceneConfig.training)'),
-        version=f'synthetic-step{lineage.iterations + step}', extra=extra)
+        training_data=training_data,
+        version=f'{prefix}-step{lineage.iterations + step}', extra=extra)
+
+
+def _source_label(text: str) -> str:
+    """A source's text without its folder (which names this machine, not the data)."""
+    from acv_core.datasets.sources import parse_source
+
+    spec = parse_source(text)
+    kind = spec.kind if spec.split == 'all' else f'{spec.kind}-{spec.split}'
+    return f'{kind}:{spec.weight:g}' if spec.root is None else f'{kind}=<dir>:{spec.weight:g}'
+
+
+def data_description(data: Sequence[str], before: str | None) -> tuple[str, str, str]:
+    """(training_data, version prefix, licences) of a run on sources ``data`` whose initial
+    weights were trained on ``before``."""
+    from acv_core.datasets.sources import LICENCES, parse_source
+
+    specs = [parse_source(t) for t in data]
+    families = list(dict.fromkeys(s.family() for s in specs))
+    total = sum(s.weight for s in specs)
+    shares = ', '.join(f'{s.family()}{"" if s.split == "all" else " " + s.split} '
+                       f'{100 * s.weight / total:.0f} %' for s in specs)
+    text = f'fine-tuned on {shares} of the samples'
+    if before:
+        text = f'{text}, from weights trained on: {before}'
+    licences = '; '.join(LICENCES[f] for f in families)
+    prefix = '+'.join(f for f in families if f != 'synthetic') or 'synthetic'
+    return f'{text}. Data licences: {licences}', prefix, licences
 
 
 def timestamp() -> str:

@@ -62,6 +62,26 @@ ASYMMETRIC_JITTER_PROBABILITY = 0.2
 ASYMMETRIC_JITTER_SPREAD = (0.15, 0.15, 0.2, 0.08)
 #: Generated scenes are this much larger than the crop (random crop position).
 CROP_MARGIN = 0.25
+#: Real-image augmentation (:func:`acv_core.training.data.augment_real`): the range of the
+#: random scale (images resized, disparities scaled with them) ...
+REAL_SCALE_RANGE = (0.8, 1.25)
+#: ... the random crops tried per sample and the share of pixels with ground truth a crop
+#: should hold (at most half the image's own share; the best of the tries otherwise) ...
+REAL_CROP_TRIES = 10
+REAL_MIN_VALID_SHARE = 0.1
+#: ... the share of samples whose views get different colour jitter ...
+REAL_ASYMMETRIC_PROBABILITY = 0.5
+#: ... the share with the right view shifted vertically by up to this many pixels (the
+#: residual misalignment of imperfect rectification; the ground truth is unchanged) ...
+REAL_VERTICAL_SHIFT_PROBABILITY = 0.5
+REAL_VERTICAL_SHIFT_PX = 1.0
+#: ... the share with Gaussian sensor noise, of a standard deviation up to this (of 1.0),
+#: drawn for each view ...
+REAL_NOISE_PROBABILITY = 0.5
+REAL_NOISE_MAX = 0.02
+#: ... and the share of colour pairs turned grey (replicated to 3 channels, as grey cameras'
+#: images are).
+REAL_GREY_PROBABILITY = 0.2
 LOG_COLUMNS = (
     'time', 'step', 'stage', 'lr', 'loss', 'loss_d_att', 'loss_d', 'loss_attention_ce',
     'train_epe_att', 'train_epe', 'train_d_span_share', 'sec_per_step',
@@ -72,6 +92,7 @@ LOG_COLUMNS = (
 _IDENTITY_FIELDS = (
     'variant', 'max_disparity_px', 'stages', 'batch_size', 'accumulate', 'crop', 'lr',
     'warmup_steps', 'decay_stages', 'seed', 'scene_max_disparity_px', 'disparity_ranges',
+    'data',
 )
 
 _PROBE_CODE = """
@@ -115,6 +136,9 @@ class TrainConfig:
     warmup_steps: int = 50
     decay_stages: tuple[str, ...] = ('joint',)
     seed: int = 0
+    #: Training sources (:mod:`acv_core.datasets.sources` text forms, canonical); empty =
+    #: synthetic scenes only, as before sources existed.
+    data: tuple[str, ...] = ()
     init_weights: str | None = None
     workers: int = 1
     device: str = 'auto'
@@ -124,6 +148,11 @@ class TrainConfig:
     validate_every: int = 100
     val_pairs: int = 16
     val_size: tuple[int, int] = (256, 512)
+    #: Validate on this dataset source (e.g. ``kitti2012-val=DIR``) instead of synthetic-val.
+    val_data: str | None = None
+    #: With ``val_data``: score a bottom-centre crop of this size (HxW) of each pair (the
+    #: whole pair where smaller); None = whole pairs.
+    val_crop: tuple[int, int] | None = None
     best_metric: str = 'epe'
     ema_decay: float = 0.0
     attention_ce: float = 0.0
@@ -164,7 +193,17 @@ class TrainConfig:
         if self.batch_size < 1 or self.accumulate < 1:
             raise InputError('batch size and accumulation must be >= 1, got '
                              f'{self.batch_size} and {self.accumulate}')
-        for name, (h, w) in (('crop', self.crop), ('val-size', self.val_size)):
+        from acv_core.datasets.sources import parse_source
+
+        for text in self.data:
+            parse_source(text)
+        if self.val_data is not None and parse_source(self.val_data).kind == 'synthetic':
+            raise InputError('val-data: the synthetic validation set is the default '
+                             '(--val-pairs, --val-size); name a dataset folder')
+        sizes = [('crop', self.crop), ('val-size', self.val_size)]
+        if self.val_crop is not None:
+            sizes.append(('val-crop', self.val_crop))
+        for name, (h, w) in sizes:
             if h < 32 or w < 32 or h % 32 or w % 32:
                 raise InputError(f'{name}: H and W must be multiples of 32 (>= 32), got {h}x{w}')
         if not self.lr > 0:

@@ -1,12 +1,15 @@
-"""Training data: synthetic scenes generated in DataLoader workers, random crops, asymmetric
-colour augmentation, flips and occlusion patches; sample ``k`` of a run depends only on
-``(seed, k)``, so the data position is one integer.
+"""Training data: synthetic scenes generated in DataLoader workers and pairs of datasets on
+disk (:mod:`acv_core.datasets.sources`), mixed by weight; random crops, asymmetric colour
+augmentation, flips and occlusion patches, and for real images the differences of real
+cameras (:func:`augment_real`). Sample ``k`` of a run depends only on ``(seed, k)``, so the
+data position is one integer.
 """
 
 from __future__ import annotations
 
 import signal
 from collections.abc import Iterator, Sequence
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -14,6 +17,8 @@ import torch
 from numpy.typing import NDArray
 from torch import Tensor
 
+from acv_core.datasets.record import PairFiles, read_pair
+from acv_core.datasets.sources import SourceSpec, list_pairs, parse_source
 from acv_core.datasets.synthetic import (
     VALIDATION_SEED_BASE,
     SceneConfig,
@@ -29,12 +34,24 @@ from acv_core.training.config import (
     ASYMMETRIC_JITTER_PROBABILITY,
     ASYMMETRIC_JITTER_SPREAD,
     CROP_MARGIN,
+    REAL_ASYMMETRIC_PROBABILITY,
+    REAL_CROP_TRIES,
+    REAL_GREY_PROBABILITY,
+    REAL_MIN_VALID_SHARE,
+    REAL_NOISE_MAX,
+    REAL_NOISE_PROBABILITY,
+    REAL_SCALE_RANGE,
+    REAL_VERTICAL_SHIFT_PROBABILITY,
+    REAL_VERTICAL_SHIFT_PX,
     TrainConfig,
 )
 
 __all__ = [
+    'MixedStereoDataset',
     'SyntheticStereoDataset',
+    'augment_real',
     'micro_batch_range',
+    'resize_disparity',
 ]
 
 # --------------------------------------------------------------------------------------
@@ -95,15 +112,132 @@ def augment_pair(rng: np.random.Generator, left: NDArray[np.uint8], right: NDArr
     if rng.random() < 0.5:
         lf, rf, gt = lf[::-1], rf[::-1], gt[::-1]
     if rng.random() < 0.5:
-        fill = rf.reshape(-1, 3).mean(axis=0)
-        rf = rf.copy()
-        for _ in range(int(rng.integers(1, 3))):
-            ph = int(rng.integers(h // 10, h // 3 + 1))
-            pw = int(rng.integers(w // 10, w // 3 + 1))
-            py = int(rng.integers(0, h - ph + 1))
-            px = int(rng.integers(0, w - pw + 1))
-            rf[py:py + ph, px:px + pw] = fill
+        rf = _occlusion_patches(rng, rf)
     return (np.ascontiguousarray(lf), np.ascontiguousarray(rf),
+            np.ascontiguousarray(gt, dtype=np.float32))
+
+
+def _occlusion_patches(rng: np.random.Generator, rf: NDArray[np.float32],
+                       ) -> NDArray[np.float32]:
+    h, w = rf.shape[:2]
+    fill = rf.reshape(-1, 3).mean(axis=0)
+    rf = rf.copy()
+    for _ in range(int(rng.integers(1, 3))):
+        ph = int(rng.integers(h // 10, h // 3 + 1))
+        pw = int(rng.integers(w // 10, w // 3 + 1))
+        py = int(rng.integers(0, h - ph + 1))
+        px = int(rng.integers(0, w - pw + 1))
+        rf[py:py + ph, px:px + pw] = fill
+    return rf
+
+
+def as_float_rgb(image: NDArray[np.generic]) -> NDArray[np.float32]:
+    """An 8- or 16-bit RGB or grey image -> float32 (H, W, 3) in [0, 1]; grey is replicated
+    to three channels, as the session does."""
+    scale = 65535.0 if image.dtype == np.uint16 else 255.0
+    out = image.astype(np.float32) / np.float32(scale)
+    if out.ndim == 3 and out.shape[2] == 1:
+        out = out[:, :, 0]
+    if out.ndim == 2:
+        out = np.repeat(out[:, :, None], 3, axis=2)
+    return np.ascontiguousarray(out)
+
+
+def resize_disparity(disparity: NDArray[np.float32], scale: float,
+                     shape: tuple[int, int]) -> NDArray[np.float32]:
+    """Ground truth (0 = unknown) of an image resized by ``scale`` to ``shape`` (H, W): the
+    values times ``scale``, never interpolated across unknown pixels. Enlarging takes each
+    new pixel's nearest source pixel (unknown stays unknown); shrinking moves each known
+    pixel to its new position, keeping the largest (nearest) disparity where several meet,
+    so sparse ground truth keeps its points instead of losing them to nearest sampling."""
+    h, w = shape
+    if scale >= 1.0:
+        near = cv2.resize(disparity, (w, h), interpolation=cv2.INTER_NEAREST)
+        return np.ascontiguousarray(near * np.float32(scale), dtype=np.float32)
+    ys, xs = np.nonzero(disparity > 0)
+    out = np.zeros((h, w), np.float32)
+    ty = np.minimum(((ys + 0.5) * (h / disparity.shape[0])).astype(np.int64), h - 1)
+    tx = np.minimum(((xs + 0.5) * (w / disparity.shape[1])).astype(np.int64), w - 1)
+    np.maximum.at(out, (ty, tx), disparity[ys, xs] * np.float32(scale))
+    return out
+
+
+def _crop_origin(rng: np.random.Generator, valid: NDArray[np.bool_],
+                 crop: tuple[int, int]) -> tuple[int, int]:
+    """A random crop position whose crop holds at least :data:`REAL_MIN_VALID_SHARE` of
+    pixels with ground truth (at most half the image's share): the first of
+    :data:`REAL_CROP_TRIES` tries that does, else the try with the most."""
+    h, w = crop
+    total = np.zeros((valid.shape[0] + 1, valid.shape[1] + 1), np.int64)
+    total[1:, 1:] = valid.cumsum(0).cumsum(1)
+    need = min(REAL_MIN_VALID_SHARE, 0.5 * float(valid.mean())) * h * w
+    best, best_count = (0, 0), -1
+    for _ in range(REAL_CROP_TRIES):
+        y0 = int(rng.integers(0, valid.shape[0] - h + 1))
+        x0 = int(rng.integers(0, valid.shape[1] - w + 1))
+        count = int(total[y0 + h, x0 + w] - total[y0, x0 + w] - total[y0 + h, x0]
+                    + total[y0, x0])
+        if count >= need:
+            return y0, x0
+        if count > best_count:
+            best, best_count = (y0, x0), count
+    return best
+
+
+def augment_real(rng: np.random.Generator, left: NDArray[np.generic],
+                 right: NDArray[np.generic], disparity: NDArray[np.float32],
+                 crop: tuple[int, int],
+                 ) -> tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.float32]]:
+    """A training crop of a real pair (ground truth 0 = unknown, sparse or dense): random
+    scale (:func:`resize_disparity`; at least what the crop needs), a crop with enough
+    ground truth (:func:`_crop_origin`), colour jitter (different per view half of the
+    time), grey views for some colour pairs, the right view shifted vertically by up to
+    :data:`REAL_VERTICAL_SHIFT_PX` (ground truth unchanged), sensor noise per view, then the
+    synthetic data's vertical flip of both views and right-image occlusion patches. Images
+    come back as float32 (H, W, 3) in [0, 1]."""
+    grey_source = left.ndim == 2 or (left.ndim == 3 and left.shape[2] == 1)
+    lf, rf = as_float_rgb(left), as_float_rgb(right)
+    gt = np.asarray(disparity, np.float32)
+    h, w = crop
+    need = max(h / lf.shape[0], w / lf.shape[1])
+    low, high = max(REAL_SCALE_RANGE[0], need), max(REAL_SCALE_RANGE[1], need)
+    scale = float(np.exp(rng.uniform(np.log(low), np.log(high))))
+    size = (max(h, round(lf.shape[0] * scale)), max(w, round(lf.shape[1] * scale)))
+    if size != lf.shape[:2]:
+        inter = cv2.INTER_AREA if scale < 1.0 else cv2.INTER_LINEAR
+        lf = np.asarray(cv2.resize(lf, (size[1], size[0]), interpolation=inter), np.float32)
+        rf = np.asarray(cv2.resize(rf, (size[1], size[0]), interpolation=inter), np.float32)
+        gt = resize_disparity(gt, size[1] / disparity.shape[1], size)
+    y0, x0 = _crop_origin(rng, gt > 0, crop)
+    lf, rf = lf[y0:y0 + h, x0:x0 + w], rf[y0:y0 + h, x0:x0 + w]
+    gt = gt[y0:y0 + h, x0:x0 + w]
+    params = _jitter_params(rng)
+    if rng.random() < REAL_ASYMMETRIC_PROBABILITY:
+        lf = _colour_jitter(rng, lf, _perturbed(rng, params))
+        rf = _colour_jitter(rng, rf, _perturbed(rng, params))
+    else:
+        lf = _colour_jitter(rng, lf, params)
+        rf = _colour_jitter(rng, rf, params)
+    if not grey_source and rng.random() < REAL_GREY_PROBABILITY:
+        lf = np.repeat(lf.mean(axis=2, keepdims=True), 3, axis=2)
+        rf = np.repeat(rf.mean(axis=2, keepdims=True), 3, axis=2)
+    if rng.random() < REAL_VERTICAL_SHIFT_PROBABILITY:
+        dy = float(rng.uniform(-REAL_VERTICAL_SHIFT_PX, REAL_VERTICAL_SHIFT_PX))
+        shift = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, dy]], np.float32)
+        rf = np.asarray(cv2.warpAffine(np.ascontiguousarray(rf), shift, (w, h),
+                                       flags=cv2.INTER_LINEAR,
+                                       borderMode=cv2.BORDER_REPLICATE), np.float32)
+    if rng.random() < REAL_NOISE_PROBABILITY:
+        for view in (lf, rf):
+            sigma = float(rng.uniform(0.0, REAL_NOISE_MAX))
+            np.add(view, rng.normal(0.0, sigma, view.shape).astype(np.float32), out=view)
+            np.clip(view, 0.0, 1.0, out=view)
+    if rng.random() < 0.5:
+        lf, rf, gt = lf[::-1], rf[::-1], gt[::-1]
+    if rng.random() < 0.5:
+        rf = _occlusion_patches(rng, np.ascontiguousarray(rf))
+    return (np.ascontiguousarray(lf, dtype=np.float32),
+            np.ascontiguousarray(rf, dtype=np.float32),
             np.ascontiguousarray(gt, dtype=np.float32))
 
 
@@ -158,10 +292,61 @@ class SyntheticStereoDataset(torch.utils.data.Dataset[tuple[Tensor, Tensor, Tens
                              config=self.config)
         rng = np.random.default_rng([seed, 1])
         lf, rf, gt = augment_pair(rng, pair.left, pair.right, pair.disparity, self.crop)
-        mean, std = _MEAN, _STD
-        left = torch.from_numpy(np.ascontiguousarray(((lf - mean) / std).transpose(2, 0, 1)))
-        right = torch.from_numpy(np.ascontiguousarray(((rf - mean) / std).transpose(2, 0, 1)))
-        return left, right, torch.from_numpy(gt), torch.tensor(network_max, dtype=torch.int64)
+        return _to_tensors(lf, rf, gt, network_max)
+
+
+def _to_tensors(lf: NDArray[np.float32], rf: NDArray[np.float32], gt: NDArray[np.float32],
+                network_max: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    left = torch.from_numpy(np.ascontiguousarray(((lf - _MEAN) / _STD).transpose(2, 0, 1)))
+    right = torch.from_numpy(np.ascontiguousarray(((rf - _MEAN) / _STD).transpose(2, 0, 1)))
+    return left, right, torch.from_numpy(gt), torch.tensor(network_max, dtype=torch.int64)
+
+
+class MixedStereoDataset(torch.utils.data.Dataset[tuple[Tensor, Tensor, Tensor, Tensor]]):
+    """Training sample ``k`` of several sources (:mod:`acv_core.datasets.sources`), drawn by
+    weight with ``(seed, k)``: a synthetic scene exactly as :class:`SyntheticStereoDataset`
+    makes sample ``k``, or a pair of a dataset folder, picked with ``(seed, k)`` too and
+    augmented by :func:`augment_real`. The network maximum disparity of each sample is the
+    synthetic dataset's (one per micro-batch with ``ranges``); ground truth at or above it
+    does not count in the loss."""
+
+    def __init__(self, specs: Sequence[SourceSpec | str], *, seed: int, crop: tuple[int, int],
+                 max_disparity_px: float, network_max_disparity_px: int = 192,
+                 ranges: Sequence[int] = (), batch_size: int = 1) -> None:
+        if not specs:
+            raise InputError('no training sources')
+        self.specs = [parse_source(s) if isinstance(s, str) else s for s in specs]
+        self.seed, self.crop = seed, crop
+        self.synthetic = SyntheticStereoDataset(
+            seed=seed, crop=crop, max_disparity_px=max_disparity_px,
+            network_max_disparity_px=network_max_disparity_px, ranges=ranges,
+            batch_size=batch_size)
+        self.pairs: list[list[PairFiles] | None] = [
+            None if spec.kind == 'synthetic' else
+            list_pairs(spec.family(), Path(str(spec.root)), spec.split, for_training=True)
+            for spec in self.specs]
+        weights = np.asarray([spec.weight for spec in self.specs], np.float64)
+        self.cumulative = np.cumsum(weights / weights.sum())
+
+    def source_of(self, index: int) -> int:
+        """The source (index into ``specs``) of sample ``index``."""
+        u = float(np.random.default_rng([self.seed, index, 3]).random())
+        return min(int(np.searchsorted(self.cumulative, u, side='right')),
+                   len(self.specs) - 1)
+
+    def __len__(self) -> int:
+        return VALIDATION_SEED_BASE
+
+    def __getitem__(self, index: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        source = self.source_of(index)
+        pairs = self.pairs[source]
+        if pairs is None:
+            return self.synthetic[index]
+        rng = np.random.default_rng([self.seed, index, 4])
+        files = pairs[int(rng.integers(len(pairs)))]
+        left, right, gt = read_pair(files)
+        lf, rf, g = augment_real(rng, left, right, gt, self.crop)
+        return _to_tensors(lf, rf, g, self.synthetic.sample_range(index)[0])
 
 
 class _IndexStream(torch.utils.data.Sampler[int]):
@@ -194,10 +379,17 @@ def _worker_init(_worker_id: int) -> None:
 
 def _loader(cfg: TrainConfig, *, start: int, rank: int, world: int,
             pin: bool) -> Iterator[tuple[Tensor, Tensor, Tensor, Tensor]]:
-    dataset = SyntheticStereoDataset(seed=cfg.seed, crop=cfg.crop,
+    dataset: torch.utils.data.Dataset[tuple[Tensor, Tensor, Tensor, Tensor]]
+    if cfg.data:
+        dataset = MixedStereoDataset(cfg.data, seed=cfg.seed, crop=cfg.crop,
                                      max_disparity_px=cfg.scene_max_disparity_px,
                                      network_max_disparity_px=cfg.max_disparity_px,
                                      ranges=cfg.disparity_ranges, batch_size=cfg.batch_size)
+    else:
+        dataset = SyntheticStereoDataset(seed=cfg.seed, crop=cfg.crop,
+                                         max_disparity_px=cfg.scene_max_disparity_px,
+                                         network_max_disparity_px=cfg.max_disparity_px,
+                                         ranges=cfg.disparity_ranges, batch_size=cfg.batch_size)
     sampler = _IndexStream(start=start, rank=rank, world=world, batch=cfg.batch_size)
     loader = torch.utils.data.DataLoader(
         dataset, batch_size=cfg.batch_size, sampler=sampler, num_workers=cfg.workers,

@@ -128,6 +128,52 @@ def _set_stage_flags(net: nn.Module, flags: tuple[bool, bool]) -> None:
     stereo.attention_only, stereo.freeze_attention = flags
 
 
+def as_uint8_rgb(image: NDArray[Any]) -> NDArray[np.uint8]:
+    """An 8- or 16-bit RGB or grey image as uint8 RGB (grey replicated, as the session
+    does)."""
+    if image.dtype == np.uint16:
+        image = (image.astype(np.float32) / 257.0).round().astype(np.uint8)
+    if image.ndim == 3 and image.shape[2] == 1:
+        image = image[:, :, 0]
+    if image.ndim == 2:
+        image = np.repeat(image[:, :, None], 3, axis=2)
+    return np.ascontiguousarray(image, dtype=np.uint8)
+
+
+def _padded(x: torch.Tensor, stride: int) -> torch.Tensor:
+    """(3, H, W) padded with zeros at the top and the right to multiples of ``stride``, as
+    :func:`acv_core.nets.builder.run_network` pads."""
+    top, right = -x.shape[-2] % stride, -x.shape[-1] % stride
+    return torch.nn.functional.pad(x, (0, right, top, 0)) if top or right else x
+
+
+def bottom_crop(pair: Any, size: tuple[int, int] | None) -> Any:
+    """The bottom-centre ``size`` (H, W) crop of an evaluation pair (where the pair is
+    larger), so that validation of wide real pairs stays affordable; KITTI's ground truth
+    lies in the lower part of the frame."""
+    if size is None:
+        return pair
+    from acv_core.datasets.pairs import EvalPair
+
+    h, w = pair.disparity.shape
+    ch, cw = min(size[0], h), min(size[1], w)
+    x0 = (w - cw) // 2
+    rows, cols = slice(h - ch, h), slice(x0, x0 + cw)
+    return EvalPair(pair.name, pair.left[rows, cols], pair.right[rows, cols],
+                    pair.disparity[rows, cols])
+
+
+def validation_pairs(cfg: TrainConfig) -> list[Any]:
+    """The run's validation pairs: ``cfg.val_data``'s (bottom-centre crops of
+    ``cfg.val_crop``), else the synthetic validation set."""
+    if cfg.val_data is not None:
+        from acv_core.datasets.pairs import load_dataset
+
+        return [bottom_crop(p, cfg.val_crop) for p in load_dataset(cfg.val_data)]
+    return list(validation_set(cfg.val_pairs, height=cfg.val_size[0], width=cfg.val_size[1],
+                               max_disparity_px=float(cfg.max_disparity_px)))
+
+
 @torch.no_grad()
 def validate(model: nn.Module, pairs: Sequence[Any], *, device: torch.device,
              autocast: Callable[[], contextlib.AbstractContextManager[Any]], stage: str,
@@ -141,6 +187,7 @@ def validate(model: nn.Module, pairs: Sequence[Any], *, device: torch.device,
     heads return every prediction while every BatchNorm uses its running statistics.
     """
     net = _unwrap(model)
+    stride = int(getattr(net, 'stride', 32))
     was_training = net.training
     flags = _stage_flags(net)
     net.eval()
@@ -150,8 +197,10 @@ def validate(model: nn.Module, pairs: Sequence[Any], *, device: torch.device,
     gts: list[NDArray[np.float32]] = []
     try:
         for pair in pairs:
-            left = normalise_image(pair.left)[None].to(device)
-            right = normalise_image(pair.right)[None].to(device)
+            left = _padded(normalise_image(as_uint8_rgb(pair.left)), stride)[None].to(device)
+            right = _padded(normalise_image(as_uint8_rgb(pair.right)), stride)[None].to(device)
+            h, w = pair.disparity.shape
+            top = left.shape[-2] - h
             with autocast():
                 out = net(left, right, max_disparity_px=max_disparity_px)
             for name, collected in preds.items():
@@ -159,18 +208,19 @@ def validate(model: nn.Module, pairs: Sequence[Any], *, device: torch.device,
                 if value is None:
                     value = getattr(out, name, None)
                 if value is not None:
-                    collected.append(value[0].float().cpu().numpy())
-            gts.append(pair.disparity)
+                    collected.append(value[0, top:, :w].float().cpu().numpy().ravel())
+            gts.append(np.asarray(pair.disparity, np.float32).ravel())
     finally:
         _set_stage_flags(net, flags)  # first: train() keeps a frozen part in eval mode
         net.train(was_training)
-    gt = np.stack(gts)
+    # Pairs may differ in size (real datasets): their pixels are pooled.
+    gt = np.concatenate(gts)
     figures: dict[str, float] = {}
     if preds['d']:
-        for key, value in disparity_metrics(np.stack(preds['d']), gt).items():
+        for key, value in disparity_metrics(np.concatenate(preds['d']), gt).items():
             figures[f'val_{key}'] = value
     if preds['d_att']:
-        for key, value in disparity_metrics(np.stack(preds['d_att']), gt).items():
+        for key, value in disparity_metrics(np.concatenate(preds['d_att']), gt).items():
             figures[f'val_{key}_att'] = value
     return figures
 
@@ -306,9 +356,7 @@ def train(cfg: TrainConfig, *, model: nn.Module | None = None) -> TrainResult:
         if precision == 'bf16':
             return torch.autocast(device_type=device.type, dtype=torch.bfloat16)
         return contextlib.nullcontext()
-    val_pairs = (validation_set(cfg.val_pairs, height=cfg.val_size[0], width=cfg.val_size[1],
-                                max_disparity_px=float(cfg.max_disparity_px))
-                 if main and cfg.val_pairs else [])
+    val_pairs = validation_pairs(cfg) if main and (cfg.val_pairs or cfg.val_data) else []
     total = cfg.total_steps()
     data = _loader(cfg, start=samples, rank=rank, world=world, pin=device.type == 'cuda')
     per_step = cfg.batch_size * cfg.accumulate * world
@@ -413,7 +461,8 @@ def train(cfg: TrainConfig, *, model: nn.Module | None = None) -> TrainResult:
                     with autocast():
                         out = net(left, right, max_disparity_px=max_disp)
                     loss, parts = stereo_loss(out, gt, weights, max_disp,
-                                              d_span_px=cfg.d_loss_span)
+                                              d_span_px=cfg.d_loss_span,
+                                              per_sample=bool(cfg.data))
                     loss.div(cfg.accumulate).backward()  # type: ignore[no-untyped-call]
                 loss_sum += float(loss.detach()) / cfg.accumulate
                 for key, value in parts.items():

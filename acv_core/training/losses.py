@@ -54,7 +54,8 @@ def attention_cross_entropy(logits: Tensor, gt: Tensor, max_disparity_px: float)
     scale = gt.shape[-2] // logits.shape[-2]
     cells = gt[:, ::scale, ::scale][:, :logits.shape[-2], :logits.shape[-1]]
     target = cells / scale
-    mask = (cells > 0) & (cells < max_disparity_px) & (target < logits.shape[1] - 1)
+    mask = (torch.isfinite(cells) & (cells > 0) & (cells < max_disparity_px)
+            & (target < logits.shape[1] - 1))
     log_prob = F.log_softmax(logits.float(), dim=1)
     if not bool(mask.any()):
         return 0.0 * log_prob.sum()
@@ -68,9 +69,28 @@ def attention_cross_entropy(logits: Tensor, gt: Tensor, max_disparity_px: float)
     return nll[mask].mean()
 
 
+def _masked_smooth_l1(pred: Tensor, gt: Tensor, mask: Tensor, per_sample: bool) -> Tensor:
+    """Smooth-L1 over the ``mask`` pixels: their mean, or with ``per_sample`` the mean over
+    the samples that have any of each sample's mean."""
+    if not per_sample:
+        return F.smooth_l1_loss(pred[mask], gt[mask], reduction='mean', beta=1.0)
+    safe_gt = torch.where(mask, gt, pred.detach())  # no NaN / inf where unknown
+    each = F.smooth_l1_loss(pred, safe_gt, reduction='none', beta=1.0) * mask
+    counts = mask.flatten(1).sum(1)
+    has = counts > 0
+    return (each.flatten(1).sum(1)[has] / counts[has]).mean()
+
+
 def stereo_loss(output: Any, gt: Tensor, weights: Mapping[str, float], max_disparity_px: float,
-                *, d_span_px: float = 0.0) -> tuple[Tensor, dict[str, float]]:
-    """Weighted Smooth-L1 (beta 1, mean) over pixels with ``0 < gt < max_disparity_px``.
+                *, d_span_px: float = 0.0,
+                per_sample: bool = False) -> tuple[Tensor, dict[str, float]]:
+    """Weighted Smooth-L1 (beta 1, mean) over pixels with ``0 < gt < max_disparity_px``
+    (finite): unknown ground truth (0, inf or nan: sparse LiDAR, holes) never counts.
+
+    ``per_sample`` averages each sample's pixels first, then the samples with any, so that
+    a sample with sparse ground truth (KITTI: about a fifth of the pixels) weighs as much as
+    a dense synthetic one in a mixed batch; otherwise every valid pixel of the batch weighs
+    the same (the paper's mean).
 
     ``d_span_px`` > 0 restricts d's term to the pixels whose truth lies within that many
     pixels of the refinement's centre (the output's ``d_att_peak``): where the attention
@@ -80,7 +100,7 @@ def stereo_loss(output: Any, gt: Tensor, weights: Mapping[str, float], max_dispa
 
     Returns the loss and, per output, its unweighted loss and EPE on those pixels.
     """
-    valid = (gt > 0) & (gt < max_disparity_px)
+    valid = torch.isfinite(gt) & (gt > 0) & (gt < max_disparity_px)
     total = gt.new_zeros(())
     parts: dict[str, float] = {}
     for name, weight in weights.items():
@@ -104,7 +124,7 @@ def stereo_loss(output: Any, gt: Tensor, weights: Mapping[str, float], max_dispa
         if not bool(mask.any()):
             total = total + 0.0 * pred.sum()
             continue
-        loss = F.smooth_l1_loss(pred[mask], gt[mask], reduction='mean', beta=1.0)
+        loss = _masked_smooth_l1(pred, gt, mask, per_sample)
         total = total + weight * loss
         parts[f'loss_{name}'] = float(loss.detach())
         parts[f'epe_{name}'] = float((pred.detach()[mask] - gt[mask]).abs().mean())
