@@ -426,18 +426,25 @@ def test_staging_freezes_what_it_should(tmp_path: Path) -> None:
     assert _changed(after_attention, after_refine, 'dres0.')
 
 
-def test_exact_resume_gives_identical_parameters(tmp_path: Path) -> None:
+@pytest.mark.parametrize('sources', ['synthetic only', 'mixed'])
+def test_exact_resume_gives_identical_parameters(tmp_path: Path, sources: str) -> None:
+    data: tuple[str, ...] = ()
+    if sources == 'mixed':  # a sparse real source and the generator, by weight
+        from test_datasets_real import write_kitti2012
+
+        write_kitti2012(tmp_path / 'kitti', range(4))
+        data = (f'kitti2012-train={tmp_path / "kitti"}:2', 'synthetic:1')
     torch.manual_seed(1)
     straight = ToyStereo()
     torch.manual_seed(1)
     resumed = ToyStereo()
-    result = train(_cfg(tmp_path / 'straight'), model=straight)
+    result = train(_cfg(tmp_path / 'straight', data=data), model=straight)
     assert result.finished and result.step == 6 and result.samples == 12
-    first = train(_cfg(tmp_path / 'resumed', stop_at_step=3), model=resumed)
+    first = train(_cfg(tmp_path / 'resumed', stop_at_step=3, data=data), model=resumed)
     assert not first.finished and first.step == 3
     torch.manual_seed(123)  # a resumed process starts with other RNG states
     fresh = ToyStereo()  # and from other initial weights
-    second = train(_cfg(tmp_path / 'resumed'), model=fresh)
+    second = train(_cfg(tmp_path / 'resumed', data=data), model=fresh)
     assert second.finished and second.step == 6
     for key, value in straight.state_dict().items():
         torch.testing.assert_close(fresh.state_dict()[key], value, rtol=0, atol=0, msg=key)
@@ -546,7 +553,7 @@ def test_fine_tunes_count_the_steps_behind_their_init_weights(tmp_path: Path,
     cfg = _cfg(run, init_weights=str(init))
     train(dataclasses.replace(cfg, stop_at_step=1), model=ToyStereo())  # before any validation
     ckpt = load_checkpoint(run / 'last.pt')
-    assert ckpt['lineage'] == [40, 160, 'synthetic-step40']
+    assert ckpt['lineage'] == [40, 160, 'synthetic-step40', 'test']  # + its training data
     if old_checkpoint:  # written before lineages: read again from the init file
         del ckpt['lineage']
         torch.save(ckpt, run / 'last.pt')
@@ -562,12 +569,13 @@ def test_fine_tunes_count_the_steps_behind_their_init_weights(tmp_path: Path,
     assert metadata.extra['total_samples'] == str(160 + 2 * step)  # 1 x 2 samples a step
     assert metadata.extra['init_version'] == 'synthetic-step40'
     # The next fine-tune counts from these totals; a file without them, from its own.
-    assert lineage_of(metadata) == (40 + step, 160 + 2 * step, metadata.version)
+    assert lineage_of(metadata) == (40 + step, 160 + 2 * step, metadata.version,
+                                    metadata.training_data)
     plain = tmp_path / 'plain.safetensors'
     save_weights(plain, ToyStereo(), WeightsMetadata('acvnet_fast', 64, 'test', 'v',
                                                      {'iterations': '7', 'samples': '28'}))
-    assert lineage_of(load_weights(plain, variant='acvnet_fast')[1]) == (7, 28, 'v')
-    assert lineage_of(None) == (0, 0, None)
+    assert lineage_of(load_weights(plain, variant='acvnet_fast')[1]) == (7, 28, 'v', 'test')
+    assert lineage_of(None) == Lineage()
 
 
 def test_best_metric_picks_the_best_weights_and_may_change_on_resume(

@@ -19,7 +19,11 @@ Datasets (``--dataset``):
     ``disp0GT.pfm`` / ``disp0.pfm``);
   - several pairs: sub-folders of that form (sorted by name);
   - KITTI: ``image_2/``, ``image_3/`` and ``disp_occ_0/`` (or ``disp_noc_0/``, ``disp_occ/``,
-    ``disp_noc/``) with the same file names.
+    ``disp_noc/``) with the same file names;
+  - the published layouts of KITTI 2012 (``image_0/`` / ``colored_0/``), KITTI 2015,
+    Middlebury 2014 / 2021, ETH3D two-view and SceneFlow
+    (:mod:`acv_core.datasets.sources`), detected, with ``--split`` choosing ``train`` or
+    ``val`` pairs; or one named with its split: ``kitti2012-val=DIR``.
 
   Images: PNG, JPEG, PPM, BMP or TIFF, 8 or 16 bit, colour or grey. Ground truth: ``.pfm``
   (float; inf or 0 = unknown), ``.png`` (KITTI uint16, disparity x 256; 0 = unknown) or
@@ -40,6 +44,7 @@ import numpy.typing as npt
 
 from acv_core.cli.args import parse_ranges, parse_size, parse_thresholds
 from acv_core.datasets.pairs import DATASET_NAMES, FOLDER_LAYOUTS, EvalPair, load_dataset
+from acv_core.datasets.sources import SPLITS
 from acv_core.errors import InputError
 from acv_core.evaluation.evaluate import (
     Method,
@@ -65,9 +70,14 @@ __all__ = [
 def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.formatter_class = argparse.RawDescriptionHelpFormatter
     parser.epilog = FOLDER_LAYOUTS
-    parser.add_argument('--dataset', default='synthetic-val', metavar='NAME|DIR',
-                        help=f'{" or ".join(DATASET_NAMES)}, or a folder of pairs with ground '
-                             'truth (default: synthetic-val)')
+    parser.add_argument('--dataset', default='synthetic-val', metavar='NAME|DIR|KIND=DIR',
+                        help=f'{" or ".join(DATASET_NAMES)}, a folder of pairs with ground '
+                             'truth (a published layout is detected), or a dataset named '
+                             'with its split, e.g. kitti2012-val=DIR (default: synthetic-val)')
+    parser.add_argument('--split', choices=SPLITS, default='all',
+                        help='with a folder: the pairs of this split (val: KITTI frames whose '
+                             'number is a multiple of 5, SceneFlow TEST, every 5th scene '
+                             'otherwise; default: all)')
     parser.add_argument('--model', choices=('acvnet_fast', 'acvnet'), default='acvnet_fast',
                         help='network variant (default: acvnet_fast)')
     parser.add_argument('--weights', type=Path, default=None,
@@ -135,7 +145,7 @@ def run(args: argparse.Namespace) -> int:
     if args.pairs < 1:
         raise InputError(f'--pairs must be >= 1, got {args.pairs}')
     pairs = load_dataset(args.dataset, pairs=args.pairs, size=args.size,
-                         max_disparity_px=args.max_disparity)
+                         max_disparity_px=args.max_disparity, split=args.split)
     methods: dict[str, Method] = {}
     label = args.model
     if 'network' in wanted:

@@ -45,13 +45,20 @@ def _scene_dirs(root: Path, marker: str) -> list[Path]:
     return sorted(d for d in root.iterdir() if d.is_dir() and (d / marker).is_file())
 
 
+def _every_scene(root: Path, markers: tuple[str, ...]) -> bool:
+    """``root`` is one scene with ``markers``, or every folder in it is."""
+    if all((root / m).is_file() for m in markers):
+        return True
+    subs = [d for d in root.iterdir() if d.is_dir()]
+    return bool(subs) and all(all((d / m).is_file() for m in markers) for d in subs)
+
+
 def is_middlebury(root: Path) -> bool:
-    return bool(_scene_dirs(root, 'disp0.pfm')) and all(
-        (d / 'calib.txt').is_file() for d in _scene_dirs(root, 'disp0.pfm'))
+    return _every_scene(root, ('im0.png', 'im1.png', 'disp0.pfm', 'calib.txt'))
 
 
 def is_eth3d(root: Path) -> bool:
-    return bool(_scene_dirs(root, 'disp0GT.pfm'))
+    return _every_scene(root, ('im0.png', 'im1.png', 'disp0GT.pfm'))
 
 
 def _images(scene: Path) -> tuple[Path, Path]:

@@ -165,16 +165,23 @@ def resize_disparity(disparity: NDArray[np.float32], scale: float,
 def _crop_origin(rng: np.random.Generator, valid: NDArray[np.bool_],
                  crop: tuple[int, int]) -> tuple[int, int]:
     """A random crop position whose crop holds at least :data:`REAL_MIN_VALID_SHARE` of
-    pixels with ground truth (at most half the image's share): the first of
-    :data:`REAL_CROP_TRIES` tries that does, else the try with the most."""
+    pixels with ground truth (at most half the image's share): of :data:`REAL_CROP_TRIES`
+    tries, the first uniformly anywhere and the others about a random pixel with ground
+    truth, the first that holds enough, else the one with the most."""
     h, w = crop
     total = np.zeros((valid.shape[0] + 1, valid.shape[1] + 1), np.int64)
     total[1:, 1:] = valid.cumsum(0).cumsum(1)
+    known = np.flatnonzero(valid)
     need = min(REAL_MIN_VALID_SHARE, 0.5 * float(valid.mean())) * h * w
     best, best_count = (0, 0), -1
-    for _ in range(REAL_CROP_TRIES):
-        y0 = int(rng.integers(0, valid.shape[0] - h + 1))
-        x0 = int(rng.integers(0, valid.shape[1] - w + 1))
+    for attempt in range(REAL_CROP_TRIES):
+        if attempt == 0 or not known.size:
+            y0 = int(rng.integers(0, valid.shape[0] - h + 1))
+            x0 = int(rng.integers(0, valid.shape[1] - w + 1))
+        else:
+            cy, cx = divmod(int(known[int(rng.integers(known.size))]), valid.shape[1])
+            y0 = min(max(cy - int(rng.integers(h)), 0), valid.shape[0] - h)
+            x0 = min(max(cx - int(rng.integers(w)), 0), valid.shape[1] - w)
         count = int(total[y0 + h, x0 + w] - total[y0, x0 + w] - total[y0 + h, x0]
                     + total[y0, x0])
         if count >= need:
