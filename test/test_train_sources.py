@@ -267,3 +267,78 @@ def test_kitti_grey_pairs_train_on_three_channels(tmp_path: Path) -> None:
                                max_disparity_px=20.0, network_max_disparity_px=64)
     left, right, _, _ = mixed[0]
     assert left.shape == right.shape == (3, 32, 64)
+
+
+# -- the shipped output's parts on a fine-tuned network ----------------------------------
+
+def _shipped_without_extras(tmp_path: Path) -> tuple[Path, Path]:
+    from dataclasses import replace
+
+    from acv_core.inference.fusion import METADATA_KEY
+    from acv_core.inference.weights import (
+        default_weights_path,
+        load_weights,
+        save_weights,
+        without_full_refinement,
+    )
+
+    shipped = default_weights_path('acvnet_fast')
+    assert shipped is not None
+    state, meta = load_weights(shipped, variant='acvnet_fast')
+    assert meta is not None
+    plain = tmp_path / 'net.safetensors'  # a fine-tune's export: no refinement, no fusion
+    save_weights(plain, {k: v + 0.25 if v.is_floating_point() else v
+                         for k, v in without_full_refinement(state).items()},
+                 replace(meta, version='kitti2012-step8200', extra={
+                     k: v for k, v in meta.extra.items()
+                     if k != METADATA_KEY and not k.startswith(('full_refinement', 'sgbm'))}))
+    return shipped, plain
+
+
+def test_attach_full_refinement_copies_the_refinement_and_fusion(tmp_path: Path) -> None:
+    from acv_core.inference.fusion import METADATA_KEY
+    from acv_core.inference.weights import FULL_REFINEMENT_PREFIX, load_weights
+    from acv_core.training.checkpoint import attach_full_refinement
+
+    shipped, plain = _shipped_without_extras(tmp_path)
+    net_state = load_weights(plain, variant='acvnet_fast')[0]
+    donor_state, donor_meta = load_weights(shipped, variant='acvnet_fast')
+    assert donor_meta is not None
+    version = attach_full_refinement(plain, shipped)
+    assert version == 'kitti2012-step8200+fullres25000+sgbm-fusion'
+    state, meta = load_weights(plain, variant='acvnet_fast')
+    assert meta is not None and meta.version == version
+    assert meta.extra['full_refinement_from'] == donor_meta.version
+    assert meta.extra[METADATA_KEY] == donor_meta.extra[METADATA_KEY]
+    refinement = [k for k in donor_state if k.startswith(FULL_REFINEMENT_PREFIX)]
+    assert refinement and set(state) == set(net_state) | set(refinement)
+    assert all(torch.equal(state[k], donor_state[k]) for k in refinement)
+    assert all(torch.equal(state[k], net_state[k]) for k in net_state)
+    with pytest.raises(InputError, match='full-resolution refinement'):
+        attach_full_refinement(plain, _bare(tmp_path))  # a donor without a refinement
+
+
+def _bare(tmp_path: Path) -> Path:
+    _, plain = _shipped_without_extras(tmp_path / 'bare')
+    return plain
+
+
+def test_train_fusion_fits_on_real_pairs_too(trees: dict[str, Path], tmp_path: Path,
+                                             capsys: pytest.CaptureFixture[str]) -> None:
+    import json
+
+    from acv_core.cli import main as cli_main
+    from acv_core.inference.fusion import METADATA_KEY
+    from acv_core.inference.weights import load_weights
+
+    shipped, _ = _shipped_without_extras(tmp_path)
+    out = tmp_path / 'fused.safetensors'
+    assert cli_main(['train-fusion', '--weights', str(shipped), '--out', str(out),
+                     '--scenes', '0', '--photographic-scenes', '0', '--data',
+                     f'kitti2015-train={trees["kitti2015"]}', '--data-pairs', '3',
+                     '--max-disparity', '32', '--threads', '2', '--quiet']) == 0
+    assert 'and kitti2015-train (3 pairs)' in capsys.readouterr().out
+    meta = load_weights(out, variant='acvnet_fast')[1]
+    assert meta is not None and METADATA_KEY in meta.extra
+    recipe = json.loads(meta.extra['sgbm_fusion_recipe'])
+    assert recipe['data'] == ['kitti2015-train (3 pairs)'] and recipe['pixels'] > 0

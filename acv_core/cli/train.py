@@ -10,7 +10,12 @@ from pathlib import Path
 from acv_core.cli.args import parse_disparity_ranges, parse_size
 from acv_core.datasets.sources import FORMAT_HELP, parse_source
 from acv_core.errors import InputError
-from acv_core.training.checkpoint import TrainResult, distributed_env, export_best
+from acv_core.training.checkpoint import (
+    TrainResult,
+    attach_full_refinement,
+    distributed_env,
+    export_best,
+)
 from acv_core.training.config import (
     BEST_ATTENTION_WEIGHTS_NAME,
     BEST_METRICS,
@@ -123,6 +128,10 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
                         help='with --export-best: declare only these of the trained disparity '
                              'ranges in the exported weights (the session runs the network at '
                              'the smallest declared range covering a request)')
+    parser.add_argument('--with-refinement-of', type=Path, default=None, metavar='WEIGHTS',
+                        help='with --export-best: also copy in the full-resolution refinement '
+                             'and the SGBM fusion of these weights (e.g. the shipped ones; '
+                             'they were fitted on their own network: evaluate the result)')
     parser.add_argument('--attention', action='store_true',
                         help='with --export-best: the best d_att of the attention-only stages '
                              f'({BEST_ATTENTION_WEIGHTS_NAME}) instead')
@@ -176,10 +185,15 @@ def run(args: argparse.Namespace) -> int:
               f'{extra.get("val_epe", "-")}, bad-3 {extra.get("val_bad3", "-")} %, val EPE '
               f'd_att {extra.get("val_epe_att", "?")}, bad-3 d_att '
               f'{extra.get("val_bad3_att", "?")} %)')
+        if args.with_refinement_of is not None:
+            version = attach_full_refinement(Path(args.export_best), args.with_refinement_of)
+            print(f'{args.export_best}: version {version}, with the full-resolution refinement '
+                  f'and SGBM fusion of {args.with_refinement_of}')
         return 0
-    if args.attention or args.export_ranges is not None:
-        raise InputError(f'{"--attention" if args.attention else "--export-ranges"} goes with '
-                         '--export-best')
+    if args.attention or args.export_ranges is not None or args.with_refinement_of:
+        flag = ('--attention' if args.attention else '--export-ranges'
+                if args.export_ranges is not None else '--with-refinement-of')
+        raise InputError(f'{flag} goes with --export-best')
     cfg = config_from_args(args)
     result = train(cfg)
     if distributed_env()[0] == 0:

@@ -45,6 +45,13 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--max-disparity', type=int, default=192, metavar='PX',
                         help='largest disparity of the scenes and both methods '
                              '(default: %(default)s)')
+    parser.add_argument('--data', action='append', default=[], metavar='SOURCE',
+                        help='also fit on the pairs of this dataset source (repeatable; '
+                             'KIND[-SPLIT]=DIR as acv-stereo train --data takes, e.g. '
+                             'kitti2012-train=DIR; sparse ground truth counts where known)')
+    parser.add_argument('--data-pairs', type=int, default=40, metavar='N',
+                        help='with --data: at most N pairs of each source, evenly spaced '
+                             '(default: %(default)s)')
     parser.add_argument('--threads', type=int, default=None, help='CPU threads')
     parser.add_argument('--quiet', action='store_true', help='no progress bar')
 
@@ -66,7 +73,7 @@ def run(args: argparse.Namespace) -> int:
     from acv_core.training.fusion import fit_fusion, fusion_sample
 
     scenes, photographic = args.scenes, args.photographic_scenes
-    if scenes < 0 or photographic < 0 or scenes + photographic < 1:
+    if scenes < 0 or photographic < 0 or scenes + photographic + len(args.data) < 1:
         raise InputError('--scenes and --photographic-scenes must be >= 0, and one of them > 0')
     if args.max_disparity < 1 or min(args.size) < 32:
         raise InputError(f'--max-disparity must be >= 1 and --size at least 32x32, got '
@@ -93,6 +100,26 @@ def run(args: argparse.Namespace) -> int:
         samples.append(fusion_sample(pair.left, pair.right, result.disparity,
                                      result.confidence, pair.disparity,
                                      max_disparity_px=args.max_disparity))
+    real: list[str] = []
+    for text in args.data:
+        from acv_core.datasets.record import read_pair
+        from acv_core.datasets.sources import list_pairs, parse_source
+
+        spec = parse_source(text)
+        if spec.root is None:
+            raise InputError(f'--data {text}: name a dataset folder (synthetic scenes are '
+                             '--scenes)')
+        listed = list_pairs(spec.family(), Path(spec.root), spec.split)
+        count = min(max(args.data_pairs, 1), len(listed))
+        chosen = [listed[round(i * (len(listed) - 1) / max(count - 1, 1))]
+                  for i in range(count)]
+        for files in tqdm(chosen, desc=spec.kind, unit='pair', disable=args.quiet):
+            left, right, gt = read_pair(files)
+            result = matcher.match(left, right)
+            samples.append(fusion_sample(left, right, result.disparity, result.confidence,
+                                         gt, max_disparity_px=args.max_disparity))
+        label = spec.kind if spec.split == 'all' else f'{spec.kind}-{spec.split}'
+        real.append(f'{label} ({len(chosen)} pairs)')
     fusion = fit_fusion(samples)
     pixels = sum(len(s.features) for s in samples)
     base = meta.version.removesuffix(VERSION_SUFFIX)
@@ -101,8 +128,8 @@ def run(args: argparse.Namespace) -> int:
     extra['sgbm_fusion_recipe'] = json.dumps({
         'scenes': args.scenes, 'photographic_scenes': args.photographic_scenes,
         'seed': args.seed, 'size': f'{height}x{width}', 'max_disparity_px': args.max_disparity,
-        'pixels': pixels}, sort_keys=True)
+        'pixels': pixels, **({'data': real} if real else {})}, sort_keys=True)
     save_weights(args.out, state, replace(meta, version=base + VERSION_SUFFIX, extra=extra))
     print(f'wrote {args.out} ({base}{VERSION_SUFFIX}): fusion fitted on {pixels} pixels of '
-          f'{len(seeds)} scenes')
+          f'{len(seeds)} scenes' + (f' and {", ".join(real)}' if real else ''))
     return 0

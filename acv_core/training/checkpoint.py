@@ -34,6 +34,7 @@ from acv_core.training.losses import stage_loss_weights
 __all__ = [
     'Lineage',
     'atomic_save',
+    'attach_full_refinement',
     'distributed_env',
     'lineage_of',
     'rng_state',
@@ -257,6 +258,43 @@ def export_best(run_dir: Path, target: Path, *, attention: bool = False,
     extra = {**metadata.extra, DISPARITY_RANGES_KEY: ','.join(map(str, sorted(ranges)))}
     save_weights(target, state, dataclasses.replace(metadata, extra=extra))
     return extra
+
+
+def attach_full_refinement(target: Path, donor: Path) -> str:
+    """Give the network weights ``target`` the full-resolution refinement (its tensors and
+    recipe) and the SGBM fusion (where it has one) of the weights ``donor``, in place: both
+    were fitted on the output of ``donor``'s network, so how well they fit ``target``'s is
+    for evaluation to say; the metadata records where they came from
+    (``full_refinement_from``). Returns the new version: ``target``'s with ``donor``'s
+    ``+fullres<N>`` (and ``+sgbm-fusion``) suffixes."""
+    from acv_core.inference.fusion import METADATA_KEY as FUSION_KEY
+    from acv_core.inference.weights import (
+        FULL_REFINEMENT_PREFIX,
+        has_full_refinement,
+        load_weights,
+        save_weights,
+        without_full_refinement,
+    )
+
+    variant = _read_variant(target)
+    state, meta = load_weights(target, variant=variant)
+    donor_state, donor_meta = load_weights(donor, variant=variant)
+    if meta is None or donor_meta is None or not has_full_refinement(donor_state):
+        raise InputError(f'{donor}: needs metadata and a full-resolution refinement, and '
+                         f'{target} metadata')
+    base = meta.version.partition('+')[0]
+    suffix = donor_meta.version.partition('+')[2]
+    extra = {k: v for k, v in meta.extra.items()
+             if not k.startswith('full_refinement') and not k.startswith('sgbm_fusion')}
+    extra.update({k: v for k, v in donor_meta.extra.items()
+                  if k.startswith('full_refinement') or k.startswith('sgbm_fusion')
+                  or k == FUSION_KEY})
+    extra['full_refinement_from'] = donor_meta.version
+    merged = {**without_full_refinement(state),
+              **{k: v for k, v in donor_state.items() if k.startswith(FULL_REFINEMENT_PREFIX)}}
+    version = f'{base}+{suffix}' if suffix else base
+    save_weights(target, merged, dataclasses.replace(meta, version=version, extra=extra))
+    return version
 
 
 def _read_variant(path: Path) -> str:
