@@ -112,9 +112,9 @@ def summary_lines(variant: str, entry: dict[str, Any]) -> list[str]:
     lines.append(row('shipped weights', str(meta['version'])))
     lines.append(row('', str(entry['default_weights'])))
     lines.append(row('training data', str(meta['training_data'])))
-    for key in ('licence', 'license'):
+    for key in ('licence', 'license', 'data_licence'):
         if key in extra:
-            lines.append(row('licence', extra[key]))
+            lines.append(row('data licence' if key == 'data_licence' else 'licence', extra[key]))
     ranges = extra.get('disparity_ranges', str(meta['max_disparity_px']))
     lines.append(row('trained ranges', f'{ranges.replace(",", ", ")} px (max disparity)'))
     if 'total_iterations' in extra:
@@ -129,7 +129,13 @@ def summary_lines(variant: str, entry: dict[str, Any]) -> list[str]:
     recipe = _json_field(extra, 'full_refinement_recipe')
     pairs = recipe.get('val_pairs')
     where = f'synthetic validation{f", {pairs} pairs" if pairs else ""}'
-    if (shown := _figures(refined)) is not None:
+    donor = extra.get('full_refinement_from')
+    if donor is not None:  # a refinement fitted on another network's output
+        if (shown := _figures(extra)) is not None:
+            where = extra.get('validation_set', 'validation').replace('=<dir>:1', '')
+            lines.append(row('validation', f'{where}: {shown} (before the refinement)'))
+        lines.append(row('refinement', f'from {donor} (trained on that network)'))
+    elif (shown := _figures(refined)) is not None:
         before = _figures(refined, '_network')
         lines.append(row('validation', f'{where}: {shown}'))
         if before is not None:
@@ -140,6 +146,8 @@ def summary_lines(variant: str, entry: dict[str, Any]) -> list[str]:
         fitted = _json_field(extra, 'sgbm_fusion_recipe')
         scenes = int(fitted.get('scenes', 0)) + int(fitted.get('photographic_scenes', 0))
         fitted_on = f' on {scenes} synthetic scenes' if scenes else ''
+        if fitted.get('data'):
+            fitted_on += (' and ' if scenes else ' on ') + ', '.join(map(str, fitted['data']))
         lines.append(row('SGBM fusion', f'fitted{fitted_on}; off with --no-sgbm-fusion or '
                                         'sgbm_fusion:=false'))
     return lines
