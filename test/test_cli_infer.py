@@ -356,4 +356,7 @@ def test_info_counts_a_shipped_refinement(capsys: pytest.CaptureFixture[str]) ->
     out = capsys.readouterr().out
     assert '4,632,176 + 48,250 in the full-resolution refinement' in out
     assert '  SGBM fusion      fitted on 48 synthetic scenes;' in out
-    assert 'validation       synthetic validation, 16 pairs: EPE 5.02 px' in out
+    assert ('validation       kitti2012-val, bottom-centre 256x704 crops: EPE 1.47 px, '
+            'D1 8.08 %') in out
+    assert 'refinement       from synthetic-step8130+fullres25000+sgbm-fusion' in out
+    assert 'data licence     KITTI 2012, CC BY-NC-SA 3.0 (non-commercial)' in out
