@@ -8,8 +8,14 @@ import argparse
 from pathlib import Path
 
 from acv_core.cli.args import parse_disparity_ranges, parse_size
+from acv_core.datasets.sources import FORMAT_HELP, parse_source
 from acv_core.errors import InputError
-from acv_core.training.checkpoint import TrainResult, distributed_env, export_best
+from acv_core.training.checkpoint import (
+    TrainResult,
+    attach_full_refinement,
+    distributed_env,
+    export_best,
+)
 from acv_core.training.config import (
     BEST_ATTENTION_WEIGHTS_NAME,
     BEST_METRICS,
@@ -60,6 +66,16 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
                         help="stage kinds that get the paper's learning-rate halvings; short "
                              'stages keep a constant rate (default: %(default)s)')
     parser.add_argument('--seed', type=int, default=d.seed, help='data and init seed')
+    parser.add_argument('--data', action='append', default=[], metavar='SOURCE',
+                        help='a training source, repeatable: ' + FORMAT_HELP + '; e.g. '
+                             '--data kitti2012-train=DIR:1 --data synthetic:0.5 (default: '
+                             'synthetic scenes only)')
+    parser.add_argument('--val-data', default=None, metavar='SOURCE',
+                        help='validate on this dataset source instead of synthetic-val, e.g. '
+                             'kitti2012-val=DIR')
+    parser.add_argument('--val-crop', type=parse_size, default=None, metavar='HxW',
+                        help='with --val-data: score the bottom-centre HxW crop of each pair '
+                             '(default: whole pairs)')
     parser.add_argument('--init-weights', default=None, metavar='PATH',
                         help='start a new run from these weights (.safetensors or a '
                              'checkpoint) instead of a random initialisation; ignored when '
@@ -112,6 +128,10 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
                         help='with --export-best: declare only these of the trained disparity '
                              'ranges in the exported weights (the session runs the network at '
                              'the smallest declared range covering a request)')
+    parser.add_argument('--with-refinement-of', type=Path, default=None, metavar='WEIGHTS',
+                        help='with --export-best: also copy in the full-resolution refinement '
+                             'and the SGBM fusion of these weights (e.g. the shipped ones; '
+                             'they were fitted on their own network: evaluate the result)')
     parser.add_argument('--attention', action='store_true',
                         help='with --export-best: the best d_att of the attention-only stages '
                              f'({BEST_ATTENTION_WEIGHTS_NAME}) instead')
@@ -129,7 +149,9 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         stages=stages, batch_size=args.batch_size,
         accumulate=args.accumulate, crop=crop, lr=args.lr, warmup_steps=args.warmup_steps,
         decay_stages=tuple(k.strip() for k in str(args.decay_stages).split(',') if k.strip()),
-        seed=args.seed, init_weights=args.init_weights, workers=args.workers,
+        seed=args.seed, data=tuple(parse_source(t).text() for t in args.data),
+        val_data=args.val_data, val_crop=args.val_crop,
+        init_weights=args.init_weights, workers=args.workers,
         device=args.device, precision=args.precision,
         threads=args.threads, checkpoint_minutes=args.checkpoint_minutes,
         validate_every=args.validate_every, val_pairs=args.val_pairs, val_size=val_size,
@@ -163,10 +185,15 @@ def run(args: argparse.Namespace) -> int:
               f'{extra.get("val_epe", "-")}, bad-3 {extra.get("val_bad3", "-")} %, val EPE '
               f'd_att {extra.get("val_epe_att", "?")}, bad-3 d_att '
               f'{extra.get("val_bad3_att", "?")} %)')
+        if args.with_refinement_of is not None:
+            version = attach_full_refinement(Path(args.export_best), args.with_refinement_of)
+            print(f'{args.export_best}: version {version}, with the full-resolution refinement '
+                  f'and SGBM fusion of {args.with_refinement_of}')
         return 0
-    if args.attention or args.export_ranges is not None:
-        raise InputError(f'{"--attention" if args.attention else "--export-ranges"} goes with '
-                         '--export-best')
+    if args.attention or args.export_ranges is not None or args.with_refinement_of:
+        flag = ('--attention' if args.attention else '--export-ranges'
+                if args.export_ranges is not None else '--with-refinement-of')
+        raise InputError(f'{flag} goes with --export-best')
     cfg = config_from_args(args)
     result = train(cfg)
     if distributed_env()[0] == 0:

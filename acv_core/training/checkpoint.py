@@ -34,6 +34,7 @@ from acv_core.training.losses import stage_loss_weights
 __all__ = [
     'Lineage',
     'atomic_save',
+    'attach_full_refinement',
     'distributed_env',
     'lineage_of',
     'rng_state',
@@ -103,6 +104,7 @@ class Lineage(NamedTuple):
     iterations: int = 0
     samples: int = 0
     version: str | None = None
+    training_data: str | None = None
 
 
 def lineage_of(metadata: Any) -> Lineage:
@@ -122,7 +124,7 @@ def lineage_of(metadata: Any) -> Lineage:
         return 0
 
     return Lineage(count('total_iterations', 'iterations'), count('total_samples', 'samples'),
-                   metadata.version)
+                   metadata.version, getattr(metadata, 'training_data', None) or None)
 
 
 def run_metadata(cfg: TrainConfig, *, step: int, samples: int, stage: str,
@@ -159,7 +161,11 @@ def run_metadata(cfg: TrainConfig, *, step: int, samples: int, stage: str,
         'stage': stage,
         'validation_set': (f'acv_core.datasets.synthetic.validation_set({cfg.val_pairs}, '
                            f'height={cfg.val_size[0]}, width={cfg.val_size[1]}, '
-                           f'max_disparity_px={cfg.max_disparity_px})'),
+                           f'max_disparity_px={cfg.max_disparity_px})'
+                           if cfg.val_data is None else
+                           f'{_source_label(cfg.val_data)}'
+                           + ('' if cfg.val_crop is None else
+                              f', bottom-centre {cfg.val_crop[0]}x{cfg.val_crop[1]} crops')),
         'acv_core_version': __version__,
         # The ranges the network learnt to run at (acv_core.inference.session runs it at one
         # of them).
@@ -167,12 +173,45 @@ def run_metadata(cfg: TrainConfig, *, step: int, samples: int, stage: str,
     }
     if lineage.version is not None:
         extra['init_version'] = lineage.version
+    synthetic = ('synthetic layered 2.5D scenes '
+                 '(acv_core.datasets.synthetic, SceneConfig.training)')
+    training_data, prefix = synthetic, 'synthetic'
+    if cfg.data:
+        training_data, prefix, licences = data_description(cfg.data, lineage.training_data)
+        extra['training_sources'] = ' '.join(_source_label(t) for t in cfg.data)
+        extra['data_licence'] = licences
     extra.update({k: f'{v:.4f}' for k, v in figures.items()})
     return WeightsMetadata(
         variant=cfg.variant, max_disparity_px=cfg.max_disparity_px,
-        training_data=('synthetic layered 2.5D scenes '
-                       '(acv_core.datasets.synthetic, SceneConfig.training)'),
-        version=f'synthetic-step{lineage.iterations + step}', extra=extra)
+        training_data=training_data,
+        version=f'{prefix}-step{lineage.iterations + step}', extra=extra)
+
+
+def _source_label(text: str) -> str:
+    """A source's text without its folder (which names this machine, not the data)."""
+    from acv_core.datasets.sources import parse_source
+
+    spec = parse_source(text)
+    kind = spec.kind if spec.split == 'all' else f'{spec.kind}-{spec.split}'
+    return f'{kind}:{spec.weight:g}' if spec.root is None else f'{kind}=<dir>:{spec.weight:g}'
+
+
+def data_description(data: Sequence[str], before: str | None) -> tuple[str, str, str]:
+    """(training_data, version prefix, licences) of a run on sources ``data`` whose initial
+    weights were trained on ``before``."""
+    from acv_core.datasets.sources import LICENCES, parse_source
+
+    specs = [parse_source(t) for t in data]
+    families = list(dict.fromkeys(s.family() for s in specs))
+    total = sum(s.weight for s in specs)
+    shares = ', '.join(f'{s.family()}{"" if s.split == "all" else " " + s.split} '
+                       f'{100 * s.weight / total:.0f} %' for s in specs)
+    text = f'fine-tuned on {shares} of the samples'
+    if before:
+        text = f'{text}, from weights trained on: {before}'
+    licences = '; '.join(LICENCES[f] for f in families)
+    prefix = '+'.join(f for f in families if f != 'synthetic') or 'synthetic'
+    return f'{text}. Data licences: {licences}', prefix, licences
 
 
 def timestamp() -> str:
@@ -219,6 +258,43 @@ def export_best(run_dir: Path, target: Path, *, attention: bool = False,
     extra = {**metadata.extra, DISPARITY_RANGES_KEY: ','.join(map(str, sorted(ranges)))}
     save_weights(target, state, dataclasses.replace(metadata, extra=extra))
     return extra
+
+
+def attach_full_refinement(target: Path, donor: Path) -> str:
+    """Give the network weights ``target`` the full-resolution refinement (its tensors and
+    recipe) and the SGBM fusion (where it has one) of the weights ``donor``, in place: both
+    were fitted on the output of ``donor``'s network, so how well they fit ``target``'s is
+    for evaluation to say; the metadata records where they came from
+    (``full_refinement_from``). Returns the new version: ``target``'s with ``donor``'s
+    ``+fullres<N>`` (and ``+sgbm-fusion``) suffixes."""
+    from acv_core.inference.fusion import METADATA_KEY as FUSION_KEY
+    from acv_core.inference.weights import (
+        FULL_REFINEMENT_PREFIX,
+        has_full_refinement,
+        load_weights,
+        save_weights,
+        without_full_refinement,
+    )
+
+    variant = _read_variant(target)
+    state, meta = load_weights(target, variant=variant)
+    donor_state, donor_meta = load_weights(donor, variant=variant)
+    if meta is None or donor_meta is None or not has_full_refinement(donor_state):
+        raise InputError(f'{donor}: needs metadata and a full-resolution refinement, and '
+                         f'{target} metadata')
+    base = meta.version.partition('+')[0]
+    suffix = donor_meta.version.partition('+')[2]
+    extra = {k: v for k, v in meta.extra.items()
+             if not k.startswith('full_refinement') and not k.startswith('sgbm_fusion')}
+    extra.update({k: v for k, v in donor_meta.extra.items()
+                  if k.startswith('full_refinement') or k.startswith('sgbm_fusion')
+                  or k == FUSION_KEY})
+    extra['full_refinement_from'] = donor_meta.version
+    merged = {**without_full_refinement(state),
+              **{k: v for k, v in donor_state.items() if k.startswith(FULL_REFINEMENT_PREFIX)}}
+    version = f'{base}+{suffix}' if suffix else base
+    save_weights(target, merged, dataclasses.replace(meta, version=version, extra=extra))
+    return version
 
 
 def _read_variant(path: Path) -> str:
