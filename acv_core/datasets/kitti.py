@@ -11,8 +11,8 @@ LiDAR, about 20-30 % of the pixels). Only frames ``_10`` carry ground truth.
 The validation split (:func:`kitti_split`) is fixed by the frame number, not the position in
 the folder, so the same frames are held out of any copy of the dataset: ``val`` is every frame
 whose number is a multiple of 5 (``000000``, ``000005``, ...: 39 of KITTI 2012's 194 training
-frames, 33 of the 160 in ``/work/shared/data/kitti2012``; 40 of KITTI 2015's 200), ``train``
-the others.
+frames, 33 of the 160-frame subset the shipped weights were fine-tuned on; 40 of KITTI 2015's
+200), ``train`` the others.
 """
 
 from __future__ import annotations
