@@ -32,7 +32,6 @@ from typing import Any
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 
 from acv_core import __version__
@@ -45,7 +44,7 @@ from acv_core.inference.export import (
     state_fingerprint,
 )
 from acv_core.nets.base import StereoNetwork
-from acv_core.nets.builder import StereoOutput, round_max_disparity
+from acv_core.nets.builder import StereoOutput, pad_to_stride, round_max_disparity
 
 __all__ = [
     'AUTO_ORDER',
@@ -238,12 +237,8 @@ class RuntimeForward:
         network = self.network
         assert isinstance(network, StereoNetwork)
         run_disp = round_max_disparity(network.variant, max_disparity_px)
-        height, width = left.shape[-2:]
-        top = -height % network.stride
-        right_pad = -width % network.stride
-        if top or right_pad:
-            left = F.pad(left, (0, right_pad, top, 0))
-            right = F.pad(right, (0, right_pad, top, 0))
+        width = int(left.shape[-1])
+        left, right, top = pad_to_stride(left, right, network.stride)
         session = self.session(int(left.shape[-2]), int(left.shape[-1]), run_disp)
         disparity_np, confidence_np = session.run(
             np.ascontiguousarray(left.detach().float().cpu().numpy()),

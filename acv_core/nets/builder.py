@@ -38,6 +38,7 @@ __all__ = [
     'StereoOutput',
     'build_model',
     'count_parameters',
+    'pad_to_stride',
     'round_max_disparity',
     'run_network',
 ]
@@ -130,6 +131,19 @@ def _check_image(name: str, image: object) -> Tensor:
     return image
 
 
+def pad_to_stride(left: Tensor, right: Tensor, stride: int) -> tuple[Tensor, Tensor, int]:
+    """Both (B, 3, H, W) views padded with zeros at the top and on the right to multiples of
+    ``stride``, as the networks need, and the rows added at the top (crop them off the output
+    with ``[:, top:, :W]``)."""
+    height, width = left.shape[-2:]
+    top = -height % stride
+    right_pad = -width % stride
+    if top or right_pad:
+        left = F.pad(left, (0, right_pad, top, 0))
+        right = F.pad(right, (0, right_pad, top, 0))
+    return left, right, top
+
+
 def run_network(
     model: nn.Module, left: Tensor, right: Tensor, *, max_disparity_px: int | None = None
 ) -> StereoOutput:
@@ -157,12 +171,8 @@ def run_network(
     requested = model.max_disparity_px if max_disparity_px is None else max_disparity_px
     run_disp = round_max_disparity(model.variant, requested)
 
-    height, width = left.shape[-2:]
-    top = -height % model.stride
-    right_pad = -width % model.stride
-    if top or right_pad:
-        left = F.pad(left, (0, right_pad, top, 0))
-        right = F.pad(right, (0, right_pad, top, 0))
+    width = int(left.shape[-1])
+    left, right, top = pad_to_stride(left, right, model.stride)
     prediction = model(left, right, max_disparity_px=run_disp)
     if not isinstance(prediction, DisparityPrediction):
         raise InputError('model: returned training outputs; run_network needs eval mode')

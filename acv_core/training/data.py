@@ -83,6 +83,18 @@ def _jitter_params(rng: np.random.Generator) -> tuple[float, float, float, float
             float(rng.uniform(0.5, 1.5)), float(rng.uniform(0.8, 1.25)))
 
 
+def _jittered_views(rng: np.random.Generator, left: NDArray[np.float32],
+                    right: NDArray[np.float32], asymmetric_probability: float
+                    ) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+    """Both views colour-jittered alike, or with ``asymmetric_probability`` each off the shared
+    parameters by up to their spread (photometric differences between the cameras)."""
+    params = _jitter_params(rng)
+    if rng.random() < asymmetric_probability:
+        return (_colour_jitter(rng, left, _perturbed(rng, params)),
+                _colour_jitter(rng, right, _perturbed(rng, params)))
+    return _colour_jitter(rng, left, params), _colour_jitter(rng, right, params)
+
+
 def _perturbed(rng: np.random.Generator, params: tuple[float, float, float, float],
                ) -> tuple[float, float, float, float]:
     """One view's jitter: the shared parameters, each off by up to its spread."""
@@ -102,13 +114,7 @@ def augment_pair(rng: np.random.Generator, left: NDArray[np.uint8], right: NDArr
     lf = left[y0:y0 + h, x0:x0 + w].astype(np.float32) / 255.0
     rf = right[y0:y0 + h, x0:x0 + w].astype(np.float32) / 255.0
     gt = disparity[y0:y0 + h, x0:x0 + w]
-    params = _jitter_params(rng)
-    if rng.random() < ASYMMETRIC_JITTER_PROBABILITY:
-        lf = _colour_jitter(rng, lf, _perturbed(rng, params))
-        rf = _colour_jitter(rng, rf, _perturbed(rng, params))
-    else:
-        lf = _colour_jitter(rng, lf, params)
-        rf = _colour_jitter(rng, rf, params)
+    lf, rf = _jittered_views(rng, lf, rf, ASYMMETRIC_JITTER_PROBABILITY)
     if rng.random() < 0.5:
         lf, rf, gt = lf[::-1], rf[::-1], gt[::-1]
     if rng.random() < 0.5:
@@ -218,13 +224,7 @@ def augment_real(rng: np.random.Generator, left: NDArray[np.generic],
     y0, x0 = _crop_origin(rng, gt > 0, crop)
     lf, rf = lf[y0:y0 + h, x0:x0 + w], rf[y0:y0 + h, x0:x0 + w]
     gt = gt[y0:y0 + h, x0:x0 + w]
-    params = _jitter_params(rng)
-    if rng.random() < REAL_ASYMMETRIC_PROBABILITY:
-        lf = _colour_jitter(rng, lf, _perturbed(rng, params))
-        rf = _colour_jitter(rng, rf, _perturbed(rng, params))
-    else:
-        lf = _colour_jitter(rng, lf, params)
-        rf = _colour_jitter(rng, rf, params)
+    lf, rf = _jittered_views(rng, lf, rf, REAL_ASYMMETRIC_PROBABILITY)
     if not grey_source and rng.random() < REAL_GREY_PROBABILITY:
         lf = np.repeat(lf.mean(axis=2, keepdims=True), 3, axis=2)
         rf = np.repeat(rf.mean(axis=2, keepdims=True), 3, axis=2)
