@@ -28,6 +28,7 @@ PACKAGES = ('acv_core', 'acv_ros')
 RANKS = {
     'acv_core': 0,
     'acv_core.errors': 0,
+    'acv_core.types': 0,
     'acv_core.nets': 1,
     'acv_core.datasets': 1,
     'acv_core.inference': 2,

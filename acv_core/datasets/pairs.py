@@ -9,15 +9,14 @@ import importlib.util
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
-import numpy.typing as npt
 
 from acv_core.datasets.files import read_disparity, read_image
 from acv_core.datasets.record import VAL_EVERY, read_pair
 from acv_core.datasets.sources import SPLITS, detect_family, list_pairs, parse_source
 from acv_core.errors import InputError
+from acv_core.types import FloatImage, Image
 
 __all__ = [
     'DATASET_NAMES',
@@ -54,8 +53,6 @@ images: PNG, JPEG, PPM, BMP or TIFF, 8 or 16 bit, colour or grey
 ground truth (left-view disparity in px): .pfm (float, inf or 0 = unknown),
   .png (KITTI uint16, disparity x 256, 0 = unknown) or .npy (float32)"""
 
-Image = npt.NDArray[Any]
-FloatImage = npt.NDArray[np.float32]
 
 
 @dataclass(frozen=True)

@@ -10,13 +10,12 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
-import numpy.typing as npt
 
 from acv_core.datasets.files import read_disparity, read_image
 from acv_core.errors import InputError
+from acv_core.types import FloatImage, Image
 
 __all__ = [
     'PairFiles',
@@ -27,8 +26,6 @@ __all__ = [
 #: Of a family without a published split, every ``VAL_EVERY``-th pair is held out (``val``).
 VAL_EVERY = 5
 
-Image = npt.NDArray[Any]
-FloatImage = npt.NDArray[np.float32]
 
 
 @dataclass(frozen=True)

@@ -25,6 +25,7 @@ from acv_core.datasets.pairs import EvalPair
 from acv_core.errors import InputError
 from acv_core.evaluation.metrics import disparity_metrics, valid_mask
 from acv_core.evaluation.regions import REGION_NAMES, region_labels
+from acv_core.types import FloatImage
 
 __all__ = [
     'ConfidenceScore',
@@ -46,7 +47,6 @@ __all__ = [
     'ranges_json',
 ]
 
-FloatImage = npt.NDArray[np.float32]
 
 
 @dataclass(frozen=True)

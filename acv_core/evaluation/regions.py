@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-from typing import Any
-
 import cv2
 import numpy as np
 import numpy.typing as npt
 
 from acv_core.evaluation.metrics import valid_mask
 from acv_core.inference.sgbm import as_uint8
+from acv_core.types import Image
 
 __all__ = [
     'REGION_NAMES',
@@ -17,7 +16,6 @@ __all__ = [
     'region_labels',
 ]
 
-Image = npt.NDArray[Any]
 
 # --------------------------------------------------------------------------------------
 # Regions of the ground truth

@@ -40,6 +40,7 @@ import torch
 import torch.nn.functional as F
 
 from acv_core.errors import WeightsError
+from acv_core.types import FloatImage
 
 __all__ = [
     'FEATURE_NAMES',
@@ -66,7 +67,6 @@ _TEXTURE_SCALE = 10.0
 #: The largest error difference (px) a training pixel weighs in :func:`fit_fusion`.
 _WEIGHT_CAP_PX = 32.0
 
-FloatImage = npt.NDArray[np.float32]
 
 
 def _unit_float(image: npt.NDArray[np.uint8]) -> torch.Tensor:

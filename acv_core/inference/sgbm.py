@@ -14,6 +14,7 @@ import numpy as np
 import numpy.typing as npt
 
 from acv_core.errors import InputError
+from acv_core.types import FloatImage, Image
 
 __all__ = [
     'as_uint8',
@@ -21,8 +22,6 @@ __all__ = [
     'sgbm_disparity',
 ]
 
-Image = npt.NDArray[Any]
-FloatImage = npt.NDArray[np.float32]
 
 #: SGBM settings: OpenCV's recommended penalties; a 3x3 block scored best on both the
 #: training-distribution scenes and the Motorcycle pair among 3, 5, 7 and 9.

@@ -18,6 +18,7 @@ import torch.nn.functional as F
 
 from acv_core.errors import InputError
 from acv_core.inference.fusion import _WEIGHT_CAP_PX, FEATURE_NAMES, MIN_GAP_PX, SgbmFusion, _Sgbm
+from acv_core.types import FloatImage
 
 __all__ = [
     'PHOTOGRAPHIC_SEED_OFFSET',
@@ -27,7 +28,6 @@ __all__ = [
     'fusion_sample',
 ]
 
-FloatImage = npt.NDArray[np.float32]
 
 @dataclass(frozen=True)
 class FusionSample:
