@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -19,6 +20,7 @@ from acv_core.inference import session as session_mod
 from acv_core.inference.fusion import (
     FEATURE_NAMES,
     METADATA_KEY,
+    LogisticChoice,
     SgbmFusion,
     fusion_features,
     fusion_features_at,
@@ -139,6 +141,19 @@ def test_json_round_trip_and_refusals() -> None:
             SgbmFusion.from_json(json.dumps({**good, **change}))
     with pytest.raises(ValueError, match='not JSON'):
         SgbmFusion.from_json('{')
+    # with a near blend; without one (weights fitted before it) the near pixels stay the network's
+    blended = replace(fusion, near=LogisticChoice((0.5,) * len(NAMES), 1.5, (0.0,) * len(NAMES),
+                                                  (3.0,) * len(NAMES)))
+    assert SgbmFusion.from_json(blended.to_json()) == blended
+    assert 'near' not in json.loads(fusion.to_json())
+    near = json.loads(blended.to_json())['near']
+    for change, words in (({'near': [1]}, 'near must be a JSON object'),
+                          ({'near': {**near, 'scale': [-1.0] * len(NAMES)}},
+                           'near.scale must be positive'),
+                          ({'near': {**near, 'weight': [1.0, 2.0]}}, 'near.weight must be a list'),
+                          ({'near': {**near, 'bias': None}}, 'near.bias must be')):
+        with pytest.raises(ValueError, match=words):
+            SgbmFusion.from_json(json.dumps({**good, **change}))
     assert SgbmFusion.from_metadata({}, source='w') is None
     with pytest.raises(WeightsError, match="w: metadata 'sgbm_fusion' is unreadable: not JSON"):
         SgbmFusion.from_metadata({METADATA_KEY: '{'}, source='w')
@@ -163,10 +178,33 @@ def test_fit_learns_which_method_is_closer() -> None:
     assert (chosen == truth).mean() > 0.98
     strongest = int(np.argmax(np.abs(fusion.weight)))
     assert NAMES[strongest] == 'correlation_gain' and fusion.weight[strongest] > 0
+    assert fusion.near is None  # no near pixels in these samples
     with pytest.raises(InputError, match='too few pixels'):
         fit_fusion([sample(5)])
     with pytest.raises(InputError, match='too few pixels'):
         fit_fusion([])
+
+
+def test_fit_learns_the_near_blend_apart_from_the_far_choice() -> None:
+    """Near pixels (the two within MIN_GAP_PX) get their own regression: here SGBM is the
+    closer one on textured near pixels and never on the far ones, and the two regressions
+    learn that apart."""
+    rng = np.random.default_rng(1)
+    count = 6000
+    features = rng.normal(size=(count, len(NAMES))).astype(np.float32)
+    near = rng.random(count) < 0.5
+    textured = features[:, NAMES.index('texture')] > 0.0
+    sgbm_better = near & textured
+    sgbm_error = np.where(sgbm_better, 0.2, np.where(near, 0.9, 12.0)).astype(np.float32)
+    network_error = np.where(sgbm_better, 0.8, np.where(near, 0.3, 1.0)).astype(np.float32)
+    fusion = fit_fusion([FusionSample(features, network_error, sgbm_error, near)])
+    assert fusion.near is not None
+    p_near = fusion.near.probability(features[near])
+    assert ((p_near > 0.5) == textured[near]).mean() > 0.97
+    strongest = int(np.argmax(np.abs(fusion.near.weight)))
+    assert NAMES[strongest] == 'texture' and fusion.near.weight[strongest] > 0
+    assert np.all(fusion.probability(features[~near]) < 0.5)  # far: SGBM never closer
+    assert fit_fusion([FusionSample(features, network_error, sgbm_error, near)]) == fusion
 
 
 def _fake_network(value: float) -> Any:
@@ -214,6 +252,42 @@ def test_matcher_keeps_sgbm_where_the_fitted_choice_says(
     assert np.all(result.disparity == 20.0) and result.sgbm_pixels == 0
 
 
+def test_matcher_blends_sgbm_in_where_the_two_are_near(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The near blend: where SGBM matched within MIN_GAP_PX of the network, the output is
+    (1 - p) * network + p * sgbm with the network's confidence; far pixels follow the far
+    choice; pixels SGBM did not match keep the network's value."""
+    network_px = SHIFT_PX + 1.0
+    monkeypatch.setattr(session_mod, 'run_network', _fake_network(network_px))
+    model = build_model('acvnet_fast', max_disparity_px=64)
+    left, right = _textured_pair()
+    sgbm, matched = sgbm_disparity(left, right, max_disparity_px=64)
+    near = matched & (np.abs(sgbm - network_px) < 3.0)
+    far = matched & ~near
+    assert near.mean() > 0.5 and (~matched).any()
+    count = len(NAMES)
+    for p_near in (0.75, 0.25):
+        blend = LogisticChoice((0.0,) * count, math.log(p_near / (1 - p_near)), (0.0,) * count,
+                               (1.0,) * count)
+        fusion = replace(_rule('gap', 1.0), near=blend)
+        weights = tmp_path / f'blend{p_near}.safetensors'
+        save_weights(weights, model, WeightsMetadata('acvnet_fast', 64, 'synthetic', 'v1',
+                                                     extra={METADATA_KEY: fusion.to_json()}))
+        result = StereoMatcher(weights=weights, device='cpu', precision='fp32',
+                               max_disparity_px=64).match(left, right)
+        expected = network_px + p_near * (sgbm[near] - network_px)
+        np.testing.assert_allclose(result.disparity[near], expected, rtol=0, atol=1e-5)
+        assert np.all(result.confidence[near] == pytest.approx(0.3))
+        assert np.array_equal(result.disparity[far], sgbm[far])
+        assert np.all(result.disparity[~matched] == network_px)
+        taken = int(far.sum()) + (int(near.sum()) if p_near > 0.5 else 0)
+        assert result.sgbm_pixels == taken
+        if p_near > 0.5:  # most of the textured pixels move towards the true shift
+            assert (np.mean(np.abs(result.disparity[near] - SHIFT_PX))
+                    < np.mean(np.abs(network_px - SHIFT_PX)) - 0.5)
+
+
 def test_matcher_refuses_weights_with_an_unreadable_fusion(tmp_path: Path) -> None:
     model = build_model('acvnet_fast', max_disparity_px=64)
     broken = tmp_path / 'broken.safetensors'
@@ -245,7 +319,7 @@ def test_train_fusion_writes_the_same_tensors_with_the_fitted_choice(
         assert code == 0
     printed = capsys.readouterr().out
     assert f'wrote {outs[0]} (v7+sgbm-fusion): fusion fitted on ' in printed
-    assert printed.rstrip().endswith('pixels of 3 scenes')
+    assert re.search(r'fitted on (\d+) pixels \((\d+) near\) of 3 scenes$', printed.rstrip())
     written, written_meta = load_weights(outs[0], variant='acvnet_fast')
     again_meta = load_weights(outs[1], variant='acvnet_fast')[1]
     assert again_meta == written_meta  # deterministic (the header's key order is not)
@@ -254,9 +328,12 @@ def test_train_fusion_writes_the_same_tensors_with_the_fitted_choice(
     assert all(torch.equal(written[k], state[k]) for k in state)
     fusion = SgbmFusion.from_metadata(written_meta.extra, source='written')
     assert fusion is not None and any(w != 0 for w in fusion.weight)
+    assert fusion.near is not None and any(w != 0 for w in fusion.near.weight)
     recipe = json.loads(written_meta.extra['sgbm_fusion_recipe'])
     assert recipe['scenes'] == 2 and recipe['photographic_scenes'] == 1
-    assert recipe['pixels'] > 0 and recipe['size'] == '64x128'
+    assert recipe['pixels'] > recipe['near_pixels'] > 0 and recipe['near_blend'] is True
+    assert recipe['size'] == '64x128'
+    assert f"{recipe['pixels']} pixels ({recipe['near_pixels']} near)" in printed
     # fitted again from its own output: the version is not suffixed twice
     code = cli_main(['train-fusion', '--weights', str(outs[0]), '--out', str(outs[1]),
                      '--scenes', '2', '--photographic-scenes', '1', '--size', '64x128',

@@ -1,14 +1,15 @@
-"""``acv-stereo train-fusion``: fit the choice between the network's disparity and SGBM's.
+"""``acv-stereo train-fusion``: fit the combination of the network's disparity and SGBM's.
 
 The weights run (fusion off) on ``--scenes`` synthetic scenes of the training distribution
 and ``--photographic-scenes`` photograph-like ones (:meth:`SceneConfig.photographic`), seeds
 ``--seed + i`` and ``--seed + 1000000 + i`` (the validation set's seeds start at 2**40: no
-scene here is one of them); SGBM runs on each; :func:`acv_core.training.fusion.fit_fusion` fits the
-choice on the pixels it considers; the weights are written again to ``--out`` with the fitted
-choice in their metadata (:data:`acv_core.inference.fusion.METADATA_KEY`), the version suffixed
-``+sgbm-fusion``, and the fit's recipe and pixel count (``sgbm_fusion_recipe``). The tensors
-are the input's, unchanged. Deterministic: the same command writes the same tensors and
-metadata.
+scene here is one of them), and ``--data`` adds dataset pairs with ground truth (sparse or
+dense); SGBM runs on each; :func:`acv_core.training.fusion.fit_fusion` fits the far choice and
+the near blend on the pixels where SGBM matched; the weights are written again to ``--out``
+with the fitted fusion in their metadata (:data:`acv_core.inference.fusion.METADATA_KEY`), the
+version suffixed ``+sgbm-fusion``, and the fit's recipe and pixel counts
+(``sgbm_fusion_recipe``). The tensors are the input's, unchanged. Deterministic: the same
+command writes the same tensors and metadata.
 """
 
 from __future__ import annotations
@@ -59,6 +60,7 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
+    import numpy as np
     from tqdm import tqdm
 
     from acv_core.datasets.synthetic import SceneConfig, generate_pair
@@ -122,14 +124,17 @@ def run(args: argparse.Namespace) -> int:
         real.append(f'{label} ({len(chosen)} pairs)')
     fusion = fit_fusion(samples)
     pixels = sum(len(s.features) for s in samples)
+    near_pixels = sum(int(np.count_nonzero(s.near)) for s in samples if s.near is not None)
     base = meta.version.removesuffix(VERSION_SUFFIX)
     extra = dict(meta.extra)
     extra[METADATA_KEY] = fusion.to_json()
     extra['sgbm_fusion_recipe'] = json.dumps({
         'scenes': args.scenes, 'photographic_scenes': args.photographic_scenes,
         'seed': args.seed, 'size': f'{height}x{width}', 'max_disparity_px': args.max_disparity,
-        'pixels': pixels, **({'data': real} if real else {})}, sort_keys=True)
+        'pixels': pixels, 'near_pixels': near_pixels, 'near_blend': fusion.near is not None,
+        **({'data': real} if real else {})}, sort_keys=True)
     save_weights(args.out, state, replace(meta, version=base + VERSION_SUFFIX, extra=extra))
-    print(f'wrote {args.out} ({base}{VERSION_SUFFIX}): fusion fitted on {pixels} pixels of '
+    print(f'wrote {args.out} ({base}{VERSION_SUFFIX}): fusion fitted on {pixels} pixels '
+          f'({near_pixels} near) of '
           f'{len(seeds)} scenes' + (f' and {", ".join(real)}' if real else ''))
     return 0

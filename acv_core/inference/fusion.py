@@ -1,12 +1,24 @@
-"""SGBM fusion: a learned per-pixel choice between the network's disparity and OpenCV SGBM's.
+"""SGBM fusion: a learned per-pixel combination of the network's disparity and OpenCV SGBM's.
 
 Not in the paper. The network is ahead of SGBM where matching needs context (flat and
 out-of-frame regions, occlusions) and behind it where matching is easy and precise (depth
 edges and textured surfaces of real photographs: on the Middlebury Motorcycle pair SGBM's
-bad-3 there is 17.3 and 0.8 % against the network's 30.8 and 2.6 %). Where SGBM matched (its
-uniqueness, left-right and speckle checks passed) and the two disagree by :data:`MIN_GAP_PX`
-or more, a logistic regression over :data:`FEATURE_NAMES` decides which of the two
-to keep:
+bad-3 there is 17.3 and 0.8 % against the network's 30.8 and 2.6 %), and SGBM's sub-pixel
+estimates on textured real surfaces are often the closer ones (its bad-1 on the held-out KITTI
+2012 frames is 16.6 % against the network's 21.3 %). Where SGBM matched (its uniqueness,
+left-right and speckle checks passed) two logistic regressions over :data:`FEATURE_NAMES`
+combine them:
+
+* **the far choice**, where the two disagree by :data:`MIN_GAP_PX` or more (a gross error of
+  one of them): it keeps one of the two values, SGBM's where its probability that SGBM's is
+  the closer one is over 0.5 (the confidence is then that probability);
+* **the near blend** (:attr:`SgbmFusion.near`), where they agree within :data:`MIN_GAP_PX`:
+  the output is ``(1 - p) * network + p * sgbm`` with ``p`` the near regression's probability
+  that SGBM's is the closer one, the network's confidence kept. This is what carries SGBM's
+  sub-pixel accuracy into the output; weights fitted before it existed have no near blend and
+  keep the network's value there.
+
+The features:
 
 * the network's confidence;
 * for each of the two disparities, the 7x7 zero-mean normalised cross-correlation of the
@@ -18,11 +30,10 @@ to keep:
 * for each disparity, where it lands in the right image: ``(x - d) / 32``, clipped to
   [-1, 1] (negative: outside it, where no match exists).
 
-Where it keeps SGBM's value, the confidence is the regression's probability that SGBM's is
-the closer one. The regression is fitted on synthetic scenes by ``acv-stereo train-fusion``
-(:mod:`acv_core.training.fusion`) and stored in the weights' metadata (:data:`METADATA_KEY`, a
-JSON object); weights without it run the network alone. SGBM runs on the CPU at the input
-resolution, also when the network runs on a GPU.
+Both regressions are fitted by ``acv-stereo train-fusion`` (:mod:`acv_core.training.fusion`) on
+synthetic scenes and dataset pairs with ground truth, and stored in the weights' metadata
+(:data:`METADATA_KEY`, a JSON object); weights without it run the network alone. SGBM runs on
+the CPU at the input resolution, also when the network runs on a GPU.
 """
 
 from __future__ import annotations
@@ -46,6 +57,7 @@ __all__ = [
     'FEATURE_NAMES',
     'METADATA_KEY',
     'MIN_GAP_PX',
+    'LogisticChoice',
     'SgbmFusion',
     'fusion_features',
     'fusion_features_at',
@@ -57,8 +69,9 @@ FEATURE_NAMES: tuple[str, ...] = (
     'confidence', 'network_correlation', 'network_cost', 'sgbm_correlation', 'sgbm_cost',
     'gap', 'network_disparity', 'sgbm_disparity', 'texture', 'correlation_gain', 'cost_gain',
     'network_in_frame', 'sgbm_in_frame')
-#: SGBM's value is considered only where it is this far (px) from the network's or more:
-#: closer, both are right or wrong together at the 3-px tolerance robots care about.
+#: Where SGBM's value is this far (px) from the network's or more, the far choice keeps one
+#: of the two; closer, the near blend mixes them (both are right or wrong together at the
+#: 3-px tolerance robots care about, and the blend is about sub-pixel accuracy).
 MIN_GAP_PX = 3.0
 _GAP_SCALE_PX = 32.0
 _DISPARITY_SCALE_PX = 64.0
@@ -216,22 +229,67 @@ def _numbers(value: Any, count: int, name: str) -> tuple[float, ...]:
     return tuple(float(v) for v in value)
 
 
+def _logistic(features: FloatImage, weight: tuple[float, ...], bias: float,
+              mean: tuple[float, ...], scale: tuple[float, ...]) -> FloatImage:
+    z = ((features - np.asarray(mean, np.float32)) / np.asarray(scale, np.float32)
+         ) @ np.asarray(weight, np.float32) + np.float32(bias)
+    return (1.0 / (1.0 + np.exp(-np.clip(z, -60.0, 60.0)))).astype(np.float32)
+
+
+def _regression_json(weight: tuple[float, ...], bias: float, mean: tuple[float, ...],
+                     scale: tuple[float, ...]) -> dict[str, Any]:
+    return {'weight': list(weight), 'bias': bias, 'mean': list(mean), 'scale': list(scale)}
+
+
+def _regression_of(data: Mapping[str, Any], where: str
+                   ) -> tuple[tuple[float, ...], float, tuple[float, ...], tuple[float, ...]]:
+    count = len(FEATURE_NAMES)
+    scale = _numbers(data.get('scale'), count, f'{where}scale')
+    if min(scale) <= 0:
+        raise ValueError(f'{where}scale must be positive')
+    bias = _numbers([data.get('bias')], 1, f'{where}bias')[0]
+    return (_numbers(data.get('weight'), count, f'{where}weight'), bias,
+            _numbers(data.get('mean'), count, f'{where}mean'), scale)
+
+
+@dataclass(frozen=True)
+class LogisticChoice:
+    """A logistic regression over :data:`FEATURE_NAMES`: the probability that SGBM's
+    disparity is the closer one is ``sigmoid(((features - mean) / scale) . weight + bias)``."""
+
+    weight: tuple[float, ...]
+    bias: float
+    mean: tuple[float, ...]
+    scale: tuple[float, ...]
+
+    def probability(self, features: FloatImage) -> FloatImage:
+        """Per pixel (features N x len(FEATURE_NAMES)), the probability that SGBM's
+        disparity is the closer one."""
+        return _logistic(features, self.weight, self.bias, self.mean, self.scale)
+
+
 @dataclass(frozen=True)
 class SgbmFusion:
-    """A fitted choice (module docstring): SGBM's disparity is kept where
+    """A fitted combination (module docstring). The far choice keeps SGBM's disparity where
     ``sigmoid(((features - mean) / scale) . weight + bias) > 0.5``, SGBM matched and the two
-    differ by :attr:`min_gap_px` or more."""
+    differ by :attr:`min_gap_px` or more; the :attr:`near` blend, when there, mixes the two
+    where SGBM matched and they differ by less."""
 
     weight: tuple[float, ...]
     bias: float
     mean: tuple[float, ...]
     scale: tuple[float, ...]
     min_gap_px: float = MIN_GAP_PX
+    near: LogisticChoice | None = None
 
     def to_json(self) -> str:
-        return json.dumps({'features': list(FEATURE_NAMES), 'weight': list(self.weight),
-                           'bias': self.bias, 'mean': list(self.mean),
-                           'scale': list(self.scale), 'min_gap_px': self.min_gap_px})
+        data: dict[str, Any] = {'features': list(FEATURE_NAMES),
+                                **_regression_json(self.weight, self.bias, self.mean, self.scale),
+                                'min_gap_px': self.min_gap_px}
+        if self.near is not None:
+            near = self.near
+            data['near'] = _regression_json(near.weight, near.bias, near.mean, near.scale)
+        return json.dumps(data)
 
     @classmethod
     def from_json(cls, text: str) -> SgbmFusion:
@@ -244,16 +302,16 @@ class SgbmFusion:
             raise ValueError('not a JSON object')
         if data.get('features') != list(FEATURE_NAMES):
             raise ValueError(f'its features are not {", ".join(FEATURE_NAMES)}')
-        count = len(FEATURE_NAMES)
-        scale = _numbers(data.get('scale'), count, 'scale')
-        if min(scale) <= 0:
-            raise ValueError('scale must be positive')
-        bias = _numbers([data.get('bias')], 1, 'bias')[0]
+        weight, bias, mean, scale = _regression_of(data, '')
         gap = _numbers([data.get('min_gap_px')], 1, 'min_gap_px')[0]
         if gap < 0:
             raise ValueError('min_gap_px must be >= 0')
-        return cls(_numbers(data.get('weight'), count, 'weight'), bias,
-                   _numbers(data.get('mean'), count, 'mean'), scale, gap)
+        near = None
+        if 'near' in data:
+            if not isinstance(data['near'], dict):
+                raise ValueError('near must be a JSON object')
+            near = LogisticChoice(*_regression_of(data['near'], 'near.'))
+        return cls(weight, bias, mean, scale, gap, near)
 
     @classmethod
     def from_metadata(cls, extra: Mapping[str, str], *, source: str) -> SgbmFusion | None:
@@ -269,40 +327,49 @@ class SgbmFusion:
                 from None
 
     def probability(self, features: FloatImage) -> FloatImage:
-        """Per pixel, the probability that SGBM's disparity is the closer one."""
-        z = ((features - np.asarray(self.mean, np.float32)) / np.asarray(self.scale, np.float32)
-             ) @ np.asarray(self.weight, np.float32) + np.float32(self.bias)
-        return (1.0 / (1.0 + np.exp(-np.clip(z, -60.0, 60.0)))).astype(np.float32)
+        """Per pixel, the far choice's probability that SGBM's disparity is the closer one."""
+        return _logistic(features, self.weight, self.bias, self.mean, self.scale)
 
     def fuse(self, left: npt.NDArray[Any], right: npt.NDArray[Any], disparity: FloatImage,
              confidence: FloatImage, *, max_disparity_px: int
              ) -> tuple[FloatImage, FloatImage, npt.NDArray[np.bool_]]:
         """The fused disparity and confidence of one pair (images as
-        :class:`~acv_core.inference.session.StereoMatcher` takes them), and where SGBM's value was
-        kept."""
+        :class:`~acv_core.inference.session.StereoMatcher` takes them), and where SGBM's value
+        prevails: kept by the far choice, or weighing more than half in the near blend."""
         sgbm = _Sgbm.of(left, right, disparity, max_disparity_px, self.min_gap_px)
-        if not sgbm.considered.any():
-            return disparity, confidence, sgbm.considered
-        ys, xs = np.nonzero(sgbm.considered)
-        p = self.probability(sgbm.features_at(disparity, confidence, ys, xs))
-        keep = p > 0.5
+        candidates = sgbm.matched if self.near is not None else sgbm.considered
         taken = np.zeros_like(sgbm.considered)
-        taken[ys[keep], xs[keep]] = True
+        if not candidates.any():
+            return disparity, confidence, taken
+        ys, xs = np.nonzero(candidates)
+        features = sgbm.features_at(disparity, confidence, ys, xs)
+        far = sgbm.considered[ys, xs]
         fused = np.array(disparity, dtype=np.float32, copy=True)
         fused_confidence = np.array(confidence, dtype=np.float32, copy=True)
-        fused[ys[keep], xs[keep]] = sgbm.disparity[ys[keep], xs[keep]]
-        fused_confidence[ys[keep], xs[keep]] = p[keep]
+        p = self.probability(features[far])
+        keep = p > 0.5
+        fy, fx = ys[far][keep], xs[far][keep]
+        fused[fy, fx] = sgbm.disparity[fy, fx]
+        fused_confidence[fy, fx] = p[keep]
+        taken[fy, fx] = True
+        if self.near is not None and not far.all():
+            ny, nx = ys[~far], xs[~far]
+            q = self.near.probability(features[~far])
+            network = fused[ny, nx]
+            fused[ny, nx] = network + q * (sgbm.disparity[ny, nx] - network)
+            taken[ny, nx] = q > 0.5
         return fused, fused_confidence, taken
 
 
 @dataclass(frozen=True)
 class _Sgbm:
-    """SGBM on one pair, and the pixels the choice considers (SGBM matched there and differs
-    from the network's ``disparity`` by ``min_gap_px`` or more)."""
+    """SGBM on one pair: where it matched, and the pixels the far choice considers (SGBM
+    matched there and differs from the network's ``disparity`` by ``min_gap_px`` or more)."""
 
     left: npt.NDArray[np.uint8]
     right: npt.NDArray[np.uint8]
     disparity: FloatImage
+    matched: npt.NDArray[np.bool_]
     considered: npt.NDArray[np.bool_]
 
     @classmethod
@@ -312,7 +379,8 @@ class _Sgbm:
 
         left, right = as_uint8(left), as_uint8(right)
         sgbm, matched = sgbm_disparity(left, right, max_disparity_px=max_disparity_px)
-        return cls(left, right, sgbm, matched & (np.abs(disparity - sgbm) >= min_gap_px))
+        return cls(left, right, sgbm, matched,
+                   matched & (np.abs(disparity - sgbm) >= min_gap_px))
 
     def features(self, disparity: FloatImage, confidence: FloatImage) -> FloatImage:
         return fusion_features(self.left, self.right, disparity, confidence, self.disparity)
