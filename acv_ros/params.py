@@ -41,7 +41,7 @@ VARIANT_CHOICES = ('acvnet_fast', 'acvnet')
 #: Values of ``image_transport``: the input message kind, named as image_transport's plugins.
 IMAGE_TRANSPORTS = ('raw', 'compressed')
 PRECISION_CHOICES = ('auto', 'fp32', 'bf16', 'fp16')
-BACKEND_CHOICES = ('torch', 'onnxruntime', 'openvino', 'auto')
+BACKEND_CHOICES = ('torch', 'onnxruntime', 'openvino', 'onnxruntime-int8', 'auto')
 _DEVICE_PATTERN = re.compile(r'^(auto|cpu|cuda(:\d+)?)$')
 
 ParamValue = bool | int | float | str

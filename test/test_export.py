@@ -66,12 +66,12 @@ def pairs() -> list[tuple[np.ndarray, np.ndarray]]:
 
 @pytest.fixture(scope='module')
 def torch_results(pairs: list[tuple[np.ndarray, np.ndarray]]) -> list[StereoResult]:
-    matcher = StereoMatcher('acvnet_fast', device='cpu', max_disparity_px=MAX_DISPARITY,
-                            backend='torch')
+    matcher = StereoMatcher('acvnet_fast', device='cpu', precision='fp32',
+                            max_disparity_px=MAX_DISPARITY, backend='torch')
     return [matcher.match(left, right) for left, right in pairs]
 
 
-@pytest.mark.parametrize('backend', backends.RUNTIME_BACKENDS)
+@pytest.mark.parametrize('backend', ('onnxruntime', 'openvino'))
 def test_runtime_backends_match_pytorch(backend: str, cache: Path,
                                         pairs: list[tuple[np.ndarray, np.ndarray]],
                                         torch_results: list[StereoResult]) -> None:
@@ -89,7 +89,8 @@ def test_runtime_backends_match_pytorch(backend: str, cache: Path,
     # input_scale and the rounding of the range go through the same session code
     left, right = pairs[1]
     scaled = matcher.match(left, right, input_scale=0.5, max_disparity_px=40)
-    reference = StereoMatcher('acvnet_fast', device='cpu', backend='torch').match(
+    reference = StereoMatcher('acvnet_fast', device='cpu', precision='fp32',
+                              backend='torch').match(
         left, right, input_scale=0.5, max_disparity_px=40)
     assert float(np.abs(scaled.disparity - reference.disparity).mean()) <= 0.05
     assert np.array_equal(scaled.valid, reference.valid) or (
@@ -106,11 +107,51 @@ def test_runtime_backends_match_pytorch(backend: str, cache: Path,
     assert any('64x96-d192' in name and suffix in name for name in files)
 
 
+def test_int8_backend_quantises_the_export_and_stays_close(
+        cache: Path, pairs: list[tuple[np.ndarray, np.ndarray]],
+        torch_results: list[StereoResult]) -> None:
+    """onnxruntime-int8: the cached file is the QDQ form of the fp32 export (int8 weights
+    outside the layers kept fp32), its metadata names the recipe, and the disparities stay
+    near PyTorch's (not equal: int8 rounding)."""
+    import onnx
+
+    from acv_core.inference.quantize import FP32_LAYERS, QUANTIZATION_RECIPE
+
+    matcher = StereoMatcher('acvnet_fast', device='cpu', max_disparity_px=MAX_DISPARITY,
+                            backend='onnxruntime-int8', cache_dir=cache)
+    left, right = pairs[0]
+    got = matcher.match(left, right)
+    expected = torch_results[0]
+    difference = float(np.abs(got.disparity - expected.disparity).mean())
+    assert 0.0 < difference <= 1.5
+    assert (got.valid != expected.valid).mean() <= 0.01
+    files = [p for p in cache.iterdir() if QUANTIZATION_RECIPE in p.name]
+    assert len(files) == 1 and '64x96-d192' in files[0].name and files[0].suffix == '.onnx'
+    meta = read_metadata(files[0])
+    assert meta['format'] == 'onnx-int8' and meta['quantization'] == QUANTIZATION_RECIPE
+    assert meta['height'] == '64' and meta['weights_sha256'] == state_fingerprint(matcher.model)
+    graph = onnx.load(str(files[0])).graph
+    producer = {out: node.op_type for node in graph.node for out in node.output}
+    convs = [n for n in graph.node if n.op_type in ('Conv', 'ConvTranspose')]
+    int8 = {n.name for n in convs if producer.get(n.input[1]) == 'DequantizeLinear'}
+    first = {n.name for n in convs if any(f'/{layer}/' in n.name for layer in FP32_LAYERS)}
+    grouped = {n.name for n in convs
+               if any(a.name == 'group' and a.i > 1 for a in n.attribute)}
+    assert len(int8) > len(convs) // 2 and first and grouped
+    assert not int8 & (first | grouped)
+    # the cache holds it: a second matcher loads it and quantises nothing
+    again = StereoMatcher('acvnet_fast', device='cpu', max_disparity_px=MAX_DISPARITY,
+                          backend='onnxruntime-int8', cache_dir=cache)
+    assert np.array_equal(again.match(left, right).disparity, got.disparity)
+    runtime = again._runtime
+    assert runtime is not None and set(runtime.export_seconds.values()) == {0.0}
+
+
 def test_acvnet_exports_too(tmp_path: Path) -> None:
     torch.manual_seed(0)
     model = build_model('acvnet', max_disparity_px=64).eval()
     scene = generate_pair(5, height=64, width=64, max_disparity_px=16.0)
-    expected = StereoMatcher(model=model, device='cpu', optimize=False).match(
+    expected = StereoMatcher(model=model, device='cpu', precision='fp32', optimize=False).match(
         scene.left, scene.right, max_disparity_px=64)
     got = StereoMatcher(model=model, device='cpu', backend='onnxruntime',
                         cache_dir=tmp_path).match(scene.left, scene.right, max_disparity_px=64)
@@ -130,9 +171,16 @@ def test_export_command_writes_metadata(tmp_path: Path, capsys: pytest.CaptureFi
     matcher = StereoMatcher('acvnet_fast', device='cpu')
     assert meta['weights_sha256'] == state_fingerprint(matcher.model)
     assert main(['export', '--format', 'openvino', '--output', str(tmp_path / 'x.onnx')]) == 2
+    assert main(['export', '--format', 'onnx-int8', '--output', str(tmp_path / 'x.xml')]) == 2
+    quantised = tmp_path / 'fast-int8.onnx'
+    assert main(['export', '--format', 'onnx-int8', '--output', str(quantised), '--height', '50',
+                 '--width', '90', '--max-disparity', '64']) == 0
+    meta = read_metadata(quantised)
+    assert meta['format'] == 'onnx-int8' and meta['height'] == '64'
+    assert meta['requested_max_disparity_px'] == '64' and 'quantization' in meta
 
 
-def test_backend_choice() -> None:
+def test_backend_choice(monkeypatch: pytest.MonkeyPatch) -> None:
     cpu = torch.device('cpu')
     assert backends.resolve_backend('auto', cpu, 'fp32') == next(
         b for b in backends.AUTO_ORDER if b in backends.available_backends())
@@ -140,10 +188,22 @@ def test_backend_choice() -> None:
     assert backends.resolve_backend('auto', torch.device('cuda'), 'fp16') == 'torch'
     with pytest.raises(InputError, match='unknown backend'):
         backends.resolve_backend('tensorrt', cpu, 'fp32')
-    with pytest.raises(InputError, match='fp32 only'):
+    with pytest.raises(InputError, match='fp32 input only'):
         backends.resolve_backend('openvino', cpu, 'bf16')
     with pytest.raises(InputError, match='on the CPU'):
         backends.resolve_backend('onnxruntime', torch.device('cuda'), 'fp32')
+    assert 'onnxruntime-int8' in backends.available_backends()
+    assert 'onnxruntime-int8' not in backends.AUTO_ORDER  # less accurate: never picked
+    # on a CPU with fast bf16, precision 'auto' is bf16 for PyTorch and fp32 for a runtime
+    from acv_core.inference import session
+
+    monkeypatch.setattr(session, 'cpu_has_fast_bf16', lambda: True)
+    for backend, precision in (('torch', 'bf16'), ('openvino', 'fp32'),
+                               ('onnxruntime-int8', 'fp32'), ('auto', 'bf16')):
+        matcher = StereoMatcher('acvnet_fast', device='cpu', backend=backend)
+        assert matcher.precision == precision, backend
+    with pytest.raises(InputError, match='fp32 input only'):
+        StereoMatcher('acvnet_fast', device='cpu', backend='openvino', precision='bf16')
 
 
 def test_cache_folder(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:

@@ -1,6 +1,7 @@
-"""``acv-stereo export --format onnx|openvino --output FILE``: the network, with its
+"""``acv-stereo export --format onnx|openvino|onnx-int8 --output FILE``: the network, with its
 full-resolution refinement, as an ONNX or OpenVINO IR file at one image size and disparity
-range (:mod:`acv_core.inference.export`, which documents its inputs and outputs).
+range (:mod:`acv_core.inference.export`, which documents its inputs and outputs), or as ONNX
+quantised to int8 (:mod:`acv_core.inference.quantize`, calibrated on synthetic scenes).
 
 The size is rounded up to the network's stride (32) and the range to the one the weights run
 at for the requested maximum
@@ -27,7 +28,8 @@ __all__ = [
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--format', choices=EXPORT_FORMATS, required=True,
-                        help='onnx (.onnx) or openvino (IR: .xml and .bin)')
+                        help='onnx (.onnx), openvino (IR: .xml and .bin) or onnx-int8 (.onnx, '
+                             'quantised: faster, less accurate)')
     parser.add_argument('--output', '-o', type=Path, required=True, help='file to write')
     parser.add_argument('--model', choices=VARIANTS, default='acvnet_fast', help='network')
     parser.add_argument('--weights', type=Path, default=None,
@@ -39,7 +41,7 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    suffix = '.onnx' if args.format == 'onnx' else '.xml'
+    suffix = '.xml' if args.format == 'openvino' else '.onnx'
     output: Path = args.output
     if output.suffix != suffix:
         raise InputError(f'--output {output}: a {args.format} model is a {suffix} file')

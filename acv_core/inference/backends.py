@@ -10,6 +10,9 @@ only ``model(left, right, max_disparity_px=...)`` inside
   ONNX Runtime's CPU execution provider, fp32;
 - ``openvino``: the network as OpenVINO IR, run by OpenVINO's CPU plugin, fp32 (inference
   precision hint ``f32``: no bf16 or fp16 arithmetic);
+- ``onnxruntime-int8``: the ONNX export quantised to int8 (:mod:`acv_core.inference.quantize`:
+  calibrated on synthetic scenes at the export's size), run by ONNX Runtime: faster on an AVX2
+  CPU, less accurate (docs/performance.md#int8), never picked by ``auto``;
 - ``auto``: :data:`AUTO_ORDER`, the fastest measured on a 2-core AVX2 EPYC
   (``acv-stereo bench --backend all``; docs/performance.md), that is installed; PyTorch on
   a GPU or outside fp32.
@@ -59,15 +62,16 @@ __all__ = [
     'resolve_backend',
 ]
 
-BACKENDS = ('torch', 'onnxruntime', 'openvino', 'auto')
-RUNTIME_BACKENDS = ('onnxruntime', 'openvino')
+BACKENDS = ('torch', 'onnxruntime', 'openvino', 'onnxruntime-int8', 'auto')
+RUNTIME_BACKENDS = ('onnxruntime', 'openvino', 'onnxruntime-int8')
 #: What ``auto`` picks on a CPU in fp32, first installed wins: the order of the measured
 #: latencies at 384x1248 and 256x512 on 2 AVX2 cores (docs/performance.md).
 AUTO_ORDER = ('openvino', 'onnxruntime', 'torch')
 #: Overrides the export cache folder.
 CACHE_ENV = 'ACV_ROS_CACHE_DIR'
-_MODULES = {'onnxruntime': 'onnxruntime', 'openvino': 'openvino'}
-_SUFFIX = {'onnxruntime': '.onnx', 'openvino': '.xml'}
+_MODULES = {'onnxruntime': 'onnxruntime', 'openvino': 'openvino',
+            'onnxruntime-int8': 'onnxruntime'}
+_SUFFIX = {'onnxruntime': '.onnx', 'openvino': '.xml', 'onnxruntime-int8': '.onnx'}
 
 
 def available_backends() -> tuple[str, ...]:
@@ -97,7 +101,8 @@ def resolve_backend(backend: str, device: torch.device, precision: str) -> str:
         raise InputError(f'backend {name!r} runs on the CPU here (device is {device}); '
                          "use backend 'torch' on a GPU (docs/performance.md#gpus)")
     if precision != 'fp32':
-        raise InputError(f'backend {name!r} runs fp32 only (precision {precision!r} asked for)')
+        raise InputError(f'backend {name!r} takes fp32 input only (precision {precision!r} '
+                         'asked for)')
     return name
 
 
@@ -122,12 +127,17 @@ def cache_path(folder: Path, variant: str, fingerprint: str, shape: tuple[int, i
     """The cached export of one weights, size, range and backend, the versions it depends on
     in its name (a new PyTorch or package version exports afresh, a new OpenVINO converts
     afresh): ``<variant>-<weights>-<H>x<W>-d<range>-torch<v>-acv<v>.onnx``, which ONNX
-    Runtime runs and OpenVINO converts, and that name with ``-openvino<v>.xml``."""
+    Runtime runs and OpenVINO converts, that name with ``-openvino<v>.xml``, and with
+    ``-<recipe>-onnxruntime<v>.onnx`` for the int8 form."""
     height, width, max_disparity_px = shape
     name = (f'{variant}-{fingerprint[:16]}-{height}x{width}-d{max_disparity_px}-'
             f'torch{torch.__version__.split("+")[0]}-acv{__version__}')
     if backend == 'openvino':
         name += f'-openvino{backend_version(backend)}'
+    elif backend == 'onnxruntime-int8':
+        from acv_core.inference.quantize import QUANTIZATION_RECIPE
+
+        name += f'-{QUANTIZATION_RECIPE}-onnxruntime{backend_version(backend)}'
     return folder / f'{name}{_SUFFIX[backend]}'
 
 
@@ -137,7 +147,7 @@ class _Session:
     def __init__(self, backend: str, path: Path, threads: int) -> None:
         self.backend = backend
         self._run: Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
-        if backend == 'onnxruntime':
+        if backend in ('onnxruntime', 'onnxruntime-int8'):
             import onnxruntime as ort
 
             options = ort.SessionOptions()
@@ -182,7 +192,7 @@ class RuntimeForward:
 
     Args:
         network: the eval-mode network as loaded (exported on first use of each size).
-        backend: ``'onnxruntime'`` or ``'openvino'``.
+        backend: one of :data:`RUNTIME_BACKENDS`.
         threads: CPU threads of the runtime; None: PyTorch's current number.
         folder: export cache (default :func:`cache_dir`).
     """
@@ -227,6 +237,10 @@ class RuntimeForward:
                                 max_disparity_px=max_disparity_px)
                 if self.backend == 'openvino':
                     onnx_to_openvino(onnx_file, path)
+                elif self.backend == 'onnxruntime-int8':
+                    from acv_core.inference.quantize import quantize_int8
+
+                    quantize_int8(onnx_file, path)
                 self.export_seconds[key] = time.perf_counter() - start
             threads = self.threads if self.threads is not None else torch.get_num_threads()
             created = _Session(self.backend, path, threads)

@@ -1,4 +1,5 @@
-"""Export a network, with its full-resolution refinement, to ONNX or OpenVINO IR.
+"""Export a network, with its full-resolution refinement, to ONNX or OpenVINO IR (and, by
+:mod:`acv_core.inference.quantize`, to int8 ONNX).
 
 The exported graph is the network's eval-mode forward at one input size and one disparity
 range, both fixed in the file (the networks size their volumes, attention windows and
@@ -66,7 +67,7 @@ __all__ = [
     'state_fingerprint',
 ]
 
-EXPORT_FORMATS = ('onnx', 'openvino')
+EXPORT_FORMATS = ('onnx', 'openvino', 'onnx-int8')
 INPUT_NAMES = ('left', 'right')
 OUTPUT_NAMES = ('disparity', 'confidence')
 #: ONNX opset of the exports (GridSample needs 16).
@@ -235,7 +236,18 @@ def onnx_to_openvino(onnx_file: str | os.PathLike[str],
 def export_network(network: nn.Module, output: str | os.PathLike[str], *, fmt: str,
                    height: int, width: int, max_disparity_px: int,
                    extra: Mapping[str, str] | None = None) -> dict[str, str]:
-    """:func:`export_onnx` or :func:`export_openvino` by ``fmt``."""
+    """:func:`export_onnx`, :func:`export_openvino` or the int8 form of the ONNX export
+    (:func:`acv_core.inference.quantize.quantize_int8`) by ``fmt``."""
+    if fmt == 'onnx-int8':
+        from acv_core.inference.quantize import quantize_int8
+
+        target = Path(output)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryDirectory(dir=target.parent) as tmp_dir:
+            onnx_file = Path(tmp_dir) / 'network.onnx'
+            export_onnx(network, onnx_file, height=height, width=width,
+                        max_disparity_px=max_disparity_px, extra=extra)
+            return quantize_int8(onnx_file, target)
     if fmt == 'onnx':
         return export_onnx(network, output, height=height, width=width,
                            max_disparity_px=max_disparity_px, extra=extra)

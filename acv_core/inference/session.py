@@ -44,7 +44,7 @@ from torch import Tensor, nn
 from torch.profiler import record_function
 
 from acv_core.errors import DeviceError, InputError
-from acv_core.inference.backends import RuntimeForward, resolve_backend
+from acv_core.inference.backends import RUNTIME_BACKENDS, RuntimeForward, resolve_backend
 from acv_core.inference.fusion import SgbmFusion
 from acv_core.inference.rewrites import InferenceOptions, optimize_for_inference
 from acv_core.inference.weights import (
@@ -272,7 +272,8 @@ class StereoMatcher:
         weights: weights file (``.safetensors`` or an official checkpoint); ``None`` uses the
             shipped default weights of the variant (:class:`WeightsError` when none are).
         device: ``'auto'``, ``'cpu'``, ``'cuda'`` or ``'cuda:N'``.
-        precision: ``'auto'``, ``'fp32'``, ``'bf16'`` or ``'fp16'`` (autocast).
+        precision: ``'auto'``, ``'fp32'``, ``'bf16'`` or ``'fp16'`` (autocast); ``'auto'``
+            with a runtime backend named (not ``'auto'``) is fp32, what the runtimes take.
         max_disparity_px: default max disparity in input pixels; each call may override it.
         input_scale: default factor in (0, 1] to shrink the images by before the network.
         threads: CPU threads for PyTorch (process wide); ``None`` leaves the setting alone.
@@ -285,7 +286,8 @@ class StereoMatcher:
             ``model`` later do not reach it. Applies to the ``torch`` backend.
         sgbm_fusion: apply the SGBM fusion the weights hold (:mod:`acv_core.inference.fusion`).
         backend: where the network's forward runs (:mod:`acv_core.inference.backends`):
-            ``'torch'``, ``'onnxruntime'``, ``'openvino'`` or ``'auto'``; everything around
+            ``'torch'``, ``'onnxruntime'``, ``'openvino'``, ``'onnxruntime-int8'`` or
+            ``'auto'``; everything around
             the forward (normalisation, ``input_scale``, padding, the disparity range, the
             confidence, the fusion) is the same code for each. The runtimes export the
             network on first use of an image size and range and cache the export in
@@ -313,7 +315,9 @@ class StereoMatcher:
                 raise InputError(f'threads must be a positive integer: got {threads!r}')
             torch.set_num_threads(threads)
         self._device = resolve_device(device)
-        self._precision = resolve_precision(precision, self._device)
+        runtime_named = str(backend).strip().lower() in RUNTIME_BACKENDS
+        self._precision = ('fp32' if runtime_named and str(precision).strip().lower() == 'auto'
+                           else resolve_precision(precision, self._device))
         self._max_disparity_px = _check_max_disparity(max_disparity_px)
         self._input_scale = _check_input_scale(input_scale)
         #: The backend the network's forward runs in (``auto`` resolved).

@@ -1,0 +1,140 @@
+"""int8 exports: ONNX Runtime's static post-training quantisation of an ONNX export.
+
+The ``onnxruntime-int8`` backend (:mod:`acv_core.inference.backends`) runs the network's
+convolutions and matrix products in int8 (QDQ format: uint8 activations with per-tensor
+scales, int8 weights with per-channel scales, 7-bit ranges so that AVX2's ``vpmaddubsw``
+cannot saturate), the rest in fp32. The scales are calibrated by running the fp32 export on
+:data:`CALIBRATION_SCENES` synthetic scenes of the training distribution (seeds from
+:data:`CALIBRATION_SEED`; the validation set's start at 2**40) at the export's own size and
+disparity range, min-max over each tensor. The layers whose int8 rounding cost the most
+accuracy stay fp32: the first convolutions of the feature trunk (:data:`FP32_LAYERS`), which
+see the images themselves, and every grouped convolution (the depthwise adaptive patch
+matching of the correlation volume, whose small values int8 scales round away). Measured on
+4 synthetic-val pairs at 256x512 against the fp32 export (EPE / bad-3 change, time): all
+quantised +0.54 px / +1.3 points, 0.64x; refinement and classifiers also fp32 +0.54 / +1.1,
+0.70x; grouped convolutions fp32 +0.50 / +1.0, 0.74x; these two kept fp32 +0.01 / +0.5, 0.66x.
+
+It is an option, not a default: on this package's measurements (docs/performance.md) it is
+faster than the fp32 runtimes on an AVX2 CPU but does not hold fp32's accuracy within the
+bar a default needs.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from acv_core.errors import InputError
+
+__all__ = [
+    'CALIBRATION_SCENES',
+    'CALIBRATION_SEED',
+    'FP32_LAYERS',
+    'QUANTIZATION_RECIPE',
+    'calibration_inputs',
+    'quantize_int8',
+]
+
+#: Synthetic scenes the scales are calibrated on.
+CALIBRATION_SCENES = 6
+#: Seed of the first calibration scene.
+CALIBRATION_SEED = 900_000
+#: Module paths (in the exported graph's node names) whose layers stay fp32; grouped
+#: convolutions stay fp32 too.
+FP32_LAYERS = ('feature_extraction/firstconv',)
+#: Names the recipe in the cached file's name and metadata: a change of it quantises afresh.
+QUANTIZATION_RECIPE = f'qdq-u8s8-minmax-c{CALIBRATION_SCENES}-f1g'
+
+_MEAN = np.array((0.485, 0.456, 0.406), np.float32)[:, None, None]
+_STD = np.array((0.229, 0.224, 0.225), np.float32)[:, None, None]
+
+
+def _normalised(image: np.ndarray) -> np.ndarray:
+    """1x3xHxW float32 of a uint8 RGB (or grey) image, as the matcher normalises it."""
+    x = np.asarray(image, np.float32) / 255.0
+    if x.ndim == 2:
+        x = np.repeat(x[:, :, None], 3, axis=2)
+    return np.ascontiguousarray(((x.transpose(2, 0, 1) - _MEAN) / _STD)[None])
+
+
+def _grouped(node: Any) -> bool:
+    """A convolution with more than one group."""
+    return node.op_type in ('Conv', 'ConvTranspose') and any(
+        attribute.name == 'group' and attribute.i > 1 for attribute in node.attribute)
+
+
+def calibration_inputs(height: int, width: int, max_disparity_px: int, *,
+                       scenes: int = CALIBRATION_SCENES) -> Iterator[dict[str, np.ndarray]]:
+    """The export's inputs (``left``, ``right``) for each calibration scene."""
+    from acv_core.datasets.synthetic import generate_pair
+    from acv_core.inference.export import INPUT_NAMES
+
+    for index in range(scenes):
+        pair = generate_pair(CALIBRATION_SEED + index, height=height, width=width,
+                             max_disparity_px=float(max_disparity_px))
+        yield {INPUT_NAMES[0]: _normalised(pair.left), INPUT_NAMES[1]: _normalised(pair.right)}
+
+
+def quantize_int8(onnx_file: str | os.PathLike[str], output: str | os.PathLike[str], *,
+                  scenes: int = CALIBRATION_SCENES) -> dict[str, str]:
+    """Write the int8 form of an fp32 export of :func:`~acv_core.inference.export.export_onnx`
+    to ``output`` (its metadata kept, ``format`` set to ``onnx-int8`` and the recipe added);
+    return the metadata."""
+    import onnx
+    from onnxruntime.quantization import (
+        CalibrationDataReader,
+        QuantFormat,
+        QuantType,
+        quantize_static,
+    )
+    from onnxruntime.quantization.shape_inference import quant_pre_process
+
+    from acv_core.inference.export import METADATA_PREFIX, read_metadata
+
+    if scenes < 1:
+        raise InputError(f'int8 calibration needs at least one scene, got {scenes}')
+    metadata = read_metadata(onnx_file)
+    try:
+        height, width = int(metadata['height']), int(metadata['width'])
+        max_disparity_px = int(metadata['max_disparity_px'])
+    except (KeyError, ValueError):
+        raise InputError(f'{onnx_file}: not an export of acv-stereo (no size in its '
+                         'metadata)') from None
+
+    class _Scenes(CalibrationDataReader):  # type: ignore[misc]
+        def __init__(self) -> None:
+            self._inputs = calibration_inputs(height, width, max_disparity_px, scenes=scenes)
+
+        def get_next(self) -> dict[str, np.ndarray] | None:
+            return next(self._inputs, None)
+
+    target = Path(output)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=target.parent) as tmp_dir:
+        prepared = Path(tmp_dir) / 'prepared.onnx'
+        quant_pre_process(str(onnx_file), str(prepared), skip_symbolic_shape=True)
+        graph = onnx.load(str(prepared), load_external_data=False).graph
+        kept = [node.name for node in graph.node
+                if any(f'/{layer}/' in node.name for layer in FP32_LAYERS) or _grouped(node)]
+        quantized = Path(tmp_dir) / 'int8.onnx'
+        quantize_static(str(prepared), str(quantized), _Scenes(),
+                        quant_format=QuantFormat.QDQ, activation_type=QuantType.QUInt8,
+                        weight_type=QuantType.QInt8, per_channel=True, reduce_range=True,
+                        op_types_to_quantize=['Conv', 'ConvTranspose', 'MatMul'],
+                        nodes_to_exclude=kept)
+        model = onnx.load(str(quantized))
+        metadata = {**metadata, 'format': 'onnx-int8', 'quantization': QUANTIZATION_RECIPE}
+        del model.metadata_props[:]
+        for key, value in metadata.items():
+            entry = model.metadata_props.add()
+            entry.key, entry.value = METADATA_PREFIX + key, value
+        finished = Path(tmp_dir) / 'final.onnx'
+        onnx.save(model, str(finished))
+        finished.chmod(0o644)
+        os.replace(finished, target)
+    return metadata
