@@ -126,7 +126,9 @@ def quantize_int8(onnx_file: str | os.PathLike[str], output: str | os.PathLike[s
                         quant_format=QuantFormat.QDQ, activation_type=QuantType.QUInt8,
                         weight_type=QuantType.QInt8, per_channel=True, reduce_range=True,
                         op_types_to_quantize=['Conv', 'ConvTranspose', 'MatMul'],
-                        nodes_to_exclude=kept)
+                        nodes_to_exclude=kept,
+                        # ranges merged after each scene: one scene's activations in memory
+                        extra_options={'CalibMaxIntermediateOutputs': 1})
         model = onnx.load(str(quantized))
         metadata = {**metadata, 'format': 'onnx-int8', 'quantization': QUANTIZATION_RECIPE}
         del model.metadata_props[:]
