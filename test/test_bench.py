@@ -43,7 +43,10 @@ def test_json_report(capsys: pytest.CaptureFixture[str]) -> None:
     report = run_json(capsys)
     assert report['model'] == 'acvnet_fast'
     assert (report['height'], report['width']) == (64, 128)
-    assert report['precision'] == 'fp32'  # auto resolves to fp32 on a CPU without AMX
+    from acv_core.inference.session import cpu_has_fast_bf16
+
+    # auto: bf16 on a CPU with AMX or AVX512-BF16, fp32 otherwise
+    assert report['precision'] == ('bf16' if cpu_has_fast_bf16() else 'fp32')
     assert report['threads'] == 1
     # Timed (and FLOPs counted) over the range the session runs: the shipped weights were
     # trained over 192 px, so the requested 64 px runs over 192.
@@ -98,9 +101,11 @@ def test_every_backend_side_by_side(capsys: pytest.CaptureFixture[str], tmp_path
     from acv_core.inference.backends import CACHE_ENV, available_backends
 
     monkeypatch.setenv(CACHE_ENV, str(tmp_path))
-    report = run_json(capsys, '--backend', 'all', '--no-flops', '--no-sgbm')
+    report = run_json(capsys, '--backend', 'all', '--no-flops', '--no-sgbm', '--precision',
+                      'fp32')
     assert list(report['backends']) == list(available_backends())
-    assert report['backend'] == 'openvino'  # what auto picks here
+    assert 'onnxruntime-int8' in report['backends']
+    assert report['backend'] == 'openvino'  # what auto picks in fp32
     for name, entry in report['backends'].items():
         assert positive(entry['median_ms']) and positive(entry['ratio_to_reference']), name
         if name != 'torch':

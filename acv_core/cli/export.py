@@ -56,8 +56,14 @@ def run(args: argparse.Namespace) -> int:
     extra = {'requested_max_disparity_px': str(args.max_disparity)}
     if matcher.metadata is not None:
         extra['weights_version'] = matcher.metadata.version
-    export_network(matcher.model, output, fmt=args.format, height=height, width=width,
-                   max_disparity_px=disparity, extra=extra)
+    if args.format == 'onnx-int8':
+        from acv_core.inference.quantize import export_int8
+
+        export_int8(matcher.model, output, height=height, width=width,
+                    max_disparity_px=disparity, extra=extra)
+    else:
+        export_network(matcher.model, output, fmt=args.format, height=height, width=width,
+                       max_disparity_px=disparity, extra=extra)
     print(f'{output}: {matcher.variant} ({args.format}), inputs left/right float32 '
           f'1x3x{height}x{width} (ImageNet-normalised RGB), outputs disparity/confidence '
           f'1x{height}x{width}, over {disparity} px')

@@ -67,6 +67,7 @@ __all__ = [
     'state_fingerprint',
 ]
 
+#: What ``acv-stereo export --format`` writes (``onnx-int8``: :mod:`acv_core.inference.quantize`).
 EXPORT_FORMATS = ('onnx', 'openvino', 'onnx-int8')
 INPUT_NAMES = ('left', 'right')
 OUTPUT_NAMES = ('disparity', 'confidence')
@@ -236,24 +237,17 @@ def onnx_to_openvino(onnx_file: str | os.PathLike[str],
 def export_network(network: nn.Module, output: str | os.PathLike[str], *, fmt: str,
                    height: int, width: int, max_disparity_px: int,
                    extra: Mapping[str, str] | None = None) -> dict[str, str]:
-    """:func:`export_onnx`, :func:`export_openvino` or the int8 form of the ONNX export
-    (:func:`acv_core.inference.quantize.quantize_int8`) by ``fmt``."""
-    if fmt == 'onnx-int8':
-        from acv_core.inference.quantize import quantize_int8
-
-        target = Path(output)
-        target.parent.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryDirectory(dir=target.parent) as tmp_dir:
-            onnx_file = Path(tmp_dir) / 'network.onnx'
-            export_onnx(network, onnx_file, height=height, width=width,
-                        max_disparity_px=max_disparity_px, extra=extra)
-            return quantize_int8(onnx_file, target)
+    """:func:`export_onnx` or :func:`export_openvino` by ``fmt`` (``onnx-int8``:
+    :func:`acv_core.inference.quantize.export_int8`)."""
     if fmt == 'onnx':
         return export_onnx(network, output, height=height, width=width,
                            max_disparity_px=max_disparity_px, extra=extra)
     if fmt == 'openvino':
         return export_openvino(network, output, height=height, width=width,
                                max_disparity_px=max_disparity_px, extra=extra)
+    if fmt == 'onnx-int8':
+        raise InputError("export format 'onnx-int8': acv_core.inference.quantize.export_int8 "
+                         'writes it')
     raise InputError(f'unknown export format {fmt!r}: expected one of {EXPORT_FORMATS}')
 
 

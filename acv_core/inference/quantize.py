@@ -37,6 +37,7 @@ __all__ = [
     'FP32_LAYERS',
     'QUANTIZATION_RECIPE',
     'calibration_inputs',
+    'export_int8',
     'quantize_int8',
 ]
 
@@ -126,9 +127,7 @@ def quantize_int8(onnx_file: str | os.PathLike[str], output: str | os.PathLike[s
                         quant_format=QuantFormat.QDQ, activation_type=QuantType.QUInt8,
                         weight_type=QuantType.QInt8, per_channel=True, reduce_range=True,
                         op_types_to_quantize=['Conv', 'ConvTranspose', 'MatMul'],
-                        nodes_to_exclude=kept,
-                        # ranges merged after each scene: one scene's activations in memory
-                        extra_options={'CalibMaxIntermediateOutputs': 1})
+                        nodes_to_exclude=kept)
         model = onnx.load(str(quantized))
         metadata = {**metadata, 'format': 'onnx-int8', 'quantization': QUANTIZATION_RECIPE}
         del model.metadata_props[:]
@@ -140,3 +139,18 @@ def quantize_int8(onnx_file: str | os.PathLike[str], output: str | os.PathLike[s
         finished.chmod(0o644)
         os.replace(finished, target)
     return metadata
+
+
+def export_int8(network: Any, output: str | os.PathLike[str], *, height: int, width: int,
+                max_disparity_px: int, extra: dict[str, str] | None = None) -> dict[str, str]:
+    """:func:`~acv_core.inference.export.export_onnx` to a temporary file, then
+    :func:`quantize_int8` of it to ``output``; return the metadata written."""
+    from acv_core.inference.export import export_onnx
+
+    target = Path(output)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=target.parent) as tmp_dir:
+        onnx_file = Path(tmp_dir) / 'network.onnx'
+        export_onnx(network, onnx_file, height=height, width=width,
+                    max_disparity_px=max_disparity_px, extra=extra)
+        return quantize_int8(onnx_file, target)
