@@ -355,7 +355,8 @@ def test_info_counts_a_shipped_refinement(capsys: pytest.CaptureFixture[str]) ->
     assert main(['info']) == 0
     out = capsys.readouterr().out
     assert '4,632,176 + 48,250 in the full-resolution refinement' in out
-    assert '  SGBM fusion      fitted on 48 synthetic scenes;' in out
+    assert ('  SGBM fusion      far choice and near blend fitted on 48 synthetic scenes and '
+            'kitti2012-train (43 pairs);') in out
     assert ('validation       kitti2012-val, bottom-centre 256x704 crops: EPE 1.47 px, '
             'D1 8.08 %') in out
     assert 'refinement       from synthetic-step8130+fullres25000+sgbm-fusion' in out

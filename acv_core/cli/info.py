@@ -148,8 +148,9 @@ def summary_lines(variant: str, entry: dict[str, Any]) -> list[str]:
         fitted_on = f' on {scenes} synthetic scenes' if scenes else ''
         if fitted.get('data'):
             fitted_on += (' and ' if scenes else ' on ') + ', '.join(map(str, fitted['data']))
-        lines.append(row('SGBM fusion', f'fitted{fitted_on}; off with --no-sgbm-fusion or '
-                                        'sgbm_fusion:=false'))
+        parts = 'far choice and near blend' if fitted.get('near_blend') else 'far choice'
+        lines.append(row('SGBM fusion', f'{parts} fitted{fitted_on}; off with '
+                                        '--no-sgbm-fusion or sgbm_fusion:=false'))
     return lines
 
 

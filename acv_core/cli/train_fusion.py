@@ -7,7 +7,8 @@ scene here is one of them), and ``--data`` adds dataset pairs with ground truth 
 dense); SGBM runs on each; :func:`acv_core.training.fusion.fit_fusion` fits the far choice and
 the near blend on the pixels where SGBM matched; the weights are written again to ``--out``
 with the fitted fusion in their metadata (:data:`acv_core.inference.fusion.METADATA_KEY`), the
-version suffixed ``+sgbm-fusion``, and the fit's recipe and pixel counts
+version suffixed ``+sgbm-blend`` (``+sgbm-fusion`` where too few near pixels left the fusion
+without its near blend), and the fit's recipe and pixel counts
 (``sgbm_fusion_recipe``). The tensors are the input's, unchanged. Deterministic: the same
 command writes the same tensors and metadata.
 """
@@ -19,7 +20,12 @@ import json
 from pathlib import Path
 
 from acv_core.errors import InputError
-from acv_core.training.fusion import PHOTOGRAPHIC_SEED_OFFSET, VERSION_SUFFIX
+from acv_core.training.fusion import (
+    BLEND_VERSION_SUFFIX,
+    PHOTOGRAPHIC_SEED_OFFSET,
+    VERSION_SUFFIX,
+    without_fusion_suffix,
+)
 
 __all__ = [
     'configure_parser',
@@ -125,7 +131,8 @@ def run(args: argparse.Namespace) -> int:
     fusion = fit_fusion(samples)
     pixels = sum(len(s.features) for s in samples)
     near_pixels = sum(int(np.count_nonzero(s.near)) for s in samples if s.near is not None)
-    base = meta.version.removesuffix(VERSION_SUFFIX)
+    base = without_fusion_suffix(meta.version)
+    suffix = VERSION_SUFFIX if fusion.near is None else BLEND_VERSION_SUFFIX
     extra = dict(meta.extra)
     extra[METADATA_KEY] = fusion.to_json()
     extra['sgbm_fusion_recipe'] = json.dumps({
@@ -133,8 +140,8 @@ def run(args: argparse.Namespace) -> int:
         'seed': args.seed, 'size': f'{height}x{width}', 'max_disparity_px': args.max_disparity,
         'pixels': pixels, 'near_pixels': near_pixels, 'near_blend': fusion.near is not None,
         **({'data': real} if real else {})}, sort_keys=True)
-    save_weights(args.out, state, replace(meta, version=base + VERSION_SUFFIX, extra=extra))
-    print(f'wrote {args.out} ({base}{VERSION_SUFFIX}): fusion fitted on {pixels} pixels '
+    save_weights(args.out, state, replace(meta, version=base + suffix, extra=extra))
+    print(f'wrote {args.out} ({base}{suffix}): fusion fitted on {pixels} pixels '
           f'({near_pixels} near) of '
           f'{len(seeds)} scenes' + (f' and {", ".join(real)}' if real else ''))
     return 0

@@ -97,8 +97,8 @@ class StereoResult:
             request, or wider when its weights were trained over a wider range
             (:meth:`StereoMatcher.network_disparity_px`); scaled by ``1 / input_scale``.
         inference_ms: wall time of :meth:`StereoMatcher.match`, from arrays to arrays.
-        sgbm_pixels: how many pixels hold SGBM's disparity instead of the network's
-            (:mod:`acv_core.inference.fusion`; 0 without it).
+        sgbm_pixels: how many pixels hold SGBM's disparity, or a blend in which it weighs
+            more than half (:mod:`acv_core.inference.fusion`; 0 without it).
     """
 
     disparity: npt.NDArray[np.float32]

@@ -30,11 +30,13 @@ from acv_core.inference.fusion import (
 from acv_core.types import FloatImage
 
 __all__ = [
+    'BLEND_VERSION_SUFFIX',
     'PHOTOGRAPHIC_SEED_OFFSET',
     'VERSION_SUFFIX',
     'FusionSample',
     'fit_fusion',
     'fusion_sample',
+    'without_fusion_suffix',
 ]
 
 
@@ -129,5 +131,12 @@ def fit_fusion(samples: Sequence[FusionSample], *, iterations: int = 200) -> Sgb
 
 #: Added to ``--seed`` for the photograph-like scenes.
 PHOTOGRAPHIC_SEED_OFFSET = 1_000_000
-#: Appended to the version of the weights the fusion is fitted for.
+#: Appended to the version of the weights the fusion is fitted for: the far choice alone.
 VERSION_SUFFIX = '+sgbm-fusion'
+#: The same with the near blend (:attr:`~acv_core.inference.fusion.SgbmFusion.near`).
+BLEND_VERSION_SUFFIX = '+sgbm-blend'
+
+
+def without_fusion_suffix(version: str) -> str:
+    """``version`` without the suffix a fitted fusion added to it."""
+    return version.removesuffix(VERSION_SUFFIX).removesuffix(BLEND_VERSION_SUFFIX)

@@ -506,7 +506,7 @@ def export_weights(cfg: RefinementConfig, head: FullResolutionRefinement, out: P
         save_weights,
         without_full_refinement,
     )
-    from acv_core.training.fusion import VERSION_SUFFIX as FUSION_VERSION_SUFFIX
+    from acv_core.training.fusion import without_fusion_suffix
 
     source = _source(cfg.weights)
     state, meta = load_weights(source, variant='acvnet_fast')
@@ -521,7 +521,7 @@ def export_weights(cfg: RefinementConfig, head: FullResolutionRefinement, out: P
     # a fusion was fitted on the output of the refinement replaced here: it does not carry over
     extra.pop(FUSION_METADATA_KEY, None)
     extra.pop('sgbm_fusion_recipe', None)
-    plain_version = meta.version.removesuffix(FUSION_VERSION_SUFFIX)
+    plain_version = without_fusion_suffix(meta.version)
     base_version, _, before = plain_version.partition('+fullres')
     # A refinement replaced starts the count again; one continued (--init-refinement) adds to
     # it, and the recipe it started from is kept beside the new one.
