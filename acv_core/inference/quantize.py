@@ -12,11 +12,13 @@ see the images themselves, and every grouped convolution (the depthwise adaptive
 matching of the correlation volume, whose small values int8 scales round away). Measured on
 4 synthetic-val pairs at 256x512 against the fp32 export (EPE / bad-3 change, time): all
 quantised +0.54 px / +1.3 points, 0.64x; refinement and classifiers also fp32 +0.54 / +1.1,
-0.70x; grouped convolutions fp32 +0.50 / +1.0, 0.74x; these two kept fp32 +0.01 / +0.5, 0.66x.
+0.70x; grouped convolutions fp32 +0.50 / +1.0, 0.74x; these two kept fp32 +0.01 / +0.5, 0.66x
+(the time against the fp32 export's, one process, on the CPU above).
 
-It is an option, not a default: on this package's measurements (docs/performance.md) it is
-faster than the fp32 runtimes on an AVX2 CPU but does not hold fp32's accuracy within the
-bar a default needs.
+It is an option, not a default (docs/performance.md#int8): on a 2-core Zen 4 (AVX-512 VNNI) it
+took 0.59-0.67x the fp32 ONNX Runtime backend's time, and the whole output stayed within
+0.01 px of fp32 on the real validation sets but lost 0.11 px EPE and 0.66 points of bad-3 on
+synthetic-val, beyond the bar a default needs.
 """
 
 from __future__ import annotations
