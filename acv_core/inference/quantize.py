@@ -16,9 +16,9 @@ quantised +0.54 px / +1.3 points, 0.64x; refinement and classifiers also fp32 +0
 (the time against the fp32 export's, one process, on the CPU above).
 
 It is an option, not a default (docs/performance.md#int8): on a 2-core Zen 4 (AVX-512 VNNI) it
-took 0.59-0.67x the fp32 ONNX Runtime backend's time, and the whole output stayed within
-0.01 px of fp32 on the real validation sets but lost 0.11 px EPE and 0.66 points of bad-3 on
-synthetic-val, beyond the bar a default needs.
+took 0.72-0.76x the fp32 ONNX Runtime backend's time (about OpenVINO fp32's), and the whole
+output stayed within 0.01 px of fp32 on the real validation sets but lost 0.11 px EPE and 0.66
+points of bad-3 on synthetic-val, beyond the bar a default needs.
 """
 
 from __future__ import annotations
