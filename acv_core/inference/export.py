@@ -35,7 +35,7 @@ import json
 import os
 import tempfile
 import warnings
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -60,6 +60,7 @@ __all__ = [
     'export_network',
     'export_onnx',
     'export_openvino',
+    'export_via_onnx',
     'import_openvino',
     'onnx_to_openvino',
     'padded_size',
@@ -191,15 +192,25 @@ def export_openvino(network: nn.Module, output: str | os.PathLike[str], *, heigh
     weights, by way of the ONNX export; return the metadata written."""
 
     net = _check_network(network)
+    if Path(output).suffix != '.xml':
+        raise InputError(f'an OpenVINO model is an .xml file (and its .bin): got {output}')
+    return export_via_onnx(net, output, onnx_to_openvino, height=height, width=width,
+                           max_disparity_px=max_disparity_px, extra=extra)
+
+
+def export_via_onnx(network: nn.Module, output: str | os.PathLike[str],
+                    convert: Callable[[Path, Path], dict[str, str]], *, height: int, width: int,
+                    max_disparity_px: int, extra: Mapping[str, str] | None = None
+                    ) -> dict[str, str]:
+    """:func:`export_onnx` to a temporary file beside ``output``, then ``convert(onnx_file,
+    output)`` (:func:`onnx_to_openvino`, the int8 quantisation); return its metadata."""
     target = Path(output)
-    if target.suffix != '.xml':
-        raise InputError(f'an OpenVINO model is an .xml file (and its .bin): got {target}')
     target.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=target.parent) as tmp_dir:
         onnx_file = Path(tmp_dir) / 'network.onnx'
-        export_onnx(net, onnx_file, height=height, width=width,
+        export_onnx(network, onnx_file, height=height, width=width,
                     max_disparity_px=max_disparity_px, extra=extra)
-        return onnx_to_openvino(onnx_file, target)
+        return convert(onnx_file, target)
 
 
 def import_openvino() -> Any:

@@ -147,12 +147,7 @@ def export_int8(network: Any, output: str | os.PathLike[str], *, height: int, wi
                 max_disparity_px: int, extra: dict[str, str] | None = None) -> dict[str, str]:
     """:func:`~acv_core.inference.export.export_onnx` to a temporary file, then
     :func:`quantize_int8` of it to ``output``; return the metadata written."""
-    from acv_core.inference.export import export_onnx
+    from acv_core.inference.export import export_via_onnx
 
-    target = Path(output)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    with tempfile.TemporaryDirectory(dir=target.parent) as tmp_dir:
-        onnx_file = Path(tmp_dir) / 'network.onnx'
-        export_onnx(network, onnx_file, height=height, width=width,
-                    max_disparity_px=max_disparity_px, extra=extra)
-        return quantize_int8(onnx_file, target)
+    return export_via_onnx(network, output, quantize_int8, height=height, width=width,
+                           max_disparity_px=max_disparity_px, extra=extra)
