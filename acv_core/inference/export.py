@@ -51,6 +51,8 @@ from acv_core.nets.volumes import export_forms
 
 __all__ = [
     'EXPORT_FORMATS',
+    'IMAGENET_MEAN',
+    'IMAGENET_STD',
     'INPUT_NAMES',
     'METADATA_PREFIX',
     'OPSET',
@@ -70,6 +72,10 @@ __all__ = [
 
 #: What ``acv-stereo export --format`` writes (``onnx-int8``: :mod:`acv_core.inference.quantize`).
 EXPORT_FORMATS = ('onnx', 'openvino', 'onnx-int8')
+#: The inputs' normalisation, the official code's (torchvision's ImageNet statistics, RGB
+#: order): what StereoMatcher applies and every export expects.
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
 INPUT_NAMES = ('left', 'right')
 OUTPUT_NAMES = ('disparity', 'confidence')
 #: ONNX opset of the exports (GridSample needs 16).

@@ -53,16 +53,17 @@ FP32_LAYERS = ('feature_extraction/firstconv',)
 #: Names the recipe in the cached file's name and metadata: a change of it quantises afresh.
 QUANTIZATION_RECIPE = f'qdq-u8s8-minmax-c{CALIBRATION_SCENES}-f1g'
 
-_MEAN = np.array((0.485, 0.456, 0.406), np.float32)[:, None, None]
-_STD = np.array((0.229, 0.224, 0.225), np.float32)[:, None, None]
-
-
 def _normalised(image: np.ndarray) -> np.ndarray:
-    """1x3xHxW float32 of a uint8 RGB (or grey) image, as the matcher normalises it."""
+    """1x3xHxW float32 of a uint8 RGB (or grey) image, normalised as the matcher does it
+    (:data:`~acv_core.inference.export.IMAGENET_MEAN`, ``IMAGENET_STD``)."""
+    from acv_core.inference.export import IMAGENET_MEAN, IMAGENET_STD
+
+    mean = np.asarray(IMAGENET_MEAN, np.float32)[:, None, None]
+    std = np.asarray(IMAGENET_STD, np.float32)[:, None, None]
     x = np.asarray(image, np.float32) / 255.0
     if x.ndim == 2:
         x = np.repeat(x[:, :, None], 3, axis=2)
-    return np.ascontiguousarray(((x.transpose(2, 0, 1) - _MEAN) / _STD)[None])
+    return np.ascontiguousarray(((x.transpose(2, 0, 1) - mean) / std)[None])
 
 
 def _grouped(node: Any) -> bool:

@@ -45,6 +45,7 @@ from torch.profiler import record_function
 
 from acv_core.errors import DeviceError, InputError
 from acv_core.inference.backends import RUNTIME_BACKENDS, RuntimeForward, resolve_backend
+from acv_core.inference.export import IMAGENET_MEAN, IMAGENET_STD
 from acv_core.inference.fusion import SgbmFusion
 from acv_core.inference.rewrites import InferenceOptions, optimize_for_inference
 from acv_core.inference.weights import (
@@ -69,9 +70,6 @@ __all__ = [
     'resolve_precision',
 ]
 
-#: Normalisation of the official code (torchvision's ImageNet statistics, RGB order).
-IMAGENET_MEAN = (0.485, 0.456, 0.406)
-IMAGENET_STD = (0.229, 0.224, 0.225)
 #: Smallest image side the networks accept (after ``input_scale``).
 MIN_IMAGE_PX = 32
 PRECISIONS = ('auto', 'fp32', 'bf16', 'fp16')
