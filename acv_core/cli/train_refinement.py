@@ -10,6 +10,7 @@ from pathlib import Path
 
 import torch
 
+from acv_core.datasets.sources import parse_source
 from acv_core.errors import InputError
 from acv_core.training.refinement import RefinementConfig, export_weights, train_refinement
 
@@ -68,6 +69,18 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--edge-weight', type=float, default=d.edge_weight, metavar='W',
                         help='weigh the loss at depth edges of the truth W times the rest '
                              '(the eval --regions definition; default: %(default)s)')
+    parser.add_argument('--data', action='append', default=[], metavar='SOURCE',
+                        help='also train on the pairs of this dataset source (repeatable; '
+                             'KIND[-SPLIT]=DIR[:WEIGHT] as acv-stereo train --data takes, '
+                             'e.g. kitti2012-train=DIR:1; sparse ground truth counts where '
+                             'known); each pair runs through the network once and is cached')
+    parser.add_argument('--val-data', action='append', default=[], metavar='SOURCE',
+                        help='also validate on the pairs of this dataset source (repeatable; '
+                             'e.g. kitti2012-val=DIR), logged as val_<KIND-SPLIT>_<metric>')
+    parser.add_argument('--synthetic-weight', type=float, default=d.synthetic_weight,
+                        metavar='W',
+                        help="the synthetic scenes' share of the crops, relative to the "
+                             "--data sources' weights (default: %(default)s)")
     parser.add_argument('--threads', type=int, default=None, help='CPU threads')
     parser.add_argument('--quiet', action='store_true', help='no progress bars')
 
@@ -86,7 +99,10 @@ def run(args: argparse.Namespace) -> int:
         crop=tuple(args.crop), lr=args.lr, span_px=args.span, seed=args.seed,
         validate_every=args.validate_every, val_pairs=args.val_pairs,
         checkpoint_minutes=args.checkpoint_minutes, init_refinement=args.init_refinement,
-        wide_correlations=args.wide_correlations, edge_weight=args.edge_weight)
+        wide_correlations=args.wide_correlations, edge_weight=args.edge_weight,
+        data=tuple(parse_source(t).text() for t in args.data),
+        val_data=tuple(parse_source(t).text() for t in args.val_data),
+        synthetic_weight=args.synthetic_weight)
     result = train_refinement(cfg, quiet=args.quiet)
     if result['stopped']:
         print(f'stopped at step {result["step"]} of {cfg.steps}; the same command resumes',
@@ -96,4 +112,10 @@ def run(args: argparse.Namespace) -> int:
     print(f'wrote {args.out} ({version}): validation EPE {result["val_epe"]:.3f} px, bad-3 '
           f'{result["val_bad3"]:.2f} % (network: {result["val_epe_network"]:.3f} px, '
           f'{result["val_bad3_network"]:.2f} %)')
+    for spec, training in cfg.sources():
+        if not training:
+            key = f'val_{spec.name}'
+            print(f'{spec.name}: EPE {result[key + "_epe"]:.3f} px, bad-3 '
+                  f'{result[key + "_bad3"]:.2f} % (network: {result[key + "_epe_network"]:.3f}'
+                  f' px, {result[key + "_bad3_network"]:.2f} %)')
     return 0

@@ -64,9 +64,19 @@ class SourceSpec:
 
     def text(self) -> str:
         """The canonical text form (what checkpoints store)."""
-        kind = self.kind if self.split == 'all' else f'{self.kind}-{self.split}'
         root = '' if self.root is None else f'={self.root}'
-        return f'{kind}{root}:{self.weight:g}'
+        return f'{self.name}{root}:{self.weight:g}'
+
+    @property
+    def name(self) -> str:
+        """``KIND[-SPLIT]``: the source without its folder and weight."""
+        return self.kind if self.split == 'all' else f'{self.kind}-{self.split}'
+
+    def portable_text(self) -> str:
+        """The text form with ``<dir>`` for the folder (which names this machine, not the
+        data): what weights' metadata record."""
+        root = '' if self.root is None else '=<dir>'
+        return f'{self.name}{root}:{self.weight:g}'
 
     def family(self) -> str:
         """The dataset family (``synthetic`` or one of :data:`FAMILIES`)."""

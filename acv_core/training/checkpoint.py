@@ -191,9 +191,7 @@ def _source_label(text: str) -> str:
     """A source's text without its folder (which names this machine, not the data)."""
     from acv_core.datasets.sources import parse_source
 
-    spec = parse_source(text)
-    kind = spec.kind if spec.split == 'all' else f'{spec.kind}-{spec.split}'
-    return f'{kind}:{spec.weight:g}' if spec.root is None else f'{kind}=<dir>:{spec.weight:g}'
+    return parse_source(text).portable_text()
 
 
 def data_description(data: Sequence[str], before: str | None) -> tuple[str, str, str]:

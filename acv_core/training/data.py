@@ -50,6 +50,7 @@ __all__ = [
     'MixedStereoDataset',
     'SyntheticStereoDataset',
     'augment_real',
+    'crop_origin',
     'micro_batch_range',
     'resize_disparity',
 ]
@@ -168,7 +169,7 @@ def resize_disparity(disparity: NDArray[np.float32], scale: float,
     return out
 
 
-def _crop_origin(rng: np.random.Generator, valid: NDArray[np.bool_],
+def crop_origin(rng: np.random.Generator, valid: NDArray[np.bool_],
                  crop: tuple[int, int]) -> tuple[int, int]:
     """A random crop position whose crop holds at least :data:`REAL_MIN_VALID_SHARE` of
     pixels with ground truth (at most half the image's share): of :data:`REAL_CROP_TRIES`
@@ -203,7 +204,7 @@ def augment_real(rng: np.random.Generator, left: NDArray[np.generic],
                  ) -> tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.float32]]:
     """A training crop of a real pair (ground truth 0 = unknown, sparse or dense): random
     scale (:func:`resize_disparity`; at least what the crop needs), a crop with enough
-    ground truth (:func:`_crop_origin`), colour jitter (different per view half of the
+    ground truth (:func:`crop_origin`), colour jitter (different per view half of the
     time), grey views for some colour pairs, the right view shifted vertically by up to
     :data:`REAL_VERTICAL_SHIFT_PX` (ground truth unchanged), sensor noise per view, then the
     synthetic data's vertical flip of both views and right-image occlusion patches. Images
@@ -221,7 +222,7 @@ def augment_real(rng: np.random.Generator, left: NDArray[np.generic],
         lf = np.asarray(cv2.resize(lf, (size[1], size[0]), interpolation=inter), np.float32)
         rf = np.asarray(cv2.resize(rf, (size[1], size[0]), interpolation=inter), np.float32)
         gt = resize_disparity(gt, size[1] / disparity.shape[1], size)
-    y0, x0 = _crop_origin(rng, gt > 0, crop)
+    y0, x0 = crop_origin(rng, gt > 0, crop)
     lf, rf = lf[y0:y0 + h, x0:x0 + w], rf[y0:y0 + h, x0:x0 + w]
     gt = gt[y0:y0 + h, x0:x0 + w]
     lf, rf = _jittered_views(rng, lf, rf, REAL_ASYMMETRIC_PROBABILITY)

@@ -51,7 +51,7 @@ import math
 import signal
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, cast
@@ -76,6 +76,17 @@ from acv_core.nets.refinement import (
 )
 from acv_core.training.config import ADAM_BETAS, CHECKPOINT_NAME, LOG_NAME, changed_fields
 from acv_core.training.data import normalise_image
+from acv_core.training.refinement_data import (
+    MANIFEST_NAME,
+    Arrays,
+    cache_sources,
+    check_crop_fits,
+    check_data_manifest,
+    data_manifest,
+    load_sources,
+    parse_sources,
+    real_crop,
+)
 
 __all__ = [
     'RefinementConfig',
@@ -91,7 +102,6 @@ SHARD_SCENES = 50
 PHOTOGRAPHIC_INDEX_BASE = 2**31  # photographic scene i has training_seed(seed, base + i)
 SCENE_SIZE = (256, 512)
 VAL_NAME = 'validation.npz'
-MANIFEST_NAME = 'manifest.json'
 _FIELDS = ('left', 'right', 'd', 'c', 'g')
 _LOG_COLUMNS = ('time', 'step', 'lr', 'loss',
                 *(f'val_{m}_network' for m in METRIC_KEYS), *(f'val_{m}' for m in METRIC_KEYS))
@@ -120,6 +130,9 @@ class RefinementConfig:
     init_refinement: bool = False
     wide_correlations: bool = False
     edge_weight: float = 1.0
+    data: tuple[str, ...] = ()
+    val_data: tuple[str, ...] = ()
+    synthetic_weight: float = 1.0
 
     @property
     def layout(self) -> Layout:
@@ -147,6 +160,26 @@ class RefinementConfig:
             raise InputError(f'--edge-weight must be > 0, got {self.edge_weight}')
         if self.validate_every < 1 or self.checkpoint_minutes <= 0:
             raise InputError('--validate-every must be >= 1 and --checkpoint-minutes > 0')
+        if not (math.isfinite(self.synthetic_weight) and self.synthetic_weight >= 0):
+            raise InputError(f'--synthetic-weight must be >= 0, got {self.synthetic_weight}')
+        if self.synthetic_weight == 0 and not self.data:
+            raise InputError('--synthetic-weight 0 needs --data: nothing else to train on')
+        parse_sources(self.data, '--data')
+        parse_sources(self.val_data, '--val-data')
+
+    def sources(self) -> list[tuple[Any, bool]]:
+        """The dataset sources, each with whether it is trained on (``--data``) or only
+        validated on (``--val-data``)."""
+        return ([(spec, True) for spec in parse_sources(self.data, '--data')]
+                + [(spec, False) for spec in parse_sources(self.val_data, '--val-data')])
+
+    def log_columns(self) -> tuple[str, ...]:
+        """The columns of ``log.csv``: the synthetic validation's, then each --val-data
+        source's."""
+        real = tuple(f'val_{spec.name}_{m}{suffix}'
+                     for spec in parse_sources(self.val_data, '--val-data')
+                     for suffix in ('_network', '') for m in METRIC_KEYS)
+        return (*_LOG_COLUMNS, *real)
 
 
 def _normalised(images: npt.NDArray[np.uint8]) -> Tensor:
@@ -254,6 +287,8 @@ def _check_manifest(cfg: RefinementConfig, cache: Path, model: torch.nn.Module,
         'validation_distribution': asdict(SceneConfig.validation()),
         'distributions': {prefix: asdict(scene_cfg)
                           for prefix, scene_cfg, _, _ in _shard_sets(cfg)}}
+    sources = cfg.sources()
+    data = data_manifest([s for s, _ in sources], training=[t for _, t in sources])
     wanted = json.loads(json.dumps(wanted))  # tuples as lists, as read back
     path = cache / MANIFEST_NAME
     if path.is_file():
@@ -273,7 +308,10 @@ def _check_manifest(cfg: RefinementConfig, cache: Path, model: torch.nn.Module,
             raise InputError(f'{cache}: its {prefix} scenes come from another scene '
                              'distribution (acv_core.datasets.synthetic changed); delete it or '
                              'use a new --run-dir')
+    check_data_manifest(found.get('data', {}), data, cache)
     found['distributions'] = {**found['distributions'], **wanted['distributions']}
+    if data or 'data' in found:
+        found['data'] = {**found.get('data', {}), **data}
     tmp = path.with_suffix('.tmp')
     tmp.write_text(json.dumps(found, indent=1, sort_keys=True) + '\n')
     tmp.replace(path)
@@ -321,6 +359,9 @@ def cache_scenes(cfg: RefinementConfig, model: torch.nn.Module, *, quiet: bool =
         tmp = cache / 'validation.tmp.npz'
         np.savez(tmp, **cast(dict[str, Any], arrays))
         tmp.replace(val_file)
+    sources = cfg.sources()
+    cache_sources([s for s, _ in sources], cache, training=[t for _, t in sources],
+                  outputs_of=lambda pairs: _network_outputs(model, pairs), quiet=quiet)
 
 
 def _load_cache(cfg: RefinementConfig) -> tuple[dict[str, npt.NDArray[Any]],
@@ -342,23 +383,43 @@ def _load_cache(cfg: RefinementConfig) -> tuple[dict[str, npt.NDArray[Any]],
 
 
 def refinement_batch(rng: np.random.Generator, scenes: dict[str, npt.NDArray[Any]],
-                     batch_size: int, crop: tuple[int, int]) -> tuple[Tensor, ...]:
-    """One training batch (module docstring, 2): left, right, disparity, confidence, truth."""
+                     batch_size: int, crop: tuple[int, int], *,
+                     real: Sequence[Sequence[Arrays]] = (),
+                     shares: Sequence[float] = ()) -> tuple[Tensor, ...]:
+    """One training batch (module docstring, 2): left, right, disparity, confidence, truth.
+
+    With ``real`` (the cached pairs of each --data source), each crop's source is drawn by
+    ``shares`` (synthetic scenes first, then each of ``real``'s), a real pair uniformly from
+    its source and its crop where the truth is known (:func:`real_crop`)."""
+    synthetic = np.ones(batch_size, bool)
+    if real:
+        weights = np.asarray(shares, np.float64)
+        if len(weights) != len(real) + 1 or not weights.sum() > 0:
+            raise ValueError('shares: one per source, synthetic scenes first, not all 0')
+        which = np.minimum(np.searchsorted(np.cumsum(weights / weights.sum()),
+                                           rng.random(batch_size), side='right'), len(real))
+        synthetic = which == 0
     count, height, width = scenes['d'].shape
-    index = rng.integers(0, count, batch_size)
-    y0 = rng.integers(0, height - crop[0] + 1, batch_size)
-    x0 = rng.integers(0, width - crop[1] + 1, batch_size)
-
-    def cut(name: str) -> npt.NDArray[Any]:
-        return np.stack([scenes[name][index[i], y0[i]:y0[i] + crop[0], x0[i]:x0[i] + crop[1]]
-                         for i in range(batch_size)])
-
-    left, right, d, c, g = (cut(k) for k in _FIELDS)
+    n = int(synthetic.sum())
+    index = rng.integers(0, count, n)
+    y0 = rng.integers(0, height - crop[0] + 1, n)
+    x0 = rng.integers(0, width - crop[1] + 1, n)
+    crops: list[tuple[npt.NDArray[Any], ...]] = []
+    j = 0  # the next synthetic crop's draw
+    for i in range(batch_size):
+        if synthetic[i]:
+            crops.append(tuple(scenes[k][index[j], y0[j]:y0[j] + crop[0],
+                                         x0[j]:x0[j] + crop[1]] for k in _FIELDS))
+            j += 1
+        else:
+            pairs = real[int(which[i]) - 1]
+            crops.append(real_crop(rng, pairs[int(rng.integers(len(pairs)))], crop))
+    left, right, d, c, g = (np.stack([item[f] for item in crops]) for f in range(len(_FIELDS)))
     d, g = d.astype(np.float32), g.astype(np.float32)
     c = c.astype(np.float32) / 255.0
-    for i in np.nonzero(rng.random(batch_size) < 0.5)[0]:
+    for flip in np.nonzero(rng.random(batch_size) < 0.5)[0]:
         for array in (left, right, d, c, g):
-            array[i] = array[i, ::-1]
+            array[flip] = array[flip, ::-1]
     gain = torch.from_numpy(rng.uniform(0.8, 1.2, (batch_size, 1, 1, 1)).astype(np.float32))
     right_gain = torch.from_numpy(rng.uniform(0.9, 1.1, (batch_size, 1, 1, 1)).astype(np.float32))
     return (_normalised(left) * gain, _normalised(right) * gain * right_gain,
@@ -380,24 +441,31 @@ def refinement_loss(refined: Tensor, truth: Tensor, mask: Tensor,
         / weight.sum()
 
 
-def _validate(head: FullResolutionRefinement, val: dict[str, npt.NDArray[Any]]
-              ) -> dict[str, float]:
+def _validate(head: FullResolutionRefinement, val: dict[str, npt.NDArray[Any]],
+              real: dict[str, list[Arrays]] | None = None) -> dict[str, float]:
     """EPE, D1 and bad-N of the network and of the refined disparity, pooled over the
-    validation pairs (as ``acv-stereo eval`` scores them)."""
-    sums = {'_network': MetricSums(), '': MetricSums()}
+    synthetic validation pairs (``val_<metric>[_network]``) and over each --val-data source's
+    (``val_<source>_<metric>[_network]``), as ``acv-stereo eval`` scores them."""
+    sets: dict[str, list[Arrays]] = {
+        '': [{k: v[i:i + 1] for k, v in val.items()} for i in range(len(val['d']))],
+        **{f'{name}_': pairs for name, pairs in (real or {}).items()}}
+    figures: dict[str, float] = {}
     head.eval()
     with torch.inference_mode():
-        for i in range(len(val['d'])):
-            d = torch.from_numpy(val['d'][i:i + 1].astype(np.float32))
-            c = torch.from_numpy(val['c'][i:i + 1].astype(np.float32) / 255.0)
-            refined = head(_normalised(val['left'][i:i + 1]), _normalised(val['right'][i:i + 1]),
-                           d, c)
-            gt = val['g'][i].astype(np.float32)
-            sums['_network'].add(d[0].numpy(), gt)
-            sums[''].add(refined[0].numpy(), gt)
+        for prefix, pairs in sets.items():
+            sums = {'_network': MetricSums(), '': MetricSums()}
+            for pair in pairs:
+                d = torch.from_numpy(pair['d'].astype(np.float32))
+                c = torch.from_numpy(pair['c'].astype(np.float32) / 255.0)
+                refined = head(_normalised(pair['left']), _normalised(pair['right']), d, c)
+                gt = pair['g'][0].astype(np.float32)
+                sums['_network'].add(d[0].numpy(), gt)
+                sums[''].add(refined[0].numpy(), gt)
+            figures.update({f'val_{prefix}{metric}{suffix}': float(value)
+                            for suffix, pooled in sums.items()
+                            for metric, value in pooled.metrics().items()})
     head.train()
-    return {f'val_{metric}{suffix}': float(value)
-            for suffix, pooled in sums.items() for metric, value in pooled.metrics().items()}
+    return figures
 
 
 def _rng_state(rng: np.random.Generator) -> dict[str, Any]:
@@ -416,6 +484,9 @@ def train_refinement(cfg: RefinementConfig, *, quiet: bool = False) -> dict[str,
     cache_scenes(cfg, model, quiet=quiet)
     del model
     scenes, val = _load_cache(cfg)
+    real, real_val = load_sources(cfg.sources(), Path(cfg.run_dir) / 'cache')
+    check_crop_fits(real, cfg.crop)
+    shares = [cfg.synthetic_weight, *(s.weight for s, t in cfg.sources() if t)]
 
     torch.manual_seed(cfg.seed)
     head = FullResolutionRefinement(wide_correlations=cfg.wide_correlations)
@@ -456,13 +527,14 @@ def train_refinement(cfg: RefinementConfig, *, quiet: bool = False) -> dict[str,
     try:
         with open(log_path, 'a', newline='') as log_file, \
                 tqdm(total=cfg.steps, initial=step, unit='step', disable=quiet) as progress:
-            log = csv.DictWriter(log_file, fieldnames=_LOG_COLUMNS)
+            log = csv.DictWriter(log_file, fieldnames=cfg.log_columns())
             if new_log:
                 log.writeheader()
             last_save = time.monotonic()
             head.train()
             while step < cfg.steps and not stop['now']:
-                left, right, d, c, g = refinement_batch(rng, scenes, cfg.batch_size, cfg.crop)
+                left, right, d, c, g = refinement_batch(rng, scenes, cfg.batch_size, cfg.crop,
+                                                        real=real, shares=shares)
                 mask = (g > 0) & (g < max_disp) & ((d - g).abs() < cfg.span_px)
                 loss = refinement_loss(head(left, right, d, c), g, mask, cfg.edge_weight)
                 optimizer.zero_grad()
@@ -477,7 +549,7 @@ def train_refinement(cfg: RefinementConfig, *, quiet: bool = False) -> dict[str,
                 row: dict[str, Any] = {'time': round(time.time(), 1), 'step': step,
                                        'lr': schedule.get_last_lr()[0], 'loss': running}
                 if step % cfg.validate_every == 0 or step == cfg.steps:
-                    figures = _validate(head, val)
+                    figures = _validate(head, val, real_val)
                     row.update(figures)
                     progress.write(f'step {step}: ' + ', '.join(
                         f'{k} {v:.3f}' for k, v in figures.items()))
@@ -491,7 +563,7 @@ def train_refinement(cfg: RefinementConfig, *, quiet: bool = False) -> dict[str,
     finally:
         signal.signal(signal.SIGINT, previous)
     if not figures:  # resumed after the last step
-        figures = _validate(head, val)
+        figures = _validate(head, val, real_val)
     return {'step': step, 'stopped': step < cfg.steps, 'head': head, **figures}
 
 
@@ -516,7 +588,11 @@ def export_weights(cfg: RefinementConfig, head: FullResolutionRefinement, out: P
     for key, value in head.state_dict().items():
         state[FULL_REFINEMENT_PREFIX + key] = value
     recipe: dict[str, Any] = {k: v for k, v in asdict(cfg).items()
-                              if k not in ('run_dir', 'weights')}
+                              if k not in ('run_dir', 'weights', 'data', 'val_data')}
+    sources = cfg.sources()
+    for key, training in (('data', True), ('val_data', False)):
+        if any(t == training for _, t in sources):
+            recipe[key] = [spec.portable_text() for spec, t in sources if t == training]
     extra = dict(meta.extra)
     # a fusion was fitted on the output of the refinement replaced here: it does not carry over
     extra.pop(FUSION_METADATA_KEY, None)
@@ -538,8 +614,24 @@ def export_weights(cfg: RefinementConfig, head: FullResolutionRefinement, out: P
         {k: round(float(v), 4) for k, v in figures.items() if k.startswith('val_')},
         sort_keys=True)
     version = f'{base_version}+fullres{steps}'
+    training_data = meta.training_data
+    trained_on = [spec for spec, t in sources if t]
+    if trained_on:
+        from acv_core.datasets.sources import LICENCES
+
+        names = ', '.join(spec.name for spec in trained_on)
+        also = ' and synthetic scenes' if cfg.synthetic_weight > 0 else ''
+        licences = [lic for lic in extra.get('data_licence', LICENCES['synthetic']).split('; ')
+                    if lic]
+        for spec in trained_on:
+            if LICENCES[spec.family()] not in licences:
+                licences.append(LICENCES[spec.family()])
+        extra['data_licence'] = '; '.join(licences)
+        network_data = training_data.partition('. Data licences: ')[0]
+        training_data = (f'{network_data}; full-resolution refinement trained on {names}'
+                         f'{also}. Data licences: {extra["data_licence"]}')
     save_weights(out, state, WeightsMetadata(variant=meta.variant,
                                              max_disparity_px=meta.max_disparity_px,
-                                             training_data=meta.training_data,
+                                             training_data=training_data,
                                              version=version, extra=extra))
     return version
