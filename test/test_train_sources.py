@@ -23,7 +23,7 @@ from acv_core.training.config import REAL_MIN_VALID_SHARE, Stage
 from acv_core.training.data import (
     MixedStereoDataset,
     SyntheticStereoDataset,
-    _crop_origin,
+    crop_origin,
     augment_real,
     resize_disparity,
 )
@@ -61,11 +61,11 @@ def test_crops_keep_enough_ground_truth() -> None:
     valid = np.zeros((100, 200), bool)
     valid[80:, :] = True  # ground truth only in the bottom fifth, like LiDAR's reach
     for seed in range(20):
-        y0, x0 = _crop_origin(np.random.default_rng(seed), valid, (32, 64))
+        y0, x0 = crop_origin(np.random.default_rng(seed), valid, (32, 64))
         share = valid[y0:y0 + 32, x0:x0 + 64].mean()
         assert share >= min(REAL_MIN_VALID_SHARE, 0.5 * valid.mean()), (seed, share)
     nothing = np.zeros((100, 200), bool)
-    y0, x0 = _crop_origin(np.random.default_rng(0), nothing, (32, 64))
+    y0, x0 = crop_origin(np.random.default_rng(0), nothing, (32, 64))
     assert 0 <= y0 <= 68 and 0 <= x0 <= 136
 
 

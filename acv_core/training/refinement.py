@@ -12,10 +12,15 @@ output, which does not change while it trains, so the network runs once per scen
    keeps its finished shards. ``--photographic-scenes`` more scenes of
    ``SceneConfig.photographic()`` (seeds ``training_seed(--scene-seed, 2**31 + i)``) go to
    ``cache/photographic_NNNNN.npz`` and join the training scenes. The 16 synthetic-val pairs
-   are cached the same way. ``cache/manifest.json`` records the network (a SHA-256 of its
-   tensors), the scene size, range and seed and each scene distribution, the validation one
-   included; a cache made with other ones is refused.
-2. *Training.* Random ``--crop`` crops of ``--batch-size`` cached scenes, flipped
+   are cached the same way. ``--data`` sources (dataset folders, sparse ground truth
+   included) and ``--val-data`` ones are cached pair by pair at their own sizes
+   (:mod:`acv_core.training.refinement_data`). ``cache/manifest.json`` records the network
+   (a SHA-256 of its tensors), the scene size, range and seed, each scene distribution, the
+   validation one included, and each dataset source's folder and pairs; a cache made with
+   other ones is refused.
+2. *Training.* Random ``--crop`` crops of ``--batch-size`` cached scenes (with ``--data``,
+   each crop's source drawn by weight, ``--synthetic-weight`` for the synthetic scenes, and
+   a dataset pair's crop placed where its truth is known), flipped
    upside down (both views; a rectified pair stays one) with probability 1/2, both views'
    contrast scaled by a factor in [0.8, 1.2] and the right one's by another in [0.9, 1.1].
    Smooth-L1 loss on the pixels whose truth lies in (0, max disparity) and within ``--span``
@@ -36,10 +41,12 @@ output, which does not change while it trains, so the network runs once per scen
    ``--checkpoint-minutes`` change). ``log.csv`` holds the running loss, and EPE, D1 and
    bad-1/2/3 (:class:`~acv_core.evaluation.metrics.MetricSums`, as ``acv-stereo eval``) on the
    validation pairs of the network and of the refined disparity every ``--validate-every``
-   steps.
+   steps, and on each ``--val-data`` source's pairs (``val_<KIND-SPLIT>_<metric>``).
 4. *Weights.* ``--out`` gets the network's weights with the module's under ``refine_full.``
-   and the network's metadata, its version suffixed ``+fullres<steps>`` and the recipe and
-   validation figures added. Every loader builds the module when those keys are there.
+   and the network's metadata, its version suffixed ``+fullres<steps>`` and the recipe (the
+   sources without their folders) and validation figures added; ``--data`` families join
+   the training data's description and the data licences. Every loader builds the module
+   when those keys are there.
 """
 
 from __future__ import annotations
@@ -89,6 +96,7 @@ from acv_core.training.refinement_data import (
 )
 
 __all__ = [
+    'MANIFEST_NAME',
     'RefinementConfig',
     'cache_scenes',
     'export_weights',
