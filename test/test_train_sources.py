@@ -23,8 +23,8 @@ from acv_core.training.config import REAL_MIN_VALID_SHARE, Stage
 from acv_core.training.data import (
     MixedStereoDataset,
     SyntheticStereoDataset,
-    crop_origin,
     augment_real,
+    crop_origin,
     resize_disparity,
 )
 from acv_core.training.loop import train
