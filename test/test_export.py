@@ -104,7 +104,14 @@ def test_runtime_backends_match_pytorch(backend: str, cache: Path,
     assert np.array_equal(repeat.disparity, matcher.match(*pairs[0]).disparity)
     files = sorted(p.name for p in cache.iterdir() if p.suffix in ('.onnx', '.xml'))
     suffix = '.onnx' if backend == 'onnxruntime' else '-openvino'
-    assert any('64x96-d192' in name and suffix in name for name in files)
+    # one dynamic-size export served both sizes and input_scale: the first size exported
+    # it, every other size only loaded it
+    mine = [name for name in files if suffix in name and 'int8' not in name]
+    assert len(mine) == 1 and '-dynamic-d192-' in mine[0], files
+    first = matcher._runtime
+    assert first is not None
+    seconds = list(first.export_seconds.values())  # by padded size, in order of first use
+    assert len(seconds) == len(SIZES) and seconds[0] > 0 and seconds[1:] == [0.0]
 
 
 def test_int8_backend_quantises_the_export_and_stays_close(
@@ -180,6 +187,55 @@ def test_export_command_writes_metadata(tmp_path: Path, capsys: pytest.CaptureFi
     assert meta['requested_max_disparity_px'] == '64' and 'quantization' in meta
 
 
+def test_a_dynamic_size_export_gives_the_networks_values_at_every_size(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """``export --dynamic-size``: one file, free dimensions ``height`` and ``width``, run
+    directly by ONNX Runtime and OpenVINO at sizes other than the traced one, each equal to
+    PyTorch's forward at that size."""
+    import onnxruntime as ort
+
+    from acv_core.inference.export import (
+        DYNAMIC_TRACE_SIZE,
+        ExportedNetwork,
+        import_openvino,
+    )
+    from acv_core.training.data import normalise_image
+
+    target = tmp_path / 'any.onnx'
+    assert main(['export', '--format', 'onnx', '--output', str(target), '--dynamic-size',
+                 '--max-disparity', '64']) == 0
+    assert 'float32 1x3xHxW (H, W multiples of 32)' in capsys.readouterr().out
+    meta = read_metadata(target)
+    assert (meta['height'], meta['width']) == ('dynamic', 'dynamic')
+    assert meta['traced_size'] == 'x'.join(map(str, DYNAMIC_TRACE_SIZE))
+    matcher = StereoMatcher('acvnet_fast', device='cpu', precision='fp32', optimize=False)
+    forward = ExportedNetwork(matcher.model, 192).eval()
+    session = ort.InferenceSession(str(target), providers=['CPUExecutionProvider'])
+    assert session.get_inputs()[0].shape == [1, 3, 'height', 'width']
+    ov = import_openvino()
+    core = ov.Core()
+    for height, width in ((64, 96), (96, 320)):
+        scene = generate_pair(40 + height, height=height, width=width, max_disparity_px=24.0)
+        left, right = (normalise_image(view)[None] for view in (scene.left, scene.right))
+        with torch.inference_mode(), volumes.export_forms():
+            expected = forward(left, right)[0].numpy()
+        got = session.run(None, {'left': left.numpy(), 'right': right.numpy()})[0]
+        assert got.shape == (1, height, width)
+        assert float(np.abs(got - expected).mean()) <= 1e-3
+        model = core.read_model(str(target))
+        model.reshape({'left': [1, 3, height, width], 'right': [1, 3, height, width]})
+        request = core.compile_model(model, 'CPU', {'INFERENCE_PRECISION_HINT': 'f32'}
+                                     ).create_infer_request()
+        request.infer({0: left.numpy(), 1: right.numpy()})
+        assert float(np.abs(request.get_output_tensor(0).data - expected).mean()) <= 1e-3
+    assert main(['export', '--format', 'onnx', '--output', str(target), '--dynamic-size',
+                 '--height', '64']) == 2
+    assert 'leave out --height and --width' in capsys.readouterr().err
+    assert main(['export', '--format', 'onnx-int8', '--output', str(target),
+                 '--dynamic-size']) == 2
+    assert 'calibrated at one size' in capsys.readouterr().err
+
+
 def test_backend_choice(monkeypatch: pytest.MonkeyPatch) -> None:
     cpu = torch.device('cpu')
     assert backends.resolve_backend('auto', cpu, 'fp32') == next(
@@ -214,6 +270,9 @@ def test_cache_folder(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
     assert backends.cache_dir() == tmp_path / 'acv_stereo'
     path = backends.cache_path(tmp_path, 'acvnet_fast', 'ab' * 32, (64, 96, 192), 'openvino')
     assert path.suffix == '.xml' and 'openvino' in path.name and '64x96-d192' in path.name
+    path = backends.cache_path(tmp_path, 'acvnet_fast', 'ab' * 32, (None, None, 192),
+                               'onnxruntime')
+    assert path.name.startswith('acvnet_fast-abababababababab-dynamic-d192-torch')
     model = build_model('acvnet_fast', max_disparity_px=64)
     assert padded_size(model, 50, 90) == (64, 96)
     other = build_model('acvnet_fast', max_disparity_px=64)

@@ -17,10 +17,14 @@ only ``model(left, right, max_disparity_px=...)`` inside
   (``acv-stereo bench --backend all``; docs/performance.md), that is installed; PyTorch on
   a GPU or outside fp32.
 
-Exports are made on first use of a size and disparity range and cached
-(:func:`cache_dir`): one file per weights (:func:`acv_core.inference.export.state_fingerprint`),
-padded size, disparity range, format and versions of the runtime, PyTorch and this package
-(:func:`cache_path`), so a second start only loads them. Nothing is downloaded.
+Exports are made on first use and cached (:func:`cache_dir`): one file per weights
+(:func:`acv_core.inference.export.state_fingerprint`), disparity range, format and versions
+of the runtime, PyTorch and this package (:func:`cache_path`), so a second start only loads
+them. ONNX Runtime and OpenVINO run a dynamic-size export (seconds to make, traced at
+:data:`~acv_core.inference.export.DYNAMIC_TRACE_SIZE`), fixed to each padded size as it is
+loaded (:class:`_Session`: free-dimension overrides, ``reshape``), so a new image size or
+``input_scale`` costs a session, not an export; the int8 form is quantised and cached per
+padded size, since its calibration runs at that size. Nothing is downloaded.
 """
 
 from __future__ import annotations
@@ -40,8 +44,11 @@ from torch import Tensor, nn
 from acv_core import __version__
 from acv_core.errors import InputError
 from acv_core.inference.export import (
+    DYNAMIC_TRACE_SIZE,
     INPUT_NAMES,
+    SIZE_DIMENSIONS,
     export_onnx,
+    export_via_onnx,
     import_openvino,
     onnx_to_openvino,
     state_fingerprint,
@@ -122,15 +129,17 @@ def cache_dir() -> Path:
     return Path(base) / 'acv_stereo'
 
 
-def cache_path(folder: Path, variant: str, fingerprint: str, shape: tuple[int, int, int],
-               backend: str) -> Path:
-    """The cached export of one weights, size, range and backend, the versions it depends on
-    in its name (a new PyTorch or package version exports afresh, a new OpenVINO converts
-    afresh): ``<variant>-<weights>-<H>x<W>-d<range>-torch<v>-acv<v>.onnx``, which ONNX
-    Runtime runs and OpenVINO converts, that name with ``-openvino<v>.xml``, and with
-    ``-<recipe>-onnxruntime<v>.onnx`` for the int8 form."""
+def cache_path(folder: Path, variant: str, fingerprint: str,
+               shape: tuple[int | None, int | None, int], backend: str) -> Path:
+    """The cached export of one weights, size (None, None: a dynamic-size export), range
+    and backend, the versions it depends on in its name (a new PyTorch or package version
+    exports afresh, a new OpenVINO converts afresh):
+    ``<variant>-<weights>-<H>x<W>-d<range>-torch<v>-acv<v>.onnx`` (``dynamic`` for
+    ``<H>x<W>``), which ONNX Runtime runs and OpenVINO converts, that name with
+    ``-openvino<v>.xml``, and with ``-<recipe>-onnxruntime<v>.onnx`` for the int8 form."""
     height, width, max_disparity_px = shape
-    name = (f'{variant}-{fingerprint[:16]}-{height}x{width}-d{max_disparity_px}-'
+    size = 'dynamic' if height is None or width is None else f'{height}x{width}'
+    name = (f'{variant}-{fingerprint[:16]}-{size}-d{max_disparity_px}-'
             f'torch{torch.__version__.split("+")[0]}-acv{__version__}')
     if backend == 'openvino':
         name += f'-openvino{backend_version(backend)}'
@@ -142,9 +151,11 @@ def cache_path(folder: Path, variant: str, fingerprint: str, shape: tuple[int, i
 
 
 class _Session:
-    """One loaded export: ``run(left, right) -> (disparity, confidence)`` NumPy arrays."""
+    """One loaded export: ``run(left, right) -> (disparity, confidence)`` NumPy arrays; a
+    dynamic-size export is fixed to ``size`` (padded H, W) as it loads."""
 
-    def __init__(self, backend: str, path: Path, threads: int) -> None:
+    def __init__(self, backend: str, path: Path, threads: int,
+                 size: tuple[int, int] | None = None) -> None:
         self.backend = backend
         self._run: Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
         if backend in ('onnxruntime', 'onnxruntime-int8'):
@@ -157,6 +168,8 @@ class _Session:
             # no busy-waiting threads between frames: they would take the CPU from SGBM,
             # the fusion and whatever else runs on it
             options.add_session_config_entry('session.intra_op.allow_spinning', '0')
+            for name, value in zip(SIZE_DIMENSIONS, size or (), strict=False):
+                options.add_free_dimension_override_by_name(name, value)
             session = ort.InferenceSession(str(path), options,
                                            providers=['CPUExecutionProvider'])
 
@@ -169,7 +182,10 @@ class _Session:
         else:
             ov = import_openvino()
             core = ov.Core()
-            compiled = core.compile_model(core.read_model(str(path)), 'CPU', {
+            model = core.read_model(str(path))
+            if size is not None and model.input(0).get_partial_shape().is_dynamic:
+                model.reshape({name: [1, 3, *size] for name in INPUT_NAMES})
+            compiled = core.compile_model(model, 'CPU', {
                 'INFERENCE_NUM_THREADS': threads, 'INFERENCE_PRECISION_HINT': 'f32',
                 'PERFORMANCE_HINT': 'LATENCY', 'NUM_STREAMS': 1})
             request = compiled.create_infer_request()
@@ -191,7 +207,8 @@ class RuntimeForward:
     with the forward itself in ONNX Runtime or OpenVINO.
 
     Args:
-        network: the eval-mode network as loaded (exported on first use of each size).
+        network: the eval-mode network as loaded (exported on first use: of each disparity
+            range, and for int8 of each size).
         backend: one of :data:`RUNTIME_BACKENDS`.
         threads: CPU threads of the runtime; None: PyTorch's current number.
         folder: export cache (default :func:`cache_dir`).
@@ -213,10 +230,17 @@ class RuntimeForward:
         #: Seconds each (size, range) took to export (0: loaded from the cache), for logs.
         self.export_seconds: dict[tuple[int, int, int], float] = {}
 
+    @property
+    def dynamic_size(self) -> bool:
+        """Whether this backend runs one dynamic-size export for every size."""
+        return self.backend != 'onnxruntime-int8'
+
     def model_path(self, height: int, width: int, max_disparity_px: int) -> Path:
-        """The cached export for a padded size and a rounded range."""
+        """The cached export for a padded size (ignored by a dynamic-size backend) and a
+        rounded range."""
+        size = (None, None) if self.dynamic_size else (height, width)
         return cache_path(self.folder, self.network.variant, self.fingerprint,
-                          (height, width, max_disparity_px), self.backend)
+                          (*size, max_disparity_px), self.backend)
 
     def session(self, height: int, width: int, max_disparity_px: int) -> _Session:
         """The loaded export for a padded size and rounded range: from the cache, else
@@ -230,20 +254,25 @@ class RuntimeForward:
             start = time.perf_counter()
             self.export_seconds[key] = 0.0
             if not path.exists():
-                onnx_file = cache_path(self.folder, self.network.variant, self.fingerprint,
-                                       key, 'onnxruntime')
-                if not onnx_file.exists():
-                    export_onnx(self.network, onnx_file, height=height, width=width,
-                                max_disparity_px=max_disparity_px)
-                if self.backend == 'openvino':
-                    onnx_to_openvino(onnx_file, path)
-                elif self.backend == 'onnxruntime-int8':
+                if self.backend == 'onnxruntime-int8':
                     from acv_core.inference.quantize import quantize_int8
 
-                    quantize_int8(onnx_file, path)
+                    export_via_onnx(self.network, path, quantize_int8, height=height,
+                                    width=width, max_disparity_px=max_disparity_px)
+                else:
+                    onnx_file = cache_path(self.folder, self.network.variant,
+                                           self.fingerprint, (None, None, max_disparity_px),
+                                           'onnxruntime')
+                    if not onnx_file.exists():
+                        export_onnx(self.network, onnx_file, height=DYNAMIC_TRACE_SIZE[0],
+                                    width=DYNAMIC_TRACE_SIZE[1],
+                                    max_disparity_px=max_disparity_px, dynamic_size=True)
+                    if self.backend == 'openvino':
+                        onnx_to_openvino(onnx_file, path)
                 self.export_seconds[key] = time.perf_counter() - start
             threads = self.threads if self.threads is not None else torch.get_num_threads()
-            created = _Session(self.backend, path, threads)
+            created = _Session(self.backend, path, threads,
+                               (height, width) if self.dynamic_size else None)
             self._sessions[key] = created
             return created
 

@@ -1,10 +1,12 @@
 """Export a network, with its full-resolution refinement, to ONNX or OpenVINO IR (and, by
 :mod:`acv_core.inference.quantize`, to int8 ONNX).
 
-The exported graph is the network's eval-mode forward at one input size and one disparity
-range, both fixed in the file (the networks size their volumes, attention windows and
-sampling grids from the input shape, and the TorchScript exporter records those sizes as
-constants) and stated in its metadata (:func:`read_metadata`):
+The exported graph is the network's eval-mode forward over one disparity range, fixed in the
+file, at one input size or, with ``dynamic_size``, at any (H and W free, named ``height`` and
+``width``, multiples of the stride), both stated in its metadata (:func:`read_metadata`). A
+dynamic-size graph is traced at :data:`DYNAMIC_TRACE_SIZE` and gives the fixed-size graph's
+values at every size; ONNX Runtime (free-dimension overrides) and OpenVINO (``reshape``) fix
+its size when they load it, and run it as fast as a fixed-size export:
 
 ========== ============= ====================================================================
  name       dtype, shape  meaning
@@ -50,6 +52,7 @@ from acv_core.nets.heads import DisparityPrediction
 from acv_core.nets.volumes import export_forms
 
 __all__ = [
+    'DYNAMIC_TRACE_SIZE',
     'EXPORT_FORMATS',
     'IMAGENET_MEAN',
     'IMAGENET_STD',
@@ -57,6 +60,7 @@ __all__ = [
     'METADATA_PREFIX',
     'OPSET',
     'OUTPUT_NAMES',
+    'SIZE_DIMENSIONS',
     'ExportedNetwork',
     'export_metadata',
     'export_network',
@@ -78,6 +82,10 @@ IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 INPUT_NAMES = ('left', 'right')
 OUTPUT_NAMES = ('disparity', 'confidence')
+#: The names of a dynamic-size export's free dimensions (inputs 1x3xHxW, outputs 1xHxW).
+SIZE_DIMENSIONS = ('height', 'width')
+#: The size a dynamic-size export is traced at (any size runs the same graph).
+DYNAMIC_TRACE_SIZE = (128, 256)
 #: ONNX opset of the exports (GridSample needs 16).
 OPSET = 17
 #: Prefix of the metadata keys (ONNX ``metadata_props``, OpenVINO ``rt_info``).
@@ -121,12 +129,16 @@ def state_fingerprint(network: nn.Module) -> str:
 
 
 def export_metadata(network: StereoNetwork, height: int, width: int, max_disparity_px: int,
-                    *, fmt: str, extra: Mapping[str, str] | None = None) -> dict[str, str]:
-    """The metadata an export carries (all strings, keys without :data:`METADATA_PREFIX`)."""
+                    *, fmt: str, extra: Mapping[str, str] | None = None,
+                    dynamic_size: bool = False) -> dict[str, str]:
+    """The metadata an export carries (all strings, keys without :data:`METADATA_PREFIX`);
+    a dynamic-size one has ``height`` and ``width`` ``dynamic`` and the size it was traced
+    at as ``traced_size``."""
+    size = ({'height': 'dynamic', 'width': 'dynamic', 'traced_size': f'{height}x{width}'}
+            if dynamic_size else {'height': str(height), 'width': str(width)})
     return {
         'variant': network.variant,
-        'height': str(height),
-        'width': str(width),
+        **size,
         'max_disparity_px': str(max_disparity_px),
         'stride': str(network.stride),
         'full_refinement': str(getattr(network, 'refine_full', None) is not None).lower(),
@@ -155,9 +167,11 @@ def _example(height: int, width: int) -> tuple[Tensor, Tensor]:
 
 def export_onnx(network: nn.Module, output: str | os.PathLike[str], *, height: int,
                 width: int, max_disparity_px: int,
-                extra: Mapping[str, str] | None = None) -> dict[str, str]:
+                extra: Mapping[str, str] | None = None,
+                dynamic_size: bool = False) -> dict[str, str]:
     """Write the network as ONNX at ``height`` x ``width`` (rounded up to its stride) over
-    ``max_disparity_px`` (rounded up to its step); return the metadata written."""
+    ``max_disparity_px`` (rounded up to its step); ``dynamic_size``: at any size, traced at
+    that one (module docstring). Return the metadata written."""
     import onnx
 
     net = _check_network(network)
@@ -168,7 +182,11 @@ def export_onnx(network: nn.Module, output: str | os.PathLike[str], *, height: i
     wrapper = ExportedNetwork(net, disparity).eval()
     target = Path(output)
     target.parent.mkdir(parents=True, exist_ok=True)
-    metadata = export_metadata(net, height, width, disparity, fmt='onnx', extra=extra)
+    metadata = export_metadata(net, height, width, disparity, fmt='onnx', extra=extra,
+                               dynamic_size=dynamic_size)
+    axes = ({name: {2: SIZE_DIMENSIONS[0], 3: SIZE_DIMENSIONS[1]} for name in INPUT_NAMES}
+            | {name: {1: SIZE_DIMENSIONS[0], 2: SIZE_DIMENSIONS[1]} for name in OUTPUT_NAMES}
+            if dynamic_size else None)
     handle, tmp_name = tempfile.mkstemp(suffix='.onnx', dir=target.parent)
     os.close(handle)
     tmp = Path(tmp_name)
@@ -177,7 +195,8 @@ def export_onnx(network: nn.Module, output: str | os.PathLike[str], *, height: i
             warnings.simplefilter('ignore')
             torch.onnx.export(wrapper, _example(height, width), str(tmp), dynamo=False,
                               opset_version=OPSET, input_names=list(INPUT_NAMES),
-                              output_names=list(OUTPUT_NAMES), do_constant_folding=True)
+                              output_names=list(OUTPUT_NAMES), do_constant_folding=True,
+                              dynamic_axes=axes)
         model = onnx.load(str(tmp))
         for key, value in metadata.items():
             entry = model.metadata_props.add()
@@ -193,21 +212,24 @@ def export_onnx(network: nn.Module, output: str | os.PathLike[str], *, height: i
 
 def export_openvino(network: nn.Module, output: str | os.PathLike[str], *, height: int,
                     width: int, max_disparity_px: int,
-                    extra: Mapping[str, str] | None = None) -> dict[str, str]:
+                    extra: Mapping[str, str] | None = None,
+                    dynamic_size: bool = False) -> dict[str, str]:
     """Write the network as OpenVINO IR (``output`` ``.xml`` and its ``.bin``), full fp32
-    weights, by way of the ONNX export; return the metadata written."""
+    weights, by way of the ONNX export (``dynamic_size`` as there); return the metadata
+    written."""
 
     net = _check_network(network)
     if Path(output).suffix != '.xml':
         raise InputError(f'an OpenVINO model is an .xml file (and its .bin): got {output}')
     return export_via_onnx(net, output, onnx_to_openvino, height=height, width=width,
-                           max_disparity_px=max_disparity_px, extra=extra)
+                           max_disparity_px=max_disparity_px, extra=extra,
+                           dynamic_size=dynamic_size)
 
 
 def export_via_onnx(network: nn.Module, output: str | os.PathLike[str],
                     convert: Callable[[Path, Path], dict[str, str]], *, height: int, width: int,
-                    max_disparity_px: int, extra: Mapping[str, str] | None = None
-                    ) -> dict[str, str]:
+                    max_disparity_px: int, extra: Mapping[str, str] | None = None,
+                    dynamic_size: bool = False) -> dict[str, str]:
     """:func:`export_onnx` to a temporary file beside ``output``, then ``convert(onnx_file,
     output)`` (:func:`onnx_to_openvino`, the int8 quantisation); return its metadata."""
     target = Path(output)
@@ -215,7 +237,7 @@ def export_via_onnx(network: nn.Module, output: str | os.PathLike[str],
     with tempfile.TemporaryDirectory(dir=target.parent) as tmp_dir:
         onnx_file = Path(tmp_dir) / 'network.onnx'
         export_onnx(network, onnx_file, height=height, width=width,
-                    max_disparity_px=max_disparity_px, extra=extra)
+                    max_disparity_px=max_disparity_px, extra=extra, dynamic_size=dynamic_size)
         return convert(onnx_file, target)
 
 
@@ -253,15 +275,18 @@ def onnx_to_openvino(onnx_file: str | os.PathLike[str],
 
 def export_network(network: nn.Module, output: str | os.PathLike[str], *, fmt: str,
                    height: int, width: int, max_disparity_px: int,
-                   extra: Mapping[str, str] | None = None) -> dict[str, str]:
+                   extra: Mapping[str, str] | None = None,
+                   dynamic_size: bool = False) -> dict[str, str]:
     """:func:`export_onnx` or :func:`export_openvino` by ``fmt`` (``onnx-int8``:
     :func:`acv_core.inference.quantize.export_int8`)."""
     if fmt == 'onnx':
         return export_onnx(network, output, height=height, width=width,
-                           max_disparity_px=max_disparity_px, extra=extra)
+                           max_disparity_px=max_disparity_px, extra=extra,
+                           dynamic_size=dynamic_size)
     if fmt == 'openvino':
         return export_openvino(network, output, height=height, width=width,
-                               max_disparity_px=max_disparity_px, extra=extra)
+                               max_disparity_px=max_disparity_px, extra=extra,
+                               dynamic_size=dynamic_size)
     if fmt == 'onnx-int8':
         raise InputError("export format 'onnx-int8': acv_core.inference.quantize.export_int8 "
                          'writes it')

@@ -305,8 +305,12 @@ class SdpaWindowAttention3d(WindowAttention3d):
 
     @torch.compiler.disable  # type: ignore[untyped-decorator]
     def _padding_mask(
-        self, like: Tensor, *, height: int, width: int, pad_b: int, pad_r: int, windows_d: int
+        self, like: Tensor, *, height: int, width: int, pad_b: int, pad_r: int, windows_d: int,
+        always: bool = False,
     ) -> Tensor | None:
+        if always:  # a traced export: built in the graph, from its sizes
+            return super()._padding_mask(like, height=height, width=width, pad_b=pad_b,
+                                         pad_r=pad_r, windows_d=windows_d, always=True)
         # The mask depends only on the sizes: built once per size, not once per frame (and
         # outside torch.compile graphs, whose CPU code generation fails on it).
         key = (height, width, pad_b, pad_r, windows_d, like.dtype, like.device)

@@ -20,6 +20,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from acv_core.errors import InputError
+from acv_core.nets.volumes import exporting
 
 __all__ = [
     'BasicBlock',
@@ -271,13 +272,17 @@ class WindowAttention3d(nn.Module):
         self.final1x1 = nn.Conv3d(channels, channels, kernel_size=1)
 
     def _padding_mask(
-        self, like: Tensor, *, height: int, width: int, pad_b: int, pad_r: int, windows_d: int
+        self, like: Tensor, *, height: int, width: int, pad_b: int, pad_r: int, windows_d: int,
+        always: bool = False,
     ) -> Tensor | None:
-        """(1, N, 1, T, T) additive mask, or None when nothing is to be masked."""
-        if pad_b == 0 and pad_r == 0:
-            return None
-        if self.official_mask and (pad_b == 0 or pad_r == 0):
-            return None
+        """(1, N, 1, T, T) additive mask, or None when nothing is to be masked; ``always``:
+        the mask even then (zero where nothing is masked), built from the sizes alone, as a
+        traced graph that holds for every size needs it."""
+        if not always:
+            if pad_b == 0 and pad_r == 0:
+                return None
+            if self.official_mask and (pad_b == 0 or pad_r == 0):
+                return None
         wd, wh, ww = self.window
         rows = torch.arange(height, device=like.device) >= height - pad_b
         cols = torch.arange(width, device=like.device) >= width - pad_r
@@ -287,6 +292,9 @@ class WindowAttention3d(nn.Module):
         differs = padded[:, None, :] != padded[:, :, None]
         plane = torch.zeros(differs.shape, dtype=like.dtype, device=like.device)
         plane.masked_fill_(differs, PADDING_MASK_LOGIT)
+        if always and self.official_mask:
+            # the official rule masks only when both sides are padded
+            plane = plane * ((pad_b > 0) & (pad_r > 0))
         # Same mask for every depth window and for every depth offset inside a window.
         return plane.repeat(windows_d, wd, wd).unsqueeze(0).unsqueeze(2)
 
@@ -311,7 +319,10 @@ class WindowAttention3d(nn.Module):
             raise InputError(f'attention: depth {depth} is not a multiple of the window {wd}')
         pad_b = (wh - height0 % wh) % wh
         pad_r = (ww - width0 % ww) % ww
-        if pad_b or pad_r:
+        # An export traces one size: its graph pads, masks and crops whatever the padding
+        # (possibly none), so that it holds for every size.
+        generic = exporting()
+        if pad_b or pad_r or generic:
             x = F.pad(x, (0, pad_r, 0, pad_b))
         height, width = height0 + pad_b, width0 + pad_r
         nd, nh, nw = depth // wd, height // wh, width // ww
@@ -324,13 +335,14 @@ class WindowAttention3d(nn.Module):
         qkv = qkv.permute(3, 0, 1, 4, 2, 5)  # (3, B, N, heads, T, head_dim)
         query, key, value = qkv[0], qkv[1], qkv[2]
         mask = self._padding_mask(
-            query, height=height, width=width, pad_b=pad_b, pad_r=pad_r, windows_d=nd
+            query, height=height, width=width, pad_b=pad_b, pad_r=pad_r, windows_d=nd,
+            always=generic,
         )
         attended = self.attend(query, key, value, mask)  # (B, N, heads, T, head_dim)
 
         out = attended.view(batch, nd, nh, nw, heads, wd, wh, ww, head_dim)
         out = out.permute(0, 4, 8, 1, 5, 2, 6, 3, 7).reshape(batch, channels, depth, height, width)
-        if pad_b or pad_r:
+        if pad_b or pad_r or generic:
             out = out[:, :, :, :height0, :width0]
         result: Tensor = self.final1x1(out)
         return result

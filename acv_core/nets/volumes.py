@@ -176,6 +176,9 @@ def planar_depthwise_conv(conv: nn.Conv3d, volume: Tensor) -> Tensor:
     batch, channels, depth, height, width = volume.shape
     if conv.groups != channels or conv.kernel_size[0] != 1 or conv.stride != (1, 1, 1):
         raise InputError('planar_depthwise_conv needs a depthwise (1, k, k) stride-1 Conv3d')
+    # The kernel's shape is the module's and the volume's depth (fixed by its range), never
+    # the image size's: as plain integers they stay constants in a traced graph.
+    channels, depth = conv.groups, int(depth)
     weight = conv.weight[:, :, 0].repeat_interleave(depth, dim=0)  # (C*D, 1, k, k)
     bias = None if conv.bias is None else conv.bias.repeat_interleave(depth)
     padding = (int(conv.padding[1]), int(conv.padding[2]))
