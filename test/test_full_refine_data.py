@@ -18,6 +18,7 @@ from acv_core.cli import main as cli_main
 from acv_core.datasets.record import read_pair
 from acv_core.datasets.sources import list_pairs
 from acv_core.errors import InputError
+from acv_core.inference import weights as weights_mod
 from acv_core.inference.weights import load_model, load_weights
 from acv_core.training import refinement as tr
 from acv_core.training.refinement_data import DATA_DIR, RealPair, load_sources, real_crop
@@ -146,7 +147,8 @@ def test_real_crops_lie_where_the_truth_is_and_sources_are_drawn_by_weight(
 
 
 def test_train_with_data_resumes_exactly_and_records_the_sources(
-        cached: Path, kitti: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+        cached: Path, kitti: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+        capsys: pytest.CaptureFixture[str]) -> None:
     straight_dir, resumed_dir = tmp_path / 'straight', tmp_path / 'resumed'
     for d in (straight_dir, resumed_dir):
         shutil.copytree(cached / 'cache', d / 'cache')
@@ -198,6 +200,20 @@ def test_train_with_data_resumes_exactly_and_records_the_sources(
     assert figures['val_kitti2012-val_epe'] == pytest.approx(second['val_kitti2012-val_epe'],
                                                              abs=1e-4)
     assert getattr(model, 'refine_full', None) is not None
+    # the shipped refinement came from another network's run; this one is the network's own
+    assert 'full_refinement_from' in load_weights(tr._source(None), variant='acvnet_fast')[1].extra
+    assert 'full_refinement_from' not in meta.extra
+    shipped = tmp_path / 'shipped'
+    shipped.mkdir()
+    shutil.copy(out, shipped / 'acvnet_fast.safetensors')
+    monkeypatch.setattr(weights_mod, 'PRETRAINED_DIR', shipped)
+    assert cli_main(['info']) == 0
+    lines = capsys.readouterr().out.splitlines()
+    at = lines.index(next(line for line in lines if 'validation       kitti2012-val: EPE' in line))
+    expected = f'{second["val_kitti2012-val_epe"]:.2f} px'
+    assert expected in lines[at] and 'before the refinement: EPE' in lines[at + 1]
+    assert 'synthetic validation, 1 pairs: EPE' in lines[at + 2]
+    assert not any(line.startswith('  refinement ') for line in lines)
 
 
 def test_a_family_new_to_the_weights_adds_its_licence(tmp_path: Path) -> None:

@@ -77,11 +77,12 @@ def _json_field(extra: dict[str, str], key: str) -> dict[str, Any]:
     return value if isinstance(value, dict) else {}
 
 
-def _figures(values: dict[str, Any], suffix: str = '') -> str | None:
-    """``EPE 5.02 px, D1 24.6 %, bad-3 24.9 %`` from validation keys (``val_epe<suffix>``...)."""
+def _figures(values: dict[str, Any], suffix: str = '', prefix: str = '') -> str | None:
+    """``EPE 5.02 px, D1 24.6 %, bad-3 24.9 %`` from validation keys
+    (``val_<prefix>epe<suffix>``...)."""
     parts = []
     for key, label, unit in (('epe', 'EPE', ' px'), ('d1', 'D1', ' %'), ('bad3', 'bad-3', ' %')):
-        value = values.get(f'val_{key}{suffix}')
+        value = values.get(f'val_{prefix}{key}{suffix}')
         if value is not None:
             parts.append(f'{label} {float(value):.2f}{unit}')
     return ', '.join(parts) or None
@@ -136,10 +137,15 @@ def summary_lines(variant: str, entry: dict[str, Any]) -> list[str]:
             lines.append(row('validation', f'{where}: {shown} (before the refinement)'))
         lines.append(row('refinement', f'from {donor} (trained on that network)'))
     elif (shown := _figures(refined)) is not None:
-        before = _figures(refined, '_network')
-        lines.append(row('validation', f'{where}: {shown}'))
-        if before is not None:
-            lines.append(row('', f'(before the refinement: {before})'))
+        # the refinement's own validation: each dataset source it was scored on, then the
+        # synthetic pairs
+        sources = [str(text).split('=', 1)[0] for text in recipe.get('val_data', [])]
+        for name, prefix in [*((n, f'{n}_') for n in sources), (where, '')]:
+            if (shown := _figures(refined, prefix=prefix)) is None:
+                continue
+            lines.append(row('validation', f'{name}: {shown}'))
+            if (before := _figures(refined, '_network', prefix)) is not None:
+                lines.append(row('', f'(before the refinement: {before})'))
     elif (shown := _figures(extra) or _figures(extra, '_att')) is not None:
         lines.append(row('validation', f'synthetic validation: {shown}'))
     if 'sgbm_fusion' in extra:

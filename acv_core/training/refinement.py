@@ -605,6 +605,8 @@ def export_weights(cfg: RefinementConfig, head: FullResolutionRefinement, out: P
     # a fusion was fitted on the output of the refinement replaced here: it does not carry over
     extra.pop(FUSION_METADATA_KEY, None)
     extra.pop('sgbm_fusion_recipe', None)
+    # the refinement is now this network's own (trained on its output), not another's
+    extra.pop('full_refinement_from', None)
     plain_version = without_fusion_suffix(meta.version)
     base_version, _, before = plain_version.partition('+fullres')
     # A refinement replaced starts the count again; one continued (--init-refinement) adds to
