@@ -4,6 +4,7 @@ weight, validation per source, exact resume and the exported metadata."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 import signal
@@ -19,7 +20,7 @@ from acv_core.datasets.record import read_pair
 from acv_core.datasets.sources import list_pairs
 from acv_core.errors import InputError
 from acv_core.inference import weights as weights_mod
-from acv_core.inference.weights import load_model, load_weights
+from acv_core.inference.weights import load_model, load_weights, save_weights
 from acv_core.training import refinement as tr
 from acv_core.training.refinement_data import DATA_DIR, RealPair, load_sources, real_crop
 
@@ -184,8 +185,16 @@ def test_train_with_data_resumes_exactly_and_records_the_sources(
     with pytest.raises(InputError, match='differs in synthetic_weight;'):
         tr.train_refinement(_cfg(resumed_dir, kitti, synthetic_weight=0.5), quiet=True)
 
+    # weights whose refinement came from another network's run (as attach_full_refinement
+    # writes them): the exported one is this network's own
+    shipped_state, shipped_meta = load_weights(tr._source(None), variant='acvnet_fast')
+    assert shipped_meta is not None
+    donor = tmp_path / 'donor.safetensors'
+    save_weights(donor, shipped_state, dataclasses.replace(
+        shipped_meta, extra={**shipped_meta.extra, 'full_refinement_from': 'other+fullres9'}))
     out = tmp_path / 'w.safetensors'
-    version = tr.export_weights(_cfg(resumed_dir, kitti), second['head'], out, second)
+    version = tr.export_weights(_cfg(resumed_dir, kitti, weights=str(donor)), second['head'],
+                                out, second)
     model, meta = load_model('acvnet_fast', out)
     assert meta is not None and version.endswith('+fullres4')
     recipe = json.loads(meta.extra['full_refinement_recipe'])
@@ -200,8 +209,6 @@ def test_train_with_data_resumes_exactly_and_records_the_sources(
     assert figures['val_kitti2012-val_epe'] == pytest.approx(second['val_kitti2012-val_epe'],
                                                              abs=1e-4)
     assert getattr(model, 'refine_full', None) is not None
-    # the shipped refinement came from another network's run; this one is the network's own
-    assert 'full_refinement_from' in load_weights(tr._source(None), variant='acvnet_fast')[1].extra
     assert 'full_refinement_from' not in meta.extra
     shipped = tmp_path / 'shipped'
     shipped.mkdir()
