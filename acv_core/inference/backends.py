@@ -48,7 +48,6 @@ from acv_core.inference.export import (
     INPUT_NAMES,
     SIZE_DIMENSIONS,
     export_onnx,
-    export_via_onnx,
     import_openvino,
     onnx_to_openvino,
     state_fingerprint,
@@ -255,10 +254,10 @@ class RuntimeForward:
             self.export_seconds[key] = 0.0
             if not path.exists():
                 if self.backend == 'onnxruntime-int8':
-                    from acv_core.inference.quantize import quantize_int8
+                    from acv_core.inference.quantize import export_int8
 
-                    export_via_onnx(self.network, path, quantize_int8, height=height,
-                                    width=width, max_disparity_px=max_disparity_px)
+                    export_int8(self.network, path, height=height, width=width,
+                                max_disparity_px=max_disparity_px)
                 else:
                     onnx_file = cache_path(self.folder, self.network.variant,
                                            self.fingerprint, (None, None, max_disparity_px),

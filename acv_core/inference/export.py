@@ -41,6 +41,8 @@ from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+import numpy.typing as npt
 import torch
 from torch import Tensor, nn
 
@@ -68,6 +70,7 @@ __all__ = [
     'export_openvino',
     'export_via_onnx',
     'import_openvino',
+    'normalised_input',
     'onnx_to_openvino',
     'padded_size',
     'read_metadata',
@@ -106,6 +109,14 @@ class ExportedNetwork(nn.Module):
         if not isinstance(prediction, DisparityPrediction):
             raise InputError('export needs an eval-mode network')
         return prediction.disparity.float(), prediction.confidence.float()
+
+
+def normalised_input(image: npt.NDArray[np.uint8]) -> npt.NDArray[np.float32]:
+    """uint8 (H, W, 3) RGB -> float32 (3, H, W), ``(pixel / 255 - mean) / std``: one view as
+    an export takes it (add the batch axis), as the network is trained on."""
+    x = ((np.asarray(image, np.float32) / np.float32(255.0)
+          - np.asarray(IMAGENET_MEAN, np.float32)) / np.asarray(IMAGENET_STD, np.float32))
+    return np.ascontiguousarray(x.transpose(2, 0, 1))
 
 
 def padded_size(network: nn.Module, height: int, width: int) -> tuple[int, int]:

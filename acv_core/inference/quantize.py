@@ -53,19 +53,6 @@ FP32_LAYERS = ('feature_extraction/firstconv',)
 #: Names the recipe in the cached file's name and metadata: a change of it quantises afresh.
 QUANTIZATION_RECIPE = f'qdq-u8s8-minmax-c{CALIBRATION_SCENES}-f1g'
 
-def _normalised(image: np.ndarray) -> np.ndarray:
-    """1x3xHxW float32 of a uint8 RGB (or grey) image, normalised as the matcher does it
-    (:data:`~acv_core.inference.export.IMAGENET_MEAN`, ``IMAGENET_STD``)."""
-    from acv_core.inference.export import IMAGENET_MEAN, IMAGENET_STD
-
-    mean = np.asarray(IMAGENET_MEAN, np.float32)[:, None, None]
-    std = np.asarray(IMAGENET_STD, np.float32)[:, None, None]
-    x = np.asarray(image, np.float32) / 255.0
-    if x.ndim == 2:
-        x = np.repeat(x[:, :, None], 3, axis=2)
-    return np.ascontiguousarray(((x.transpose(2, 0, 1) - mean) / std)[None])
-
-
 def _grouped(node: Any) -> bool:
     """A convolution with more than one group."""
     return node.op_type in ('Conv', 'ConvTranspose') and any(
@@ -76,12 +63,13 @@ def calibration_inputs(height: int, width: int, max_disparity_px: int, *,
                        scenes: int = CALIBRATION_SCENES) -> Iterator[dict[str, np.ndarray]]:
     """The export's inputs (``left``, ``right``) for each calibration scene."""
     from acv_core.datasets.synthetic import generate_pair
-    from acv_core.inference.export import INPUT_NAMES
+    from acv_core.inference.export import INPUT_NAMES, normalised_input
 
     for index in range(scenes):
         pair = generate_pair(CALIBRATION_SEED + index, height=height, width=width,
                              max_disparity_px=float(max_disparity_px))
-        yield {INPUT_NAMES[0]: _normalised(pair.left), INPUT_NAMES[1]: _normalised(pair.right)}
+        yield {INPUT_NAMES[0]: normalised_input(pair.left)[None],
+               INPUT_NAMES[1]: normalised_input(pair.right)[None]}
 
 
 def quantize_int8(onnx_file: str | os.PathLike[str], output: str | os.PathLike[str], *,

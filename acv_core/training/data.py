@@ -26,10 +26,7 @@ from acv_core.datasets.synthetic import (
     training_seed,
 )
 from acv_core.errors import InputError
-from acv_core.inference.session import (
-    IMAGENET_MEAN,
-    IMAGENET_STD,
-)
+from acv_core.inference.export import IMAGENET_MEAN, IMAGENET_STD, normalised_input
 from acv_core.training.config import (
     ASYMMETRIC_JITTER_PROBABILITY,
     ASYMMETRIC_JITTER_SPREAD,
@@ -63,9 +60,9 @@ _STD = np.asarray(IMAGENET_STD, np.float32)
 
 
 def normalise_image(image: NDArray[np.uint8]) -> Tensor:
-    """uint8 (H, W, 3) RGB -> normalised float32 (3, H, W), as the official code."""
-    x = (image.astype(np.float32) / 255.0 - _MEAN) / _STD
-    return torch.from_numpy(np.ascontiguousarray(x.transpose(2, 0, 1)))
+    """uint8 (H, W, 3) RGB -> normalised float32 (3, H, W), as the official code
+    (:func:`acv_core.inference.export.normalised_input`)."""
+    return torch.from_numpy(normalised_input(image))
 
 
 def _colour_jitter(rng: np.random.Generator, image: NDArray[np.float32],
