@@ -92,7 +92,6 @@ def test_json_report(capsys: pytest.CaptureFixture[str]) -> None:
         report['median_ms'] / report['reference']['median_ms'])
 
 
-@pytest.mark.isolated  # loads OpenVINO (test/conftest.py)
 def test_every_backend_side_by_side(capsys: pytest.CaptureFixture[str], tmp_path: Path,
                                     monkeypatch: pytest.MonkeyPatch) -> None:
     pytest.importorskip('onnxruntime')

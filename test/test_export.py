@@ -23,9 +23,6 @@ from acv_core.nets.builder import build_model
 pytest.importorskip('onnxruntime')
 pytest.importorskip('openvino')
 
-#: The runtimes stay out of the main test process (test/conftest.py).
-pytestmark = pytest.mark.isolated
-
 SIZES = ((64, 96), (96, 160))
 MAX_DISPARITY = 64
 
@@ -197,7 +194,7 @@ def test_a_dynamic_size_export_gives_the_networks_values_at_every_size(
     from acv_core.inference.export import (
         DYNAMIC_TRACE_SIZE,
         ExportedNetwork,
-        import_openvino,
+        openvino_core,
     )
     from acv_core.training.data import normalise_image
 
@@ -212,8 +209,7 @@ def test_a_dynamic_size_export_gives_the_networks_values_at_every_size(
     forward = ExportedNetwork(matcher.model, 192).eval()
     session = ort.InferenceSession(str(target), providers=['CPUExecutionProvider'])
     assert session.get_inputs()[0].shape == [1, 3, 'height', 'width']
-    ov = import_openvino()
-    core = ov.Core()
+    core = openvino_core()
     for height, width in ((64, 96), (96, 320)):
         scene = generate_pair(40 + height, height=height, width=width, max_disparity_px=24.0)
         left, right = (normalise_image(view)[None] for view in (scene.left, scene.right))
@@ -287,3 +283,42 @@ def test_openvino_is_imported_with_its_telemetry_off(monkeypatch: pytest.MonkeyP
     module = import_openvino()
     assert os.environ['OPENVINO_TELEMETRY_OPTOUT'] == '1'
     assert hasattr(module, 'convert_model')
+
+
+_SIGNAL_AFTER_TWO_SESSIONS = """
+import gc, os, signal, sys, tempfile
+from pathlib import Path
+import numpy as np
+from acv_core.inference import backends
+from acv_core.inference.export import INPUT_NAMES, import_openvino
+ov = import_openvino()
+from openvino import opset13 as ops
+folder = Path(tempfile.mkdtemp())
+views = [ops.parameter([1, 3, -1, -1], np.float32, name=name) for name in INPUT_NAMES]
+difference = ops.reduce_mean(ops.subtract(*views), [1], False)
+ov.save_model(ov.Model([difference, ops.relu(difference)], views), str(folder / 'm.xml'))
+x = np.ones((1, 3, 8, 16), np.float32)
+first = backends._Session('openvino', folder / 'm.xml', 1, (8, 16))
+first.run(x, x)
+second = backends._Session('openvino', folder / 'm.xml', 1, (16, 16))
+second.run(np.ones((1, 3, 16, 16), np.float32), np.zeros((1, 3, 16, 16), np.float32))
+del first; gc.collect()
+del second; gc.collect()
+caught = []
+signal.signal(signal.SIGINT, lambda *_: caught.append(signal.SIGINT))
+os.kill(os.getpid(), signal.SIGINT)
+print('handled', len(caught))
+"""
+
+
+def test_a_signal_after_openvino_sessions_came_and_went_is_handled() -> None:
+    """Two OpenVINO sessions (a size change), both gone, then Ctrl-C: the Python handler runs
+    and the process goes on. With a Core per session OpenVINO's CPU plugin left the main
+    thread a freed signal stack and this died with SIGSEGV (export.openvino_core)."""
+    import subprocess
+    import sys
+
+    proc = subprocess.run([sys.executable, '-c', _SIGNAL_AFTER_TWO_SESSIONS],
+                          capture_output=True, text=True, timeout=300, check=False)
+    assert proc.returncode == 0, (proc.returncode, proc.stderr[-2000:])
+    assert proc.stdout.strip().splitlines()[-1] == 'handled 1'

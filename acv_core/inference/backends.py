@@ -48,8 +48,8 @@ from acv_core.inference.export import (
     INPUT_NAMES,
     SIZE_DIMENSIONS,
     export_onnx,
-    import_openvino,
     onnx_to_openvino,
+    openvino_core,
     state_fingerprint,
 )
 from acv_core.nets.base import StereoNetwork
@@ -179,8 +179,7 @@ class _Session:
 
             self._run = run_ort
         else:
-            ov = import_openvino()
-            core = ov.Core()
+            core = openvino_core()  # one for the process: see its docstring
             model = core.read_model(str(path))
             if size is not None and model.input(0).get_partial_shape().is_dynamic:
                 model.reshape({name: [1, 3, *size] for name in INPUT_NAMES})

@@ -32,6 +32,7 @@ exports. The cost volumes are traced in their export-friendly forms
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import os
@@ -72,6 +73,7 @@ __all__ = [
     'import_openvino',
     'normalised_input',
     'onnx_to_openvino',
+    'openvino_core',
     'padded_size',
     'read_metadata',
     'state_fingerprint',
@@ -265,6 +267,20 @@ def import_openvino() -> Any:
     return openvino
 
 
+@functools.cache
+def openvino_core() -> Any:
+    """The process's one ``openvino.Core``, made on first use and kept until the process ends.
+
+    OpenVINO's CPU plugin gives the main thread an alternate signal stack of its own for each
+    Core that compiles a model, and a Core, as it goes, puts back the stack it found only if
+    its own is still the current one. Two Cores that go in the order they came (a session
+    replaced by one for a new size, then that one too) leave the thread with freed memory as
+    its signal stack; Python runs its signal handlers on that stack, so the next Ctrl-C or
+    SIGTERM ended the process with a segmentation fault. One Core for the process's life
+    keeps the stack valid (``test/test_export.py``)."""
+    return import_openvino().Core()
+
+
 def onnx_to_openvino(onnx_file: str | os.PathLike[str],
                      output: str | os.PathLike[str]) -> dict[str, str]:
     """Convert an export of :func:`export_onnx` to OpenVINO IR (fp32 weights, its metadata
@@ -315,8 +331,7 @@ def read_metadata(path: str | os.PathLike[str]) -> dict[str, str]:
         found = {p.key[len(METADATA_PREFIX):]: p.value for p in model.metadata_props
                  if p.key.startswith(METADATA_PREFIX)}
     elif file.suffix == '.xml':
-        ov = import_openvino()
-        info = ov.Core().read_model(str(file)).get_rt_info()
+        info = openvino_core().read_model(str(file)).get_rt_info()
         section = next((value for key, value in info.items() if key == 'acv'), None)
         if section is not None:
             found = ({key: value.astype(str) if hasattr(value, 'astype') else value
