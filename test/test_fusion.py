@@ -23,7 +23,6 @@ from acv_core.inference.fusion import (
     LogisticChoice,
     SgbmFusion,
     fusion_features,
-    fusion_features_at,
 )
 from acv_core.inference.session import StereoMatcher
 from acv_core.inference.sgbm import as_uint8, sgbm_disparity
@@ -61,33 +60,43 @@ def _rule(feature: str, sign: float) -> SgbmFusion:
     return SgbmFusion(tuple(weight), 0.0, (0.0,) * count, (1.0,) * count)
 
 
-def test_features_at_chosen_pixels_equal_the_whole_image_ones() -> None:
-    """The fusion's measures computed only at the pixels it considers (integral images) are
-    the whole-image features there, also at the image border and out of frame."""
+def test_fuse_applies_both_regressions_to_the_whole_image_features() -> None:
+    """The fused output is the far choice and the near blend evaluated on
+    :func:`fusion_features` of the whole image (what the fit saw), pixel for pixel, also at
+    the image border and out of frame."""
     from acv_core.datasets.synthetic import generate_pair
 
     scene = generate_pair(4, height=80, width=144, max_disparity_px=40.0)
     rng = np.random.default_rng(0)
     network = (scene.disparity + rng.normal(0, 3, scene.disparity.shape)).astype(np.float32)
     confidence = rng.random(network.shape).astype(np.float32)
-    sgbm = sgbm_disparity(scene.left, scene.right, max_disparity_px=64)[0]
+    sgbm, matched = sgbm_disparity(scene.left, scene.right, max_disparity_px=64)
     full = fusion_features(scene.left, scene.right, network, confidence, sgbm)
-    ys, xs = np.nonzero(rng.random(network.shape) < 0.2)
-    ys, xs = np.concatenate((ys, [0, 79, 0, 79])), np.concatenate((xs, [0, 143, 143, 0]))
-    at = fusion_features_at(scene.left, scene.right, network, confidence, sgbm, ys=ys, xs=xs)
-    assert at.shape == (ys.size, len(NAMES)) and at.dtype == np.float32
-    np.testing.assert_allclose(at, full[ys, xs], rtol=0, atol=3e-3)
-    # and the fused output equals the choice evaluated on the whole-image features
-    fusion = _rule('correlation_gain', 1.0)
+    count = len(NAMES)
+    weight = [0.0] * count
+    weight[NAMES.index('correlation_gain')] = 4.0
+    weight[NAMES.index('cost_gain')] = 3.0
+    fusion = replace(_rule('correlation_gain', 1.0),
+                     near=LogisticChoice(tuple(weight), -0.5, (0.0,) * count, (1.0,) * count))
     fused, fused_confidence, taken = fusion.fuse(scene.left, scene.right, network, confidence,
                                                 max_disparity_px=64)
-    matched = sgbm_disparity(scene.left, scene.right, max_disparity_px=64)[1]
-    considered = matched & (np.abs(network - sgbm) >= fusion.min_gap_px)
-    dense = considered & (fusion.probability(full) > 0.5)
-    assert (taken != dense).mean() < 2e-3 and taken.any()
-    assert np.array_equal(fused[~taken], network[~taken])
-    assert np.array_equal(fused[taken], sgbm[taken])
-    assert np.array_equal(fused_confidence[~taken], confidence[~taken])
+    far = matched & (np.abs(network - sgbm) >= fusion.min_gap_px)
+    near = matched & ~far
+    assert far.mean() > 0.05 and near.mean() > 0.2 and (~matched).any()
+    p_far = fusion.probability(full)
+    assert fusion.near is not None
+    p_near = fusion.near.probability(full)
+    kept = far & (p_far > 0.5)
+    assert 0 < kept.sum() < far.sum()
+    np.testing.assert_array_equal(taken, kept | (near & (p_near > 0.5)))
+    np.testing.assert_array_equal(fused[kept], sgbm[kept])
+    np.testing.assert_array_equal(fused_confidence[kept], p_far[kept])
+    np.testing.assert_allclose(fused[near], (network + p_near * (sgbm - network))[near],
+                               rtol=0, atol=1e-5)
+    assert np.abs(fused - network)[near].mean() > 0.05  # the blend moved them
+    rest = ~kept & ~near
+    np.testing.assert_array_equal(fused[rest], network[rest])
+    np.testing.assert_array_equal(fused_confidence[~kept], confidence[~kept])
 
 
 def test_features_of_a_pair_whose_disparity_is_known() -> None:

@@ -60,7 +60,6 @@ __all__ = [
     'LogisticChoice',
     'SgbmFusion',
     'fusion_features',
-    'fusion_features_at',
 ]
 
 METADATA_KEY = 'sgbm_fusion'
@@ -124,100 +123,6 @@ def fusion_features(left: npt.NDArray[Any], right: npt.NDArray[Any], disparity: 
         np.abs(network - matched) / _GAP_SCALE_PX, network / _DISPARITY_SCALE_PX,
         matched / _DISPARITY_SCALE_PX, texture, sgbm_corr - net_corr, net_cost - sgbm_cost,
         in_frame(network), in_frame(matched),
-    ], axis=-1).astype(np.float32)
-
-
-def _warp_rows(image: FloatImage, values: FloatImage) -> FloatImage:
-    """``image`` (H x W x C) sampled at ``x - values[y, x]`` along each row, linear, zeros
-    outside the image: :func:`~acv_core.nets.refinement.warp_to_left` in NumPy."""
-    height, width = values.shape
-    source = np.arange(width, dtype=np.float32)[None, :] - values
-    low = np.floor(source)
-    frac = (source - low)[..., None]
-    low_i = low.astype(np.intp)
-    rows = np.arange(height)[:, None]
-    out = np.zeros((height, width, image.shape[2]), dtype=np.float32)
-    for index, weight in ((low_i, 1.0 - frac), (low_i + 1, frac)):
-        inside = ((index >= 0) & (index < width))[..., None]
-        out += np.where(inside, image[rows, np.clip(index, 0, width - 1)], 0.0) * weight
-    return out
-
-
-class _Windows:
-    """Sums over the square windows about chosen pixels (``ys, xs``) of whole images, zeros
-    outside the image, from float64 integral images: four look-ups per pixel and window,
-    whatever its size."""
-
-    def __init__(self, shape: tuple[int, int], ys: npt.NDArray[np.intp],
-                 xs: npt.NDArray[np.intp], half: int) -> None:
-        height, width = shape
-        self.top, self.bottom = np.maximum(ys - half, 0), np.minimum(ys + half, height - 1) + 1
-        self.left, self.right = np.maximum(xs - half, 0), np.minimum(xs + half, width - 1) + 1
-        self.count = ((self.bottom - self.top) * (self.right - self.left)).astype(np.float64)
-
-    def mean(self, image: npt.NDArray[Any]) -> npt.NDArray[np.float64]:
-        table = np.zeros((image.shape[0] + 1, image.shape[1] + 1), dtype=np.float64)
-        np.cumsum(np.cumsum(image, axis=0, dtype=np.float64), axis=1, out=table[1:, 1:])
-        total = (table[self.bottom, self.right] - table[self.top, self.right]
-                 - table[self.bottom, self.left] + table[self.top, self.left])
-        mean: npt.NDArray[np.float64] = total / self.count
-        return mean
-
-
-def _measures_at(left: FloatImage, right: FloatImage, values: FloatImage,
-                 windows: tuple[_Windows, _Windows], grey_stats: tuple[Any, Any]
-                 ) -> tuple[FloatImage, FloatImage]:
-    """The 7x7 correlation and the 3x3 cost of :func:`fusion_features` for one disparity map
-    at the chosen pixels of ``windows`` (the 7x7 and the 3x3 ones)."""
-    from acv_core.nets.refinement import CORRELATION_VARIANCE_FLOOR
-
-    wide, near = windows
-    grey, (mean_g, var_g) = grey_stats
-    warped = _warp_rows(right, values)
-    view = warped.mean(-1)
-    mean_v = wide.mean(view)
-    var_v = np.maximum(wide.mean(view * view) - mean_v * mean_v, 0.0)
-    covariance = wide.mean(grey * view) - mean_g * mean_v
-    correlation = covariance / np.sqrt((var_g + CORRELATION_VARIANCE_FLOOR)
-                                       * (var_v + CORRELATION_VARIANCE_FLOOR))
-    cost = near.mean(np.abs(left - warped).mean(-1))
-    return correlation.astype(np.float32), cost.astype(np.float32)
-
-
-def fusion_features_at(left: npt.NDArray[Any], right: npt.NDArray[Any], disparity: FloatImage,
-                       confidence: FloatImage, sgbm: FloatImage, *, ys: npt.NDArray[np.intp],
-                       xs: npt.NDArray[np.intp]) -> FloatImage:
-    """:func:`fusion_features` at the pixels ``ys, xs`` only (N x features): the same
-    values (float rounding aside), the window statistics evaluated only at those pixels
-    (from integral images, :class:`_Windows`), as the choice needs them only where it
-    considers SGBM's value."""
-    network = np.asarray(disparity, dtype=np.float32)
-    matched = np.asarray(sgbm, dtype=np.float32)
-    from acv_core.nets.refinement import CORRELATION_WINDOW_PX
-
-    left_f, right_f = (_unit_float(image)[0].permute(1, 2, 0).numpy() for image in (left, right))
-    grey = left_f.mean(-1)
-    windows = (_Windows(grey.shape, ys, xs, CORRELATION_WINDOW_PX // 2),
-               _Windows(grey.shape, ys, xs, 1))
-    mean_g = windows[0].mean(grey)
-    grey_stats = (grey, (mean_g, np.maximum(windows[0].mean(grey * grey) - mean_g * mean_g,
-                                             0.0)))
-    net_corr, net_cost = _measures_at(left_f, right_f, network, windows, grey_stats)
-    sgbm_corr, sgbm_cost = _measures_at(left_f, right_f, matched, windows, grey_stats)
-    steps = np.abs(np.diff(grey, axis=1, append=grey[:, -1:]))
-    texture = cv2.blur(steps, (_TEXTURE_WINDOW_PX, _TEXTURE_WINDOW_PX))[ys, xs] * _TEXTURE_SCALE
-    net, sg = network[ys, xs], matched[ys, xs]
-    columns = xs.astype(np.float32)
-
-    def in_frame(values: FloatImage) -> FloatImage:
-        clipped: FloatImage = np.clip((columns - values) / _GAP_SCALE_PX, -1.0, 1.0)
-        return clipped.astype(np.float32)
-
-    return np.stack([
-        np.asarray(confidence, dtype=np.float32)[ys, xs], net_corr, net_cost, sgbm_corr,
-        sgbm_cost, np.abs(net - sg) / _GAP_SCALE_PX, net / _DISPARITY_SCALE_PX,
-        sg / _DISPARITY_SCALE_PX, texture, sgbm_corr - net_corr, net_cost - sgbm_cost,
-        in_frame(net), in_frame(sg),
     ], axis=-1).astype(np.float32)
 
 
@@ -342,7 +247,9 @@ class SgbmFusion:
         if not candidates.any():
             return disparity, confidence, taken
         ys, xs = np.nonzero(candidates)
-        features = sgbm.features_at(disparity, confidence, ys, xs)
+        # over the whole image, as the fit saw them: at 384x1248 that took 66 ms, and
+        # evaluating the windows at 1 % of the pixels only (from integral images) 69 ms
+        features = sgbm.features(disparity, confidence)[ys, xs]
         far = sgbm.considered[ys, xs]
         fused = np.array(disparity, dtype=np.float32, copy=True)
         fused_confidence = np.array(confidence, dtype=np.float32, copy=True)
@@ -384,8 +291,3 @@ class _Sgbm:
 
     def features(self, disparity: FloatImage, confidence: FloatImage) -> FloatImage:
         return fusion_features(self.left, self.right, disparity, confidence, self.disparity)
-
-    def features_at(self, disparity: FloatImage, confidence: FloatImage,
-                    ys: npt.NDArray[np.intp], xs: npt.NDArray[np.intp]) -> FloatImage:
-        return fusion_features_at(self.left, self.right, disparity, confidence,
-                                  self.disparity, ys=ys, xs=xs)
