@@ -325,6 +325,23 @@ def test_window_correlation_ignores_gain_and_offset_and_is_near_zero_on_flat_win
         assert torch.equal(counts, full_refine._window_sum(torch.ones(1, 1, height, width)))
 
 
+def test_cost_windows_are_the_mean_of_the_pixels_inside_the_image() -> None:
+    """The costs' 3x3 window means (window sums over the in-image counts) are average pooling
+    without the padding, in the ordinary and the export forms."""
+    from acv_core.nets.volumes import export_forms
+
+    torch.manual_seed(9)
+    for height, width in ((12, 20), (1, 5), (3, 3)):
+        x = torch.rand(1, 4, height, width)
+        pooled = torch.nn.functional.avg_pool2d(x, 3, stride=1, padding=1,
+                                                count_include_pad=False)
+        sums = full_refine._window_sum(x, 3) / full_refine._window_counts(x, 3)
+        torch.testing.assert_close(sums, pooled, rtol=0, atol=1e-6)
+        with export_forms():
+            exported = full_refine._window_sum(x, 3) / full_refine._window_counts(x, 3)
+        torch.testing.assert_close(exported, pooled, rtol=0, atol=1e-6)
+
+
 def test_third_layout_upgrades_with_its_output_unchanged(tmp_path: Path) -> None:
     torch.manual_seed(8)
     module = FullResolutionRefinement().eval()

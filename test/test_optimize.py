@@ -29,6 +29,7 @@ from acv_core.inference.rewrites import (
     use_sdpa_attention,
 )
 from acv_core.inference.session import StereoMatcher
+from acv_core.nets import refinement
 from acv_core.nets.builder import build_model, run_network
 from acv_core.nets.layers import (
     Hourglass3d,
@@ -92,6 +93,7 @@ def tempered_network(variant: str = 'acvnet_fast') -> nn.Module:
         (lambda: conv_pair_3d(8, 8, final_relu=True), (1, 8, 4, 8, 8)),
         (lambda: Hourglass3d(8, stride=(1, 2, 2), window=(4, 4, 4)), (1, 8, 4, 16, 16)),
         (lambda: Hourglass3d(8, stride=(2, 2, 2), window=(2, 4, 4)), (1, 8, 8, 16, 20)),
+        (lambda: refinement._ResidualBlock(8, 2), (1, 8, 16, 16)),  # CONV_NORM_PAIRS
     ],
 )
 def test_folding_keeps_each_block_s_output(block: object, shape: tuple[int, ...]) -> None:

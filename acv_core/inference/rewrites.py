@@ -98,7 +98,9 @@ def _folded(conv: _ConvModule, norm: nn.BatchNorm2d | nn.BatchNorm3d) -> _ConvMo
 
 
 def fold_batch_norm(module: nn.Module) -> int:
-    """Fold every ``(conv, BatchNorm)`` pair of an ``nn.Sequential`` in place; return the count.
+    """Fold every ``(conv, BatchNorm)`` pair of an ``nn.Sequential``, and the pairs a module
+    names in its ``CONV_NORM_PAIRS`` (attribute names, the BatchNorm applied right after the
+    convolution in its ``forward``), in place; return the count.
 
     The BatchNorm becomes an ``nn.Identity``, so module indices (and the Sequential's
     length) stay as they were. Only for inference: the module no longer trains like the
@@ -106,6 +108,13 @@ def fold_batch_norm(module: nn.Module) -> int:
     """
     count = 0
     for parent in module.modules():
+        for name, norm_name in getattr(parent, 'CONV_NORM_PAIRS', ()):
+            conv, norm = getattr(parent, name), getattr(parent, norm_name)
+            if (isinstance(conv, _CONVS) and isinstance(norm, _NORMS)
+                    and norm.num_features == conv.out_channels):
+                setattr(parent, name, _folded(conv, norm))
+                setattr(parent, norm_name, nn.Identity())
+                count += 1
         if not isinstance(parent, nn.Sequential):
             continue
         children = list(parent.named_children())

@@ -112,6 +112,8 @@ CENTRE_LOGIT = 6.0
 #: that its output hardly moves (each gets about 0.04 % of the weight where the trained module
 #: keeps ``d``), high enough to learn.
 ADDED_CANDIDATE_LOGIT = -2.0
+#: Side (px) of the windows over which the photometric costs are averaged.
+_COST_WINDOW_PX = 3
 #: Side (px) of the windows of the normalised cross-correlation inputs.
 CORRELATION_WINDOW_PX = 7
 #: Added to each window's grey variance (normalised units squared; one grey level is about
@@ -158,6 +160,10 @@ def warp_to_left(right: Tensor, disparity: Tensor) -> Tensor:
 
 
 class _ResidualBlock(nn.Module):
+    #: The BatchNorm after each convolution (folded for inference:
+    #: :func:`acv_core.inference.rewrites.fold_batch_norm`).
+    CONV_NORM_PAIRS = (('conv1', 'bn1'), ('conv2', 'bn2'))
+
     def __init__(self, channels: int, dilation: int) -> None:
         super().__init__()
         self.conv1 = nn.Conv2d(channels, channels, 3, padding=dilation, dilation=dilation,
@@ -182,25 +188,28 @@ def _candidates(disparity: Tensor) -> Tensor:
                       for dy, dx in PROPAGATION_OFFSETS_PX], dim=1)
 
 
-def _window_sum(x: Tensor) -> Tensor:
-    """Sum over the :data:`CORRELATION_WINDOW_PX` square about each pixel, zeros outside the
-    image: shifted slices added along the rows, then along the columns (on a CPU faster than
-    pooling or depthwise convolutions, and as exact). Its export form
-    (:func:`acv_core.nets.volumes.exporting`) is one zero-padded average pooling times the
-    window's area: one operator instead of twelve slices and additions."""
-    size, half = CORRELATION_WINDOW_PX, CORRELATION_WINDOW_PX // 2
+def _window_sum(x: Tensor, size: int = CORRELATION_WINDOW_PX) -> Tensor:
+    """Sum over the ``size`` square about each pixel (odd; default
+    :data:`CORRELATION_WINDOW_PX`), zeros outside the image: shifted slices added along the
+    rows, then along the columns (on a CPU faster than pooling or depthwise convolutions, and
+    as exact). Its export form (:func:`acv_core.nets.volumes.exporting`) is one zero-padded
+    average pooling times the window's area: one operator instead of the slices and
+    additions."""
+    half = size // 2
     if exporting():
         return F.avg_pool2d(x, size, stride=1, padding=half, count_include_pad=True) * (
             size * size)
-    height, width = x.shape[-2:]
-    padded = F.pad(x, (half, half))
-    rows = padded[..., :width].clone()
-    for shift in range(1, size):
-        rows += padded[..., shift:shift + width]
-    padded = F.pad(rows, (0, 0, half, half))
-    total = padded[..., :height, :].clone()
-    for shift in range(1, size):
-        total += padded[..., shift:shift + height, :]
+    return _box_along(_box_along(x, -1, half), -2, half)
+
+
+def _box_along(x: Tensor, dim: int, half: int) -> Tensor:
+    """Each element plus its ``half`` neighbours on either side along ``dim`` (those inside
+    the image): shifted slices added in place, no padded copy."""
+    total = x.clone()
+    length = x.shape[dim]
+    for shift in range(1, min(half, length - 1) + 1):
+        total.narrow(dim, shift, length - shift).add_(x.narrow(dim, 0, length - shift))
+        total.narrow(dim, 0, length - shift).add_(x.narrow(dim, shift, length - shift))
     return total
 
 
@@ -212,11 +221,11 @@ def window_correlation(grey: Tensor, warped: Tensor) -> Tensor:
     return _correlate(_grey_windows(grey), grey, warped)
 
 
-def _window_counts(like: Tensor) -> Tensor:
-    """(1, 1, H, W): how many pixels of ``like``'s H x W image each window of
+def _window_counts(like: Tensor, size: int = CORRELATION_WINDOW_PX) -> Tensor:
+    """(1, 1, H, W): how many pixels of ``like``'s H x W image each ``size`` window of
     :func:`_window_sum` holds, as the product of the rows and the columns it spans (what
     :func:`_window_sum` of ones gives, without summing an image)."""
-    half = CORRELATION_WINDOW_PX // 2
+    half = size // 2
 
     def spanned(size: int) -> Tensor:
         index = torch.arange(size, dtype=like.dtype, device=like.device)
@@ -298,8 +307,10 @@ class FullResolutionRefinement(nn.Module):
             correlations += [_correlate(windows, grey,
                                         warp_to_left(right, disparity + s).mean(1, keepdim=True))
                              for s in WIDE_SHIFTS_PX]
-        cost = F.avg_pool2d(torch.cat(costs, dim=1), 3, stride=1, padding=1,
-                            count_include_pad=False)
+        # the 3x3 mean of the pixels inside the image (average pooling without the padding,
+        # as window sums: on a CPU several times faster than the pooling kernel)
+        cost = _window_sum(torch.cat(costs, dim=1), _COST_WINDOW_PX) / _window_counts(
+            left, _COST_WINDOW_PX)
         correlation = torch.cat(correlations, dim=1)
         x = torch.cat((left, warped, left - warped,
                        disparity.unsqueeze(1) / DISPARITY_SCALE_PX,
