@@ -19,10 +19,12 @@ from acv_core.inference.rewrites import (
     ContiguousOutputs,
     FusedConv,
     FusedConvTranspose,
+    FusedResidualBlock,
     InferenceOptions,
     SdpaWindowAttention3d,
     fold_batch_norm,
     fuse_convolutions,
+    fuse_residual_blocks,
     onednn_available,
     optimize_for_inference,
     to_channels_last,
@@ -93,7 +95,7 @@ def tempered_network(variant: str = 'acvnet_fast') -> nn.Module:
         (lambda: conv_pair_3d(8, 8, final_relu=True), (1, 8, 4, 8, 8)),
         (lambda: Hourglass3d(8, stride=(1, 2, 2), window=(4, 4, 4)), (1, 8, 4, 16, 16)),
         (lambda: Hourglass3d(8, stride=(2, 2, 2), window=(2, 4, 4)), (1, 8, 8, 16, 20)),
-        (lambda: refinement._ResidualBlock(8, 2), (1, 8, 16, 16)),  # CONV_NORM_PAIRS
+        (lambda: refinement.ResidualBlock(8, 2), (1, 8, 16, 16)),  # CONV_NORM_PAIRS
     ],
 )
 def test_folding_keeps_each_block_s_output(block: object, shape: tuple[int, ...]) -> None:
@@ -219,6 +221,39 @@ def test_hourglass_upsampling_layers_are_fused() -> None:
     x = torch.randn(1, 4, 2, 8, 8)
     with torch.no_grad():
         assert relative_error(fused(x), original(x)) < 1e-5
+
+
+@pytest.mark.parametrize('channels_last', [False, True])
+def test_fused_residual_blocks_give_the_refinement_s_output(channels_last: bool) -> None:
+    """The refinement's residual blocks with their leaky ReLUs and additions fused into
+    oneDNN's convolutions give the module's output; float64 takes the ordinary path."""
+    torch.manual_seed(11)
+    module = randomise_batch_norm(refinement.FullResolutionRefinement(), seed=3).eval()
+    with torch.no_grad():  # heads that read the trunk (a new module's ignore it)
+        for head in (module.select, module.residual):
+            nn.init.normal_(head.weight, 0.0, 0.05)
+    height, width = 32, 80
+    left, right = torch.randn(1, 3, height, width), torch.randn(1, 3, height, width)
+    disparity = torch.rand(1, height, width) * 20 + 2
+    confidence = torch.rand(1, height, width)
+    fused = copy.deepcopy(module)
+    with pytest.raises(InputError, match='folded first'):
+        FusedResidualBlock(fused.blocks[0])
+    assert fuse_residual_blocks(fused) == 0  # BatchNorms still there: left alone
+    fold_batch_norm(fused)
+    assert fuse_residual_blocks(fused) == len(refinement.DILATIONS)
+    assert all(isinstance(block, FusedResidualBlock) for block in fused.blocks)
+    if channels_last:
+        assert to_channels_last(fused) > 0
+    with torch.no_grad():
+        expected = module(left, right, disparity, confidence)
+        got = fused(left, right, disparity, confidence)
+        trunk_in = torch.randn(1, refinement.CHANNELS, height, width)
+        assert relative_error(fused.blocks(trunk_in), module.blocks(trunk_in)) < 1e-5
+        assert relative_error(fused.blocks.double()(trunk_in.double()),
+                              module.blocks.double()(trunk_in.double())) < 1e-6
+    assert float((got - expected).abs().max()) < 1e-3
+    assert float((expected - disparity).abs().mean()) > 0.05  # the trunk moved the output
 
 
 def test_onednn_is_available_in_this_build() -> None:

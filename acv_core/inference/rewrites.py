@@ -4,7 +4,8 @@
 ``state_dict`` and its training behaviour are untouched) with:
 
 - **BatchNorm folded** into the convolution before it (``Conv2d``, ``Conv3d``,
-  ``ConvTranspose2d``/``3d`` followed by a BatchNorm in an ``nn.Sequential``): with running
+  ``ConvTranspose2d``/``3d`` followed by a BatchNorm in an ``nn.Sequential``, or paired in a
+  module's ``CONV_NORM_PAIRS``): with running
   statistics, ``BN(conv(x)) = conv'(x)`` where ``w' = w * g / sqrt(var + eps)`` per output
   channel and ``b' = beta + (b - mean) * g / sqrt(var + eps)``.
 - **convolutions through oneDNN** on CPU float32 (:class:`FusedConv`), with the ReLU that
@@ -14,6 +15,9 @@
 - **transposed convolutions through oneDNN** (:class:`FusedConvTranspose`): PyTorch runs
   every float32 ``ConvTranspose3d`` on CPU through ``slow_conv_transpose3d``, about 2.7x
   slower than oneDNN's kernel on the hourglasses' upsampling layers.
+- **the full-resolution refinement's residual blocks through oneDNN**
+  (:class:`FusedResidualBlock`): their leaky ReLUs and the residual addition fused into the
+  convolutions (at 384x1248 a block took 66 ms against 151 ms, two loaded cores).
 - **windowed attention through** :func:`torch.nn.functional.scaled_dot_product_attention`
   (:class:`SdpaWindowAttention3d`, a fused kernel, about twice as fast on CPU).
 - ``channels_last`` / ``channels_last_3d`` convolution weights, so that oneDNN keeps its
@@ -40,15 +44,18 @@ from torch import Tensor, nn
 
 from acv_core.errors import InputError
 from acv_core.nets.layers import WindowAttention3d
+from acv_core.nets.refinement import ResidualBlock
 
 __all__ = [
     'ContiguousOutputs',
     'FusedConv',
     'FusedConvTranspose',
+    'FusedResidualBlock',
     'InferenceOptions',
     'SdpaWindowAttention3d',
     'fold_batch_norm',
     'fuse_convolutions',
+    'fuse_residual_blocks',
     'onednn_available',
     'optimize_for_inference',
     'to_channels_last',
@@ -292,6 +299,53 @@ def fuse_convolutions(module: nn.Module) -> int:
     return count
 
 
+class FusedResidualBlock(nn.Module):
+    """A :class:`~acv_core.nets.refinement.ResidualBlock` of the full-resolution refinement with
+    its BatchNorms folded, ``leaky_relu(x + conv2(leaky_relu(conv1(x))))``: on CPU float32
+    outside autocast, oneDNN runs the first convolution with its leaky ReLU fused and the
+    second with the addition of ``x`` fused (oneDNN fuses no activation after an addition,
+    so the last leaky ReLU runs in place); otherwise ``F.conv2d``. Frozen."""
+
+    def __init__(self, block: ResidualBlock) -> None:
+        super().__init__()
+        if not (isinstance(block.bn1, nn.Identity) and isinstance(block.bn2, nn.Identity)):
+            raise InputError('FusedResidualBlock needs its BatchNorms folded first')
+        self.conv1 = _FrozenConv(block.conv1, relu=False)
+        self.conv2 = _FrozenConv(block.conv2, relu=False)
+        self.slope = float(block.SLOPE)
+
+    def forward(self, x: Tensor) -> Tensor:
+        first, second = self.conv1, self.conv2
+        if _onednn_eligible(x, first.weight):
+            y = torch.ops.mkldnn._convolution_pointwise(
+                x, first.weight, first.bias, first.padding, first.stride, first.dilation,
+                first.groups, 'leaky_relu', [self.slope], '')
+            out: Tensor = torch.ops.mkldnn._convolution_pointwise.binary(
+                y, x, second.weight, second.bias, second.padding, second.stride,
+                second.dilation, second.groups, 'add', None, None, [], None)
+            return F.leaky_relu_(out, self.slope)
+        y = F.leaky_relu(F.conv2d(x, first.weight, first.bias, first.stride, first.padding,
+                                  first.dilation, first.groups), self.slope)
+        return F.leaky_relu(x + F.conv2d(y, second.weight, second.bias, second.stride,
+                                         second.padding, second.dilation, second.groups),
+                            self.slope)
+
+
+def fuse_residual_blocks(module: nn.Module) -> int:
+    """Replace each BatchNorm-folded :class:`~acv_core.nets.refinement.ResidualBlock` inside an
+    ``nn.Sequential`` by a :class:`FusedResidualBlock`, in place; return the count."""
+    count = 0
+    for parent in list(module.modules()):
+        if not isinstance(parent, nn.Sequential):
+            continue
+        for name, child in list(parent.named_children()):
+            if (isinstance(child, ResidualBlock) and isinstance(child.bn1, nn.Identity)
+                    and isinstance(child.bn2, nn.Identity)):
+                setattr(parent, name, FusedResidualBlock(child))
+                count += 1
+    return count
+
+
 # --------------------------------------------------------------------------------------
 # Attention
 
@@ -419,6 +473,7 @@ def optimize_for_inference(
     if opts.fold_batch_norm:
         fold_batch_norm(optimized)
     if opts.fuse_convolutions:
+        fuse_residual_blocks(optimized)
         fuse_convolutions(optimized)
     if opts.sdpa_attention:
         use_sdpa_attention(optimized)

@@ -80,6 +80,7 @@ __all__ = [
     'WIDE_SHIFTS_PX',
     'FullResolutionRefinement',
     'Layout',
+    'ResidualBlock',
     'candidate_count',
     'describe_layout',
     'is_runnable_layout',
@@ -159,10 +160,14 @@ def warp_to_left(right: Tensor, disparity: Tensor) -> Tensor:
                          padding_mode='zeros', align_corners=True)
 
 
-class _ResidualBlock(nn.Module):
+class ResidualBlock(nn.Module):
+    """``leaky_relu(x + bn2(conv2(leaky_relu(bn1(conv1(x))))))``, 3x3 dilated convolutions."""
+
     #: The BatchNorm after each convolution (folded for inference:
     #: :func:`acv_core.inference.rewrites.fold_batch_norm`).
     CONV_NORM_PAIRS = (('conv1', 'bn1'), ('conv2', 'bn2'))
+    #: Negative slope of both leaky ReLUs.
+    SLOPE = _SLOPE
 
     def __init__(self, channels: int, dilation: int) -> None:
         super().__init__()
@@ -174,8 +179,8 @@ class _ResidualBlock(nn.Module):
         self.bn2 = nn.BatchNorm2d(channels)
 
     def forward(self, x: Tensor) -> Tensor:
-        y = F.leaky_relu(self.bn1(self.conv1(x)), _SLOPE)
-        return F.leaky_relu(x + self.bn2(self.conv2(y)), _SLOPE)
+        y = F.leaky_relu(self.bn1(self.conv1(x)), self.SLOPE)
+        return F.leaky_relu(x + self.bn2(self.conv2(y)), self.SLOPE)
 
 
 def _candidates(disparity: Tensor) -> Tensor:
@@ -270,7 +275,7 @@ class FullResolutionRefinement(nn.Module):
             nn.BatchNorm2d(channels),
             nn.LeakyReLU(_SLOPE),
         )
-        self.blocks = nn.Sequential(*[_ResidualBlock(channels, d) for d in dilations])
+        self.blocks = nn.Sequential(*[ResidualBlock(channels, d) for d in dilations])
         self.residual = nn.Conv2d(channels, 1, 3, padding=1)
         self.select = nn.Conv2d(channels, len(PROPAGATION_OFFSETS_PX), 3, padding=1)
         _init_heads(self.residual, self.select)
