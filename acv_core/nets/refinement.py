@@ -309,8 +309,9 @@ class FullResolutionRefinement(nn.Module):
             costs.append(cost_k)
             correlations.append(correlation_k)
         if self.wide_correlations:  # correlations only: the cost is for the module's reach
-            correlations += [_correlate(windows, grey,
-                                        warp_to_left(right, disparity + s).mean(1, keepdim=True))
+            # the grey right view warped (the mean of the warped channels, a third of the work)
+            grey_right = right.mean(1, keepdim=True)
+            correlations += [_correlate(windows, grey, warp_to_left(grey_right, disparity + s))
                              for s in WIDE_SHIFTS_PX]
         # the 3x3 mean of the pixels inside the image (average pooling without the padding,
         # as window sums: on a CPU several times faster than the pooling kernel)
