@@ -190,8 +190,10 @@ def test_train_with_data_resumes_exactly_and_records_the_sources(
     shipped_state, shipped_meta = load_weights(tr._source(None), variant='acvnet_fast')
     assert shipped_meta is not None
     donor = tmp_path / 'donor.safetensors'
-    save_weights(donor, shipped_state, dataclasses.replace(
-        shipped_meta, extra={**shipped_meta.extra, 'full_refinement_from': 'other+fullres9'}))
+    clause = 'full-resolution refinement trained on kitti2012-train and synthetic scenes'
+    save_weights(donor, shipped_state, dataclasses.replace(  # a refinement trained so before
+        shipped_meta, extra={**shipped_meta.extra, 'full_refinement_from': 'other+fullres9'},
+        training_data=f'synthetic scenes; {clause}. Data licences: x'))
     out = tmp_path / 'w.safetensors'
     version = tr.export_weights(_cfg(resumed_dir, kitti, weights=str(donor)), second['head'],
                                 out, second)
@@ -201,8 +203,7 @@ def test_train_with_data_resumes_exactly_and_records_the_sources(
     assert recipe['data'] == ['kitti2012-train=<dir>:3']  # no folder of this machine
     assert recipe['val_data'] == ['kitti2012-val=<dir>:1'] and recipe['synthetic_weight'] == 1
     assert str(kitti) not in json.dumps(meta.extra) + meta.training_data
-    assert 'full-resolution refinement trained on kitti2012-train and synthetic scenes' \
-        in meta.training_data
+    assert meta.training_data.startswith(f'synthetic scenes; {clause}. ')  # said once
     assert meta.training_data.endswith(f'Data licences: {meta.extra["data_licence"]}')
     assert 'KITTI 2012, CC BY-NC-SA 3.0' in meta.extra['data_licence']
     figures = json.loads(meta.extra['full_refinement_validation'])

@@ -638,8 +638,10 @@ def export_weights(cfg: RefinementConfig, head: FullResolutionRefinement, out: P
                 licences.append(LICENCES[spec.family()])
         extra['data_licence'] = '; '.join(licences)
         network_data = training_data.partition('. Data licences: ')[0]
-        training_data = (f'{network_data}; full-resolution refinement trained on {names}'
-                         f'{also}. Data licences: {extra["data_licence"]}')
+        clause = f'full-resolution refinement trained on {names}{also}'
+        if clause not in network_data.split('; '):  # a continuation says it once
+            network_data = f'{network_data}; {clause}'
+        training_data = f'{network_data}. Data licences: {extra["data_licence"]}'
     save_weights(out, state, WeightsMetadata(variant=meta.variant,
                                              max_disparity_px=meta.max_disparity_px,
                                              training_data=training_data,
