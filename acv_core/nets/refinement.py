@@ -232,9 +232,9 @@ def _window_counts(like: Tensor, size: int = CORRELATION_WINDOW_PX) -> Tensor:
     :func:`_window_sum` of ones gives, without summing an image)."""
     half = size // 2
 
-    def spanned(size: int) -> Tensor:
-        index = torch.arange(size, dtype=like.dtype, device=like.device)
-        return (index + half).clamp_max(size - 1) - (index - half).clamp_min(0) + 1
+    def spanned(length: int) -> Tensor:
+        index = torch.arange(length, dtype=like.dtype, device=like.device)
+        return (index + half).clamp_max(length - 1) - (index - half).clamp_min(0) + 1
 
     height, width = like.shape[-2:]
     return (spanned(height)[:, None] * spanned(width)[None, :]).view(1, 1, height, width)
