@@ -72,6 +72,7 @@ __all__ = [
     'export_via_onnx',
     'import_openvino',
     'normalised_input',
+    'normalised_unit_input',
     'onnx_to_openvino',
     'openvino_core',
     'padded_size',
@@ -116,8 +117,13 @@ class ExportedNetwork(nn.Module):
 def normalised_input(image: npt.NDArray[np.uint8]) -> npt.NDArray[np.float32]:
     """uint8 (H, W, 3) RGB -> float32 (3, H, W), ``(pixel / 255 - mean) / std``: one view as
     an export takes it (add the batch axis), as the network is trained on."""
-    x = ((np.asarray(image, np.float32) / np.float32(255.0)
-          - np.asarray(IMAGENET_MEAN, np.float32)) / np.asarray(IMAGENET_STD, np.float32))
+    return normalised_unit_input(np.asarray(image, np.float32) / np.float32(255.0))
+
+
+def normalised_unit_input(image: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
+    """:func:`normalised_input` of a float32 (H, W, 3) RGB view already in [0, 1] (as the
+    training augmentation leaves it)."""
+    x = (image - np.asarray(IMAGENET_MEAN, np.float32)) / np.asarray(IMAGENET_STD, np.float32)
     return np.ascontiguousarray(x.transpose(2, 0, 1))
 
 

@@ -247,7 +247,7 @@ class SgbmFusion:
         if not candidates.any():
             return disparity, confidence, taken
         ys, xs = np.nonzero(candidates)
-        # over the whole image, as the fit saw them: at 384x1248 that took 66 ms, and
+        # over the whole image, as the fit saw them: on a 370x1226 frame that took 66 ms, and
         # evaluating the windows at 1 % of the pixels only (from integral images) 69 ms
         features = sgbm.features(disparity, confidence)[ys, xs]
         far = sgbm.considered[ys, xs]

@@ -26,7 +26,7 @@ from acv_core.datasets.synthetic import (
     training_seed,
 )
 from acv_core.errors import InputError
-from acv_core.inference.export import IMAGENET_MEAN, IMAGENET_STD, normalised_input
+from acv_core.inference.export import normalised_input, normalised_unit_input
 from acv_core.training.config import (
     ASYMMETRIC_JITTER_PROBABILITY,
     ASYMMETRIC_JITTER_SPREAD,
@@ -54,10 +54,6 @@ __all__ = [
 
 # --------------------------------------------------------------------------------------
 # Data
-
-_MEAN = np.asarray(IMAGENET_MEAN, np.float32)
-_STD = np.asarray(IMAGENET_STD, np.float32)
-
 
 def normalise_image(image: NDArray[np.uint8]) -> Tensor:
     """uint8 (H, W, 3) RGB -> normalised float32 (3, H, W), as the official code
@@ -302,8 +298,8 @@ class SyntheticStereoDataset(torch.utils.data.Dataset[tuple[Tensor, Tensor, Tens
 
 def _to_tensors(lf: NDArray[np.float32], rf: NDArray[np.float32], gt: NDArray[np.float32],
                 network_max: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    left = torch.from_numpy(np.ascontiguousarray(((lf - _MEAN) / _STD).transpose(2, 0, 1)))
-    right = torch.from_numpy(np.ascontiguousarray(((rf - _MEAN) / _STD).transpose(2, 0, 1)))
+    left = torch.from_numpy(normalised_unit_input(lf))
+    right = torch.from_numpy(normalised_unit_input(rf))
     return left, right, torch.from_numpy(gt), torch.tensor(network_max, dtype=torch.int64)
 
 
