@@ -341,7 +341,7 @@ def test_train_fusion_writes_the_same_tensors_with_the_fitted_choice(
     recipe = json.loads(written_meta.extra['sgbm_fusion_recipe'])
     assert recipe['scenes'] == 2 and recipe['photographic_scenes'] == 1
     assert recipe['pixels'] > recipe['near_pixels'] > 0 and recipe['near_blend'] is True
-    assert recipe['size'] == '64x128'
+    assert recipe['size'] == '64x128' and recipe['precision'] == 'fp32'
     assert f"{recipe['pixels']} pixels ({recipe['near_pixels']} near)" in printed
     # fitted again from its own output: the version is not suffixed twice
     code = cli_main(['train-fusion', '--weights', str(outs[0]), '--out', str(outs[1]),

@@ -9,7 +9,8 @@ the near blend on the pixels where SGBM matched; the weights are written again t
 with the fitted fusion in their metadata (:data:`acv_core.inference.fusion.METADATA_KEY`), the
 version suffixed ``+sgbm-blend`` (``+sgbm-fusion`` where too few near pixels left the fusion
 without its near blend), and the fit's recipe and pixel counts
-(``sgbm_fusion_recipe``). The tensors are the input's, unchanged. Deterministic: the same
+(``sgbm_fusion_recipe``, with the ``--precision`` the network ran at: fp32 unless asked,
+whatever the machine's default). The tensors are the input's, unchanged. Deterministic: the same
 command writes the same tensors and metadata.
 """
 
@@ -59,6 +60,11 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--data-pairs', type=int, default=40, metavar='N',
                         help='with --data: at most N pairs of each source, evenly spaced '
                              '(default: %(default)s)')
+    parser.add_argument('--precision', choices=('fp32', 'bf16'), default='fp32',
+                        help="the network's arithmetic while fitting (default: fp32, what "
+                             "acv-stereo eval --precision fp32 and CPUs without fast bf16 "
+                             'run, and the same on every machine; bf16 fits the fusion to '
+                             "bf16's output)")
     parser.add_argument('--threads', type=int, default=None, help='CPU threads')
     parser.add_argument('--quiet', action='store_true', help='no progress bar')
 
@@ -95,7 +101,8 @@ def run(args: argparse.Namespace) -> int:
     if meta is None:
         raise InputError(f'{source}: has no metadata (not written by acv-stereo train)')
     matcher = StereoMatcher('acvnet_fast', weights=source, max_disparity_px=args.max_disparity,
-                            threads=args.threads, sgbm_fusion=False)
+                            threads=args.threads, precision=args.precision,
+                            sgbm_fusion=False)
     height, width = args.size
     seeds = [(args.seed + i, SceneConfig()) for i in range(args.scenes)]
     seeds += [(args.seed + PHOTOGRAPHIC_SEED_OFFSET + i, SceneConfig.photographic())
@@ -138,6 +145,7 @@ def run(args: argparse.Namespace) -> int:
     extra['sgbm_fusion_recipe'] = json.dumps({
         'scenes': args.scenes, 'photographic_scenes': args.photographic_scenes,
         'seed': args.seed, 'size': f'{height}x{width}', 'max_disparity_px': args.max_disparity,
+        'precision': args.precision,
         'pixels': pixels, 'near_pixels': near_pixels, 'near_blend': fusion.near is not None,
         **({'data': real} if real else {})}, sort_keys=True)
     save_weights(args.out, state, replace(meta, version=base + suffix, extra=extra))
