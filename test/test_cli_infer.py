@@ -344,6 +344,27 @@ def test_info_with_shipped_weights(
     }
 
 
+@pytest.mark.parametrize(('version', 'recipe', 'shown'), [
+    ('v1+fullres2500+sgbm-blend', {'steps': 500, 'init_refinement': 'v1+fullres2000'},
+     '10 steps; refinement 2,500 steps (the last 500 continuing v1+fullres2000)'),
+    ('v1+fullres700', {'steps': 700}, '10 steps; refinement 700 steps'),
+    ('v1', {'steps': 300}, '10 steps; refinement 300 steps'),  # written before the suffix
+    ('v1', {}, '10 steps'),
+])
+def test_info_counts_every_refinement_step(
+    version: str, recipe: dict[str, object], shown: str, *, tmp_path: Path,
+    capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    extra = {'total_iterations': '10'}
+    if recipe:
+        extra['full_refinement_recipe'] = json.dumps(recipe)
+    save_weights(tmp_path / 'acvnet_fast.safetensors', build_model('acvnet_fast'),
+                 WeightsMetadata('acvnet_fast', 192, 'synthetic', version, extra=extra))
+    monkeypatch.setattr(weights_mod, 'PRETRAINED_DIR', tmp_path)
+    assert main(['info']) == 0
+    assert f'  training         {shown}\n' in capsys.readouterr().out
+
+
 def test_info_counts_a_shipped_refinement(capsys: pytest.CaptureFixture[str]) -> None:
     from acv_core.nets.builder import count_parameters
     from acv_core.nets.refinement import FullResolutionRefinement

@@ -69,6 +69,21 @@ TITLES = {
 _LABEL_WIDTH = 17
 
 
+def _refinement_steps(version: str, recipe: dict[str, Any]) -> str | None:
+    """How long the refinement was trained: the total its version counts (``+fullres<N>``,
+    which a continued run adds to) and, for a continuation, its last run's share."""
+    last = recipe.get('steps')
+    _, marked, after = version.partition('+fullres')
+    digits = after.split('+', 1)[0]
+    total = int(digits) if marked and digits.isdigit() else None
+    if total is None:
+        return None if not last else f'refinement {int(last):,} steps'
+    text = f'refinement {total:,} steps'
+    if last and recipe.get('init_refinement') and int(last) < total:
+        text += f' (the last {int(last):,} continuing {recipe["init_refinement"]})'
+    return text
+
+
 def _json_field(extra: dict[str, str], key: str) -> dict[str, Any]:
     try:
         value = json.loads(extra.get(key, '{}'))
@@ -123,8 +138,8 @@ def summary_lines(variant: str, entry: dict[str, Any]) -> list[str]:
         if 'total_samples' in extra:
             trained += f', {int(extra["total_samples"]):,} samples'
         recipe = _json_field(extra, 'full_refinement_recipe')
-        if recipe.get('steps'):
-            trained += f'; refinement {int(recipe["steps"]):,} more steps'
+        if (refinement := _refinement_steps(str(meta['version']), recipe)) is not None:
+            trained += f'; {refinement}'
         lines.append(row('training', trained))
     refined = _json_field(extra, 'full_refinement_validation')
     recipe = _json_field(extra, 'full_refinement_recipe')
