@@ -379,7 +379,7 @@ def test_info_counts_a_shipped_refinement(capsys: pytest.CaptureFixture[str]) ->
     assert ('  SGBM fusion      far choice and near blend fitted on 48 synthetic scenes and '
             'kitti2012-train (43 pairs);') in out
     # the refinement's own validation, on the whole held-out frames, before the synthetic
-    assert ('validation       kitti2012-val: EPE 1.08 px, D1 4.97 %, bad-3 5.22 %\n'
+    assert ('validation       kitti2012-val: EPE 1.06 px, D1 4.93 %, bad-3 5.18 %\n'
             '                   (before the refinement: EPE 1.56 px, D1 8.10 %, bad-3 8.51 %)\n'
             '  validation       synthetic validation, 16 pairs: EPE 5.66 px') in out
     assert '  refinement ' not in out  # trained on this network's output
