@@ -72,10 +72,10 @@ _LABEL_WIDTH = 17
 def _refinement_steps(version: str, recipe: dict[str, Any]) -> str | None:
     """How long the refinement was trained: the total its version counts (``+fullres<N>``,
     which a continued run adds to) and, for a continuation, its last run's share."""
+    from acv_core.training.fusion import refinement_steps_of
+
     last = recipe.get('steps')
-    _, marked, after = version.partition('+fullres')
-    digits = after.split('+', 1)[0]
-    total = int(digits) if marked and digits.isdigit() else None
+    total = refinement_steps_of(version)[1]
     if total is None:
         return None if not last else f'refinement {int(last):,} steps'
     text = f'refinement {total:,} steps'

@@ -36,6 +36,7 @@ __all__ = [
     'FusionSample',
     'fit_fusion',
     'fusion_sample',
+    'refinement_steps_of',
     'without_fusion_suffix',
 ]
 
@@ -140,3 +141,11 @@ BLEND_VERSION_SUFFIX = '+sgbm-blend'
 def without_fusion_suffix(version: str) -> str:
     """``version`` without the suffix a fitted fusion added to it."""
     return version.removesuffix(VERSION_SUFFIX).removesuffix(BLEND_VERSION_SUFFIX)
+
+
+def refinement_steps_of(version: str) -> tuple[str, int | None]:
+    """``version`` without its fusion suffix, split at the ``+fullres<N>`` that
+    ``acv-stereo train-refinement`` appends (N: the refinement's steps in all, which a continued
+    run adds to): the version before it and N, None where it has none."""
+    base, marked, after = without_fusion_suffix(version).partition('+fullres')
+    return base, (int(after) if marked and after.isdigit() else None)

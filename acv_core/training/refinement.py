@@ -586,7 +586,7 @@ def export_weights(cfg: RefinementConfig, head: FullResolutionRefinement, out: P
         save_weights,
         without_full_refinement,
     )
-    from acv_core.training.fusion import without_fusion_suffix
+    from acv_core.training.fusion import refinement_steps_of
 
     source = _source(cfg.weights)
     state, meta = load_weights(source, variant='acvnet_fast')
@@ -607,13 +607,12 @@ def export_weights(cfg: RefinementConfig, head: FullResolutionRefinement, out: P
     extra.pop('sgbm_fusion_recipe', None)
     # the refinement is now this network's own (trained on its output), not another's
     extra.pop('full_refinement_from', None)
-    plain_version = without_fusion_suffix(meta.version)
-    base_version, _, before = plain_version.partition('+fullres')
+    base_version, before = refinement_steps_of(meta.version)
     # A refinement replaced starts the count again; one continued (--init-refinement) adds to
     # it, and the recipe it started from is kept beside the new one.
     steps = cfg.steps
     if cfg.init_refinement:
-        steps += int(before) if before.isdigit() else 0
+        steps += before or 0
         recipe['init_refinement'] = meta.version
         if 'full_refinement_recipe' in meta.extra:
             extra['full_refinement_init_recipe'] = meta.extra['full_refinement_recipe']
