@@ -107,8 +107,10 @@ def test_every_backend_side_by_side(capsys: pytest.CaptureFixture[str], tmp_path
     assert report['backend'] == 'openvino'  # what auto picks in fp32
     for name, entry in report['backends'].items():
         assert positive(entry['median_ms']) and positive(entry['ratio_to_reference']), name
+        assert entry['backend'] == name and entry['precision'] == 'fp32', name
         if name != 'torch':
             assert positive(entry['stages']['network']) and entry['stages']['features'] == 0
+            assert entry['inference_precision'] == ['int8' if 'int8' in name else 'f32']
     assert any(p.suffix == '.xml' for p in tmp_path.iterdir())
     table = markdown_table([report])
     header, _rule, row = table.splitlines()

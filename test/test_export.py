@@ -83,6 +83,10 @@ def test_runtime_backends_match_pytorch(backend: str, cache: Path,
         assert (got.valid != expected.valid).mean() <= 1e-3
         assert abs(got.sgbm_pixels - expected.sgbm_pixels) <= 0.002 * got.valid.size
         assert got.network_max_disparity_px == expected.network_max_disparity_px
+    # computed in f32 (OpenVINO's own default on bf16 CPUs is bf16: docs/performance.md)
+    details = matcher.backend_details()
+    assert details['backend'] == backend and details['precision'] == 'fp32'
+    assert details['inference_precision'] == ['f32'] and details['version'][0].isdigit()
     # input_scale and the rounding of the range go through the same session code
     left, right = pairs[1]
     scaled = matcher.match(left, right, input_scale=0.5, max_disparity_px=40)

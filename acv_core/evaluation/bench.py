@@ -354,8 +354,8 @@ def run_benchmark(args: argparse.Namespace, setup: BenchSetup | None = None) -> 
     report['backends'] = {
         name: {**_stats(times[name]), 'stages': {
             stage: statistics.median(s[stage] for s in profiled[name])
-            for stage in (*STAGES, 'other')}}
-        for name in matchers}
+            for stage in (*STAGES, 'other')}, **m.backend_details()}
+        for name, m in matchers.items()}
     if reference is not None:
         for name in reference:
             report[name] = _stats(times[name])

@@ -149,6 +149,13 @@ def cache_path(folder: Path, variant: str, fingerprint: str,
     return folder / f'{name}{_SUFFIX[backend]}'
 
 
+def _precision_name(value: Any) -> str:
+    """OpenVINO's element type (``<Type: 'float32'>``) or its name as the short name
+    (``f32``, ``bf16``, ``f16``)."""
+    text = str(getattr(value, 'get_type_name', lambda: value)()).lower()
+    return {'float32': 'f32', 'bfloat16': 'bf16', 'float16': 'f16'}.get(text, text)
+
+
 class _Session:
     """One loaded export: ``run(left, right) -> (disparity, confidence)`` NumPy arrays; a
     dynamic-size export is fixed to ``size`` (padded H, W) as it loads."""
@@ -156,6 +163,9 @@ class _Session:
     def __init__(self, backend: str, path: Path, threads: int,
                  size: tuple[int, int] | None = None) -> None:
         self.backend = backend
+        #: The precision the runtime computes in: ``f32`` (OpenVINO as compiled; fp32 ONNX
+        #: Runtime), ``int8`` (the quantised form's convolutions and matrix products).
+        self.inference_precision = 'int8' if backend == 'onnxruntime-int8' else 'f32'
         self._run: Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
         if backend in ('onnxruntime', 'onnxruntime-int8'):
             import onnxruntime as ort
@@ -183,9 +193,14 @@ class _Session:
             model = core.read_model(str(path))
             if size is not None and model.input(0).get_partial_shape().is_dynamic:
                 model.reshape({name: [1, 3, *size] for name in INPUT_NAMES})
+            # f32 explicitly: on CPUs with native bf16 the plugin's own default is bf16, which
+            # also lowers the element-wise disparity arithmetic (Motorcycle bad-3 +2.5 points;
+            # docs/performance.md#precision)
             compiled = core.compile_model(model, 'CPU', {
                 'INFERENCE_NUM_THREADS': threads, 'INFERENCE_PRECISION_HINT': 'f32',
                 'PERFORMANCE_HINT': 'LATENCY', 'NUM_STREAMS': 1})
+            self.inference_precision = _precision_name(
+                compiled.get_property('INFERENCE_PRECISION_HINT'))
             request = compiled.create_infer_request()
 
             def run_ov(left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -292,4 +307,6 @@ class RuntimeForward:
     def describe(self) -> dict[str, Any]:
         """The backend, its version and the cache, for reports."""
         return {'backend': self.backend, 'version': backend_version(self.backend),
-                'cache_dir': str(self.folder)}
+                'cache_dir': str(self.folder),
+                'inference_precision': sorted({s.inference_precision
+                                               for s in self._sessions.values()})}

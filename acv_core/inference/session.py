@@ -397,6 +397,15 @@ class StereoMatcher:
         covering = [r for r in self.trained_ranges if r >= max_disparity_px]
         return min(covering) if covering else max_disparity_px
 
+    def backend_details(self) -> dict[str, Any]:
+        """Where the network's forward runs, for reports: the backend and precision, and for
+        a runtime backend its version, export cache and the precision each loaded session
+        computes in (``inference_precision``: ``['f32']`` for ONNX Runtime and OpenVINO)."""
+        details: dict[str, Any] = {'backend': self.backend, 'precision': self._precision}
+        if self._runtime is not None:
+            details.update(self._runtime.describe())
+        return details
+
     def __repr__(self) -> str:
         return (
             f'StereoMatcher(variant={self.variant!r}, device={str(self._device)!r}, '
