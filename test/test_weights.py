@@ -19,7 +19,11 @@ from acv_core.inference.weights import (
     default_weights_path,
     load_state_dict_strict,
     load_weights,
+    refinement_steps_of,
     save_weights,
+    with_fusion_suffix,
+    with_refinement_steps,
+    without_fusion_suffix,
 )
 
 META = WeightsMetadata(
@@ -458,3 +462,23 @@ def test_load_model_takes_max_disparity_from_metadata(tmp_path: Path) -> None:
     assert model.max_disparity_px == 128
     model, _ = weights_mod.load_model('acvnet_fast', path, max_disparity_px=256)
     assert model.max_disparity_px == 256
+
+
+@pytest.mark.parametrize(('version', 'base', 'steps'), [
+    ('kitti2012-step8220+fullres30000+sgbm-blend', 'kitti2012-step8220', 30000),
+    ('synthetic-step8130+fullres700+sgbm-fusion', 'synthetic-step8130', 700),
+    ('synthetic-step8130+fullres700', 'synthetic-step8130', 700),
+    ('synthetic-step8130', 'synthetic-step8130', None),
+    ('v1+sgbm-blend', 'v1', None),
+    ('v1+fullresX', 'v1', None),
+])
+def test_version_names_read_back(version: str, base: str, steps: int | None) -> None:
+    """The suffixes train-refinement and train-fusion write are read back by one parser."""
+    assert refinement_steps_of(version) == (base, steps)
+    if steps is not None:
+        assert with_refinement_steps(base, steps) == without_fusion_suffix(version)
+    # a refitted fusion replaces the suffix of the one before, never stacks on it
+    for near_blend, suffix in ((True, '+sgbm-blend'), (False, '+sgbm-fusion')):
+        refitted = with_fusion_suffix(version, near_blend=near_blend)
+        assert refitted == without_fusion_suffix(version) + suffix
+        assert with_fusion_suffix(refitted, near_blend=near_blend) == refitted

@@ -12,6 +12,7 @@ from acv_core.inference.weights import (
     default_weights_path,
     full_refinement_state,
     load_weights,
+    refinement_steps_of,
 )
 from acv_core.nets.builder import VARIANTS, build_model, count_parameters
 from acv_core.nets.refinement import refinement_for
@@ -72,8 +73,6 @@ _LABEL_WIDTH = 17
 def _refinement_steps(version: str, recipe: dict[str, Any]) -> str | None:
     """How long the refinement was trained: the total its version counts (``+fullres<N>``,
     which a continued run adds to) and, for a continuation, its last run's share."""
-    from acv_core.training.fusion import refinement_steps_of
-
     last = recipe.get('steps')
     total = refinement_steps_of(version)[1]
     if total is None:

@@ -21,12 +21,8 @@ import json
 from pathlib import Path
 
 from acv_core.errors import InputError
-from acv_core.training.fusion import (
-    BLEND_VERSION_SUFFIX,
-    PHOTOGRAPHIC_SEED_OFFSET,
-    VERSION_SUFFIX,
-    without_fusion_suffix,
-)
+from acv_core.inference.weights import with_fusion_suffix
+from acv_core.training.fusion import PHOTOGRAPHIC_SEED_OFFSET
 
 __all__ = [
     'configure_parser',
@@ -138,8 +134,7 @@ def run(args: argparse.Namespace) -> int:
     fusion = fit_fusion(samples)
     pixels = sum(len(s.features) for s in samples)
     near_pixels = sum(int(np.count_nonzero(s.near)) for s in samples if s.near is not None)
-    base = without_fusion_suffix(meta.version)
-    suffix = VERSION_SUFFIX if fusion.near is None else BLEND_VERSION_SUFFIX
+    version = with_fusion_suffix(meta.version, near_blend=fusion.near is not None)
     extra = dict(meta.extra)
     extra[METADATA_KEY] = fusion.to_json()
     extra['sgbm_fusion_recipe'] = json.dumps({
@@ -148,8 +143,8 @@ def run(args: argparse.Namespace) -> int:
         'precision': args.precision,
         'pixels': pixels, 'near_pixels': near_pixels, 'near_blend': fusion.near is not None,
         **({'data': real} if real else {})}, sort_keys=True)
-    save_weights(args.out, state, replace(meta, version=base + suffix, extra=extra))
-    print(f'wrote {args.out} ({base}{suffix}): fusion fitted on {pixels} pixels '
+    save_weights(args.out, state, replace(meta, version=version, extra=extra))
+    print(f'wrote {args.out} ({version}): fusion fitted on {pixels} pixels '
           f'({near_pixels} near) of '
           f'{len(seeds)} scenes' + (f' and {", ".join(real)}' if real else ''))
     return 0

@@ -37,9 +37,12 @@ from torch import Tensor, nn
 from acv_core.errors import InputError, WeightsError
 
 __all__ = [
+    'BLEND_VERSION_SUFFIX',
     'CHECKPOINT_SUFFIXES',
     'DISPARITY_RANGES_KEY',
     'FULL_REFINEMENT_PREFIX',
+    'FUSION_VERSION_SUFFIX',
+    'REFINEMENT_VERSION_MARK',
     'SAFETENSORS_SUFFIX',
     'WeightsMetadata',
     'build_for_weights',
@@ -52,8 +55,12 @@ __all__ = [
     'load_model',
     'load_state_dict_strict',
     'load_weights',
+    'refinement_steps_of',
     'save_weights',
+    'with_fusion_suffix',
+    'with_refinement_steps',
     'without_full_refinement',
+    'without_fusion_suffix',
 ]
 
 SAFETENSORS_SUFFIX = '.safetensors'
@@ -77,6 +84,38 @@ _EXTRA_PREFIX = 'acv.extra.'
 _META_FIELDS = ('variant', 'max_disparity_px', 'training_data', 'version')
 #: Metadata extra: the maximum disparities the weights were trained to run at.
 DISPARITY_RANGES_KEY = 'disparity_ranges'
+
+
+#: What ``acv-stereo train-refinement`` appends to a version, with the refinement's steps in
+#: all (a continued run adds to them): ``<network>+fullres<N>``.
+REFINEMENT_VERSION_MARK = '+fullres'
+#: What ``acv-stereo train-fusion`` appends: a fusion with the far choice alone ...
+FUSION_VERSION_SUFFIX = '+sgbm-fusion'
+#: ... and one with the near blend (:attr:`acv_core.inference.fusion.SgbmFusion.near`).
+BLEND_VERSION_SUFFIX = '+sgbm-blend'
+
+
+def without_fusion_suffix(version: str) -> str:
+    """``version`` without the suffix a fitted fusion added to it."""
+    return version.removesuffix(FUSION_VERSION_SUFFIX).removesuffix(BLEND_VERSION_SUFFIX)
+
+
+def with_fusion_suffix(version: str, *, near_blend: bool) -> str:
+    """``version`` with the suffix of a newly fitted fusion in place of any earlier one."""
+    suffix = BLEND_VERSION_SUFFIX if near_blend else FUSION_VERSION_SUFFIX
+    return without_fusion_suffix(version) + suffix
+
+
+def refinement_steps_of(version: str) -> tuple[str, int | None]:
+    """``version`` without its fusion suffix, split at its :data:`REFINEMENT_VERSION_MARK`:
+    the version before it and the refinement's steps in all, None where it has none."""
+    base, marked, after = without_fusion_suffix(version).partition(REFINEMENT_VERSION_MARK)
+    return base, (int(after) if marked and after.isdigit() else None)
+
+
+def with_refinement_steps(base: str, steps: int) -> str:
+    """The version of a refinement trained ``steps`` steps in all on the network ``base``."""
+    return f'{base}{REFINEMENT_VERSION_MARK}{steps}'
 
 
 @dataclass(frozen=True)

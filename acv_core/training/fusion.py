@@ -30,14 +30,10 @@ from acv_core.inference.fusion import (
 from acv_core.types import FloatImage
 
 __all__ = [
-    'BLEND_VERSION_SUFFIX',
     'PHOTOGRAPHIC_SEED_OFFSET',
-    'VERSION_SUFFIX',
     'FusionSample',
     'fit_fusion',
     'fusion_sample',
-    'refinement_steps_of',
-    'without_fusion_suffix',
 ]
 
 
@@ -132,20 +128,3 @@ def fit_fusion(samples: Sequence[FusionSample], *, iterations: int = 200) -> Sgb
 
 #: Added to ``--seed`` for the photograph-like scenes.
 PHOTOGRAPHIC_SEED_OFFSET = 1_000_000
-#: Appended to the version of the weights the fusion is fitted for: the far choice alone.
-VERSION_SUFFIX = '+sgbm-fusion'
-#: The same with the near blend (:attr:`~acv_core.inference.fusion.SgbmFusion.near`).
-BLEND_VERSION_SUFFIX = '+sgbm-blend'
-
-
-def without_fusion_suffix(version: str) -> str:
-    """``version`` without the suffix a fitted fusion added to it."""
-    return version.removesuffix(VERSION_SUFFIX).removesuffix(BLEND_VERSION_SUFFIX)
-
-
-def refinement_steps_of(version: str) -> tuple[str, int | None]:
-    """``version`` without its fusion suffix, split at the ``+fullres<N>`` that
-    ``acv-stereo train-refinement`` appends (N: the refinement's steps in all, which a continued
-    run adds to): the version before it and N, None where it has none."""
-    base, marked, after = without_fusion_suffix(version).partition('+fullres')
-    return base, (int(after) if marked and after.isdigit() else None)

@@ -583,10 +583,11 @@ def export_weights(cfg: RefinementConfig, head: FullResolutionRefinement, out: P
         FULL_REFINEMENT_PREFIX,
         WeightsMetadata,
         load_weights,
+        refinement_steps_of,
         save_weights,
+        with_refinement_steps,
         without_full_refinement,
     )
-    from acv_core.training.fusion import refinement_steps_of
 
     source = _source(cfg.weights)
     state, meta = load_weights(source, variant='acvnet_fast')
@@ -622,7 +623,7 @@ def export_weights(cfg: RefinementConfig, head: FullResolutionRefinement, out: P
     extra['full_refinement_validation'] = json.dumps(
         {k: round(float(v), 4) for k, v in figures.items() if k.startswith('val_')},
         sort_keys=True)
-    version = f'{base_version}+fullres{steps}'
+    version = with_refinement_steps(base_version, steps)
     training_data = meta.training_data
     trained_on = [spec for spec, t in sources if t]
     if trained_on:
