@@ -299,6 +299,11 @@ def fuse_convolutions(module: nn.Module) -> int:
     return count
 
 
+def _norms_folded(block: ResidualBlock) -> bool:
+    """Whether both BatchNorms of a residual block were folded into its convolutions."""
+    return isinstance(block.bn1, nn.Identity) and isinstance(block.bn2, nn.Identity)
+
+
 class FusedResidualBlock(nn.Module):
     """A :class:`~acv_core.nets.refinement.ResidualBlock` of the full-resolution refinement with
     its BatchNorms folded, ``leaky_relu(x + conv2(leaky_relu(conv1(x))))``: on CPU float32
@@ -308,7 +313,7 @@ class FusedResidualBlock(nn.Module):
 
     def __init__(self, block: ResidualBlock) -> None:
         super().__init__()
-        if not (isinstance(block.bn1, nn.Identity) and isinstance(block.bn2, nn.Identity)):
+        if not _norms_folded(block):
             raise InputError('FusedResidualBlock needs its BatchNorms folded first')
         self.conv1 = _FrozenConv(block.conv1, relu=False)
         self.conv2 = _FrozenConv(block.conv2, relu=False)
@@ -339,8 +344,7 @@ def fuse_residual_blocks(module: nn.Module) -> int:
         if not isinstance(parent, nn.Sequential):
             continue
         for name, child in list(parent.named_children()):
-            if (isinstance(child, ResidualBlock) and isinstance(child.bn1, nn.Identity)
-                    and isinstance(child.bn2, nn.Identity)):
+            if isinstance(child, ResidualBlock) and _norms_folded(child):
                 setattr(parent, name, FusedResidualBlock(child))
                 count += 1
     return count
