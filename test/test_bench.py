@@ -187,3 +187,25 @@ def test_cpu_peak(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     assert bench.cpu_peak_gflops(1)[0] == pytest.approx(2 * 16 * 2 * 2.0)
     cpuinfo.write_text('processor\t: 0\n')
     assert bench.cpu_peak_gflops(1)[0] is None
+
+
+def test_markdown_table_names_each_backends_arithmetic() -> None:
+    """A backend that ran outside fp32 (PyTorch in bf16 under precision auto on CPUs with
+    native bf16) says so in its column title; ratios are fastest over fastest."""
+    from acv_core.cli.bench import markdown_table
+
+    def report(height: int, width: int, scale: float) -> dict[str, object]:
+        return {'height': height, 'width': width, 'input_scale': scale, 'backend': 'torch',
+                'reference': {'min_ms': 2000.0}, 'sgbm_min_ms': 95.0,
+                'backends': {'torch': {'min_ms': 3000.0, 'precision': 'bf16'},
+                             'openvino': {'min_ms': 4000.0, 'precision': 'fp32'},
+                             'onnxruntime': {'min_ms': 5000.0}}}  # a report before the field
+
+    header, rule, first, second = markdown_table(
+        [report(384, 1248, 1.0), report(384, 1248, 0.5)]).splitlines()
+    assert header == ('| Input | `torch` bf16 (`auto`) | `openvino` | `onnxruntime` '
+                      '| official Fast-ACVNet fp32 | OpenCV SGBM |')
+    assert rule.count('---:') == 5
+    assert first == ('| 384×1248 | 3.00 s (1.50×) | 4.00 s (2.00×) | 5.00 s (2.50×) '
+                     '| 2.00 s | 95 ms |')
+    assert second.startswith('| 384×1248, input_scale 0.5 | 3.00 s (1.50×) |')

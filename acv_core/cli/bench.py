@@ -97,7 +97,15 @@ def markdown_table(reports: list[dict[str, Any]]) -> str:
     ``--json``."""
     backends = list(dict.fromkeys(name for r in reports for name in r['backends']))
     chosen = {r['backend'] for r in reports}
-    titles = [f'`{name}`' + (' (`auto`)' if name in chosen else '') for name in backends]
+    titles = []
+    for name in backends:
+        # the arithmetic where it is not fp32 (PyTorch's bf16 under precision auto on CPUs
+        # with native bf16; int8 says so in its name), from reports that record it
+        kinds = {r['backends'][name].get('precision', 'fp32') for r in reports
+                 if name in r['backends']}
+        shown = sorted(kinds - {'fp32'})
+        titles.append(f'`{name}`' + ''.join(f' {k}' for k in shown)
+                      + (' (`auto`)' if name in chosen else ''))
     lines = ['| Input | ' + ' | '.join(titles) + ' | official Fast-ACVNet fp32 | OpenCV SGBM |',
              '|---|' + '---:|' * (len(backends) + 2)]
     for report in reports:
