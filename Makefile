@@ -10,7 +10,7 @@ export RMW_IMPLEMENTATION ?= rmw_fastrtps_cpp
 # OpenVINO's model converter reports usage over the network unless opted out.
 export OPENVINO_TELEMETRY_OPTOUT := 1
 
-.PHONY: all venv test lint typecheck demo clean
+.PHONY: all venv test lint typecheck demo gpu-check clean
 
 all: test
 
@@ -35,6 +35,12 @@ test: venv
 
 demo: venv
 	$(BIN)/python -m acv_ros.demo --out out/demo
+
+# On an NVIDIA GPU (PyTorch built with CUDA): the whole output in fp16 at 384x1248 beside the
+# official Fast-ACVNet, and its disparities against PyTorch fp32 on the CPU.
+gpu-check: venv
+	$(BIN)/python -m acv_core.cli bench --device cuda --precision fp16 --backend torch \
+	    --height 384 --width 1248 --runs 10 --against-cpu --json
 
 clean:
 	rm -rf build install log out .pytest_cache .mypy_cache .ruff_cache *.egg-info

@@ -101,10 +101,16 @@ def test_every_backend_side_by_side(capsys: pytest.CaptureFixture[str], tmp_path
 
     monkeypatch.setenv(CACHE_ENV, str(tmp_path))
     report = run_json(capsys, '--backend', 'all', '--no-flops', '--no-sgbm', '--precision',
-                      'fp32')
+                      'fp32', '--against-cpu')
     assert list(report['backends']) == list(available_backends())
     assert 'onnxruntime-int8' in report['backends']
     assert report['backend'] == 'openvino'  # what auto picks in fp32
+    # the headline's equality check against PyTorch fp32 on the CPU, on the benchmark's pair
+    against = report['against_cpu_fp32']
+    assert against['compared'] == 'openvino fp32 on cpu'
+    assert against['pixels'] > 0.9 * report['height'] * report['width']
+    assert 0 < against['mean_abs_px'] <= 0.05 and against['p99_abs_px'] <= against['max_abs_px']
+    assert against['over_1px_percent'] <= 1.0 and against['validity_differs_percent'] <= 0.1
     for name, entry in report['backends'].items():
         assert positive(entry['median_ms']) and positive(entry['ratio_to_reference']), name
         assert entry['backend'] == name and entry['precision'] == 'fp32', name

@@ -31,6 +31,8 @@ _SWITCHES = (
     ('--no-sgbm', 'skip OpenCV SGBM'),
     ('--no-flops', 'skip the FLOP count'),
     ('--no-reference', 'skip the official Fast-ACVNet timing reference'),
+    ('--against-cpu', "compare the output with PyTorch fp32 on the CPU (a GPU's, a reduced "
+                      "precision's or a runtime's equality check)"),
 )
 #: The rows of ``--markdown`` (the README's performance table): height, width, input scale.
 MARKDOWN_ROWS = ((384, 1248, 1.0), (480, 640, 1.0), (384, 1248, 0.5))

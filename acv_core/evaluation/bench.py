@@ -37,6 +37,11 @@ times untimed, then ``--runs`` times timed. Reported:
   at the size the network runs at, interleaved with the backends, and ``reference_rewritten``:
   the same network with this package's inference rewrites, a stricter yardstick;
   ``ratio_to_reference`` is each backend's median over the reference's;
+- ``against_cpu_fp32`` (``--against-cpu``): the headline backend's output on the pair
+  against PyTorch fp32 on the CPU with the same weights (the equality check of a GPU, a
+  reduced precision or a runtime): mean, 99th percentile and largest absolute disparity
+  difference over the pixels valid in both, the share of them more than 1 px apart and the
+  share whose validity differs;
 - ``sgbm_ms``: OpenCV semi-global matching (:func:`acv_core.inference.sgbm.sgbm_disparity`, the
   evaluation's settings) on the same pair with the same number of threads and runs.
 
@@ -49,6 +54,7 @@ Timings depend on the machine and its load: compare numbers from one run only.
 from __future__ import annotations
 
 import argparse
+import copy
 import math
 import os
 import platform
@@ -370,9 +376,38 @@ def run_benchmark(args: argparse.Namespace, setup: BenchSetup | None = None) -> 
             entry['ratio_to_reference_rewritten'] = (
                 entry['median_ms'] / report['reference_rewritten']['median_ms'])
     _add_flops(report, args, matcher, left, threads)
+    if getattr(args, 'against_cpu', False):
+        report['against_cpu_fp32'] = against_cpu_fp32(
+            matcher, left, right, max_disparity_px=args.max_disparity,
+            weights=None if setup.weights == 'random' else Path(setup.weights))
     if not args.no_sgbm:
         report.update(_sgbm(left, right, args, threads))
     return report
+
+
+def against_cpu_fp32(matcher: StereoMatcher, left: npt.NDArray[np.uint8],
+                     right: npt.NDArray[np.uint8], *, max_disparity_px: int,
+                     weights: Path | None) -> dict[str, Any]:
+    """How far ``matcher``'s output on one pair lies from PyTorch fp32 on the CPU with the
+    same network and ``weights`` (None: the network's own, random, weights), on a copy of
+    the network, so that ``matcher``'s stays on its device."""
+    got = matcher.match(left, right, max_disparity_px=max_disparity_px)
+    cpu = StereoMatcher(matcher.variant, weights=weights,
+                        model=copy.deepcopy(matcher.model).cpu(), device='cpu',
+                        precision='fp32', backend='torch', max_disparity_px=max_disparity_px,
+                        input_scale=matcher.input_scale, sgbm_fusion=matcher.fusion is not None)
+    expected = cpu.match(left, right, max_disparity_px=max_disparity_px)
+    both = got.valid & expected.valid
+    diff = np.abs(got.disparity[both].astype(np.float64) - expected.disparity[both])
+    return {
+        'compared': f'{matcher.backend} {matcher.precision} on {matcher.device}',
+        'pixels': int(both.sum()),
+        'mean_abs_px': float(diff.mean()) if diff.size else 0.0,
+        'p99_abs_px': float(np.percentile(diff, 99)) if diff.size else 0.0,
+        'max_abs_px': float(diff.max()) if diff.size else 0.0,
+        'over_1px_percent': 100.0 * float((diff > 1.0).mean()) if diff.size else 0.0,
+        'validity_differs_percent': 100.0 * float((got.valid != expected.valid).mean()),
+    }
 
 
 def _reference(args: argparse.Namespace, matcher: StereoMatcher, left: npt.NDArray[np.uint8]
@@ -495,6 +530,12 @@ def format_report(report: dict[str, Any]) -> str:
         lines.append(f'official Fast-ACVNet fp32 forward (timing reference, random weights): '
                      f'median {_fmt(report["reference"]["median_ms"])}; with this package\'s '
                      f'rewrites {_fmt(report["reference_rewritten"]["median_ms"])}')
+    if 'against_cpu_fp32' in report:
+        cmp = report['against_cpu_fp32']
+        lines.append(f'{cmp["compared"]} against PyTorch fp32 on the CPU: mean '
+                     f'{cmp["mean_abs_px"]:.4f} px, 99th percentile {cmp["p99_abs_px"]:.3f} px, '
+                     f'{cmp["over_1px_percent"]:.2f}% over 1 px, validity differs at '
+                     f'{cmp["validity_differs_percent"]:.3f}%')
     if 'sgbm_ms' in report:
         lines.append(
             f'OpenCV SGBM: median {_fmt(report["sgbm_ms"])}, min {_fmt(report["sgbm_min_ms"])}'
