@@ -127,6 +127,62 @@ def test_features_of_a_pair_whose_disparity_is_known() -> None:
     assert f[0, 0, NAMES.index('sgbm_in_frame')] == pytest.approx(-14.0 / 32)
 
 
+def test_roughness_and_density_measures() -> None:
+    """Each disparity's distance to its 5x5 median (at most 4 px) and the share of SGBM's
+    matches in the 7x7 window; ``names`` picks and orders the columns."""
+    left, right = _textured_pair()
+    height, width = left.shape[:2]
+    network = np.full((height, width), float(SHIFT_PX), np.float32)
+    network[20, 40] += 2.5  # an outlier 2.5 px off its neighbours
+    sgbm = np.full((height, width), SHIFT_PX + 0.5, np.float32)
+    sgbm[30, 60] += 9.0  # off by more than the cap
+    matched = np.ones((height, width), bool)
+    matched[:, 100:] = False
+    f = fusion_features(left, right, network, np.zeros_like(network), sgbm, matched=matched)
+    rough_n = f[..., NAMES.index('network_roughness')]
+    rough_s = f[..., NAMES.index('sgbm_roughness')]
+    assert rough_n[20, 40] == pytest.approx(2.5) and np.count_nonzero(rough_n) == 1
+    assert rough_s[30, 60] == pytest.approx(4.0) and np.count_nonzero(rough_s) == 1
+    density = f[..., NAMES.index('sgbm_density')]
+    assert density[32, 50] == 1.0 and density[32, 120] == 0.0
+    assert density[32, 100] == pytest.approx(3 / 7)  # 3 of the 7 columns matched
+    everywhere = fusion_features(left, right, network, np.zeros_like(network), sgbm)
+    assert np.all(everywhere[..., NAMES.index('sgbm_density')] == 1.0)
+    picked = fusion_features(left, right, network, np.zeros_like(network), sgbm,
+                             matched=matched, names=('sgbm_density', 'gap'))
+    np.testing.assert_array_equal(picked, f[..., [NAMES.index('sgbm_density'),
+                                                  NAMES.index('gap')]])
+    with pytest.raises(ValueError, match='unknown fusion features: sharpness'):
+        fusion_features(left, right, network, network, sgbm, names=('sharpness',))
+
+
+def test_a_fusion_fitted_on_the_first_13_measures_runs_as_fitted() -> None:
+    """Weights whose fusion predates the roughness and density measures list 13 features:
+    they load, and their regressions see exactly those 13 columns, in their order."""
+    from acv_core.datasets.synthetic import generate_pair
+
+    legacy = tuple(NAMES[:13])
+    rng = np.random.default_rng(5)
+    weight = tuple(float(v) for v in rng.normal(size=13))
+    fusion = SgbmFusion(weight, 0.2, (0.1,) * 13, (0.5,) * 13, 3.0,
+                        LogisticChoice(weight[::-1], -0.3, (0.0,) * 13, (1.0,) * 13), legacy)
+    stored = json.loads(fusion.to_json())
+    assert stored['features'] == list(legacy) and len(stored['near']['weight']) == 13
+    assert SgbmFusion.from_json(fusion.to_json()) == fusion
+    scene = generate_pair(9, height=64, width=128, max_disparity_px=30.0)
+    network = (scene.disparity + rng.normal(0, 2, scene.disparity.shape)).astype(np.float32)
+    confidence = rng.random(network.shape).astype(np.float32)
+    fused, _, _ = fusion.fuse(scene.left, scene.right, network, confidence,
+                              max_disparity_px=64)
+    sgbm, matched = sgbm_disparity(scene.left, scene.right, max_disparity_px=64)
+    full = fusion_features(scene.left, scene.right, network, confidence, sgbm,
+                           matched=matched)[..., :13]
+    near = matched & (np.abs(network - sgbm) < 3.0)
+    assert fusion.near is not None and near.mean() > 0.2
+    p = fusion.near.probability(full)
+    np.testing.assert_allclose(fused[near], (network + p * (sgbm - network))[near], atol=1e-5)
+
+
 def test_as_uint8_takes_every_image_the_matcher_takes() -> None:
     grey = np.array([[0, 128, 255]], np.uint8)
     assert as_uint8(grey) is grey or np.array_equal(as_uint8(grey), grey)
@@ -140,7 +196,10 @@ def test_json_round_trip_and_refusals() -> None:
                         (0.1,) * len(NAMES), (2.0,) * len(NAMES), 3.0)
     assert SgbmFusion.from_json(fusion.to_json()) == fusion
     good = json.loads(fusion.to_json())
-    for change, words in (({'features': NAMES[:-1]}, 'its features are not'),
+    for change, words in (({'features': NAMES[:-1]}, 'scale must be a list of 15'),
+                          ({'features': [*NAMES[:-1], 'sharpness']}, 'unknown or repeated'),
+                          ({'features': [*NAMES[:-1], NAMES[0]]}, 'unknown or repeated'),
+                          ({'features': []}, 'non-empty list of names'),
                           ({'weight': [1.0]}, 'weight must be a list of'),
                           ({'mean': [math.nan] * len(NAMES)}, 'mean must be a list'),
                           ({'scale': [0.0] * len(NAMES)}, 'scale must be positive'),
@@ -163,6 +222,10 @@ def test_json_round_trip_and_refusals() -> None:
                           ({'near': {**near, 'bias': None}}, 'near.bias must be')):
         with pytest.raises(ValueError, match=words):
             SgbmFusion.from_json(json.dumps({**good, **change}))
+    with pytest.raises(ValueError, match='each regression needs 16'):
+        replace(blended, near=LogisticChoice((0.5,) * 13, 1.5, (0.0,) * 13, (3.0,) * 13))
+    with pytest.raises(ValueError, match='distinct names of FEATURE_NAMES'):
+        replace(fusion, features=(*NAMES[:-1], 'sharpness'))
     assert SgbmFusion.from_metadata({}, source='w') is None
     with pytest.raises(WeightsError, match="w: metadata 'sgbm_fusion' is unreadable: not JSON"):
         SgbmFusion.from_metadata({METADATA_KEY: '{'}, source='w')

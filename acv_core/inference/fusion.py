@@ -28,7 +28,15 @@ The features:
 * the distance between the two disparities, and each (/32, /64 px);
 * the left image's texture: the mean absolute horizontal grey step over 9x9 pixels;
 * for each disparity, where it lands in the right image: ``(x - d) / 32``, clipped to
-  [-1, 1] (negative: outside it, where no match exists).
+  [-1, 1] (negative: outside it, where no match exists);
+* for each disparity, its roughness: how far it lies from the median of its 5x5
+  neighbourhood (px, at most 4), where SGBM's noisy sub-pixel estimates and the network's
+  smeared edges show;
+* how many of the 7x7 pixels around SGBM matched (isolated matches are the doubtful ones).
+
+A fusion lists the features it was fitted on (:attr:`SgbmFusion.features`): those fitted
+before the roughness and density existed list the first 13 of :data:`FEATURE_NAMES` and run as
+they were fitted.
 
 Both regressions are fitted by ``acv-stereo train-fusion`` (:mod:`acv_core.training.fusion`) on
 synthetic scenes and dataset pairs with ground truth, and stored in the weights' metadata
@@ -40,7 +48,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -67,7 +75,8 @@ METADATA_KEY = 'sgbm_fusion'
 FEATURE_NAMES: tuple[str, ...] = (
     'confidence', 'network_correlation', 'network_cost', 'sgbm_correlation', 'sgbm_cost',
     'gap', 'network_disparity', 'sgbm_disparity', 'texture', 'correlation_gain', 'cost_gain',
-    'network_in_frame', 'sgbm_in_frame')
+    'network_in_frame', 'sgbm_in_frame', 'sgbm_roughness', 'network_roughness',
+    'sgbm_density')
 #: Where SGBM's value is this far (px) from the network's or more, the far choice keeps one
 #: of the two; closer, the near blend mixes them (both are right or wrong together at the
 #: 3-px tolerance robots care about, and the blend is about sub-pixel accuracy).
@@ -76,6 +85,9 @@ _GAP_SCALE_PX = 32.0
 _DISPARITY_SCALE_PX = 64.0
 _TEXTURE_WINDOW_PX = 9
 _TEXTURE_SCALE = 10.0
+_ROUGHNESS_WINDOW_PX = 5
+_ROUGHNESS_CAP_PX = 4.0
+_DENSITY_WINDOW_PX = 7
 #: The largest error difference (px) a training pixel weighs in :func:`fit_fusion`.
 _WEIGHT_CAP_PX = 32.0
 
@@ -90,19 +102,26 @@ def _unit_float(image: npt.NDArray[np.uint8]) -> torch.Tensor:
 
 
 def fusion_features(left: npt.NDArray[Any], right: npt.NDArray[Any], disparity: FloatImage,
-                    confidence: FloatImage, sgbm: FloatImage) -> FloatImage:
-    """The H x W x len(:data:`FEATURE_NAMES`) inputs of the choice for one pair: the images
-    (uint8, grey or colour, either channel order: :func:`acv_core.inference.sgbm.as_uint8`) and the
-    network's disparity and confidence and SGBM's (filled) disparity at their resolution."""
+                    confidence: FloatImage, sgbm: FloatImage, *,
+                    matched: npt.NDArray[np.bool_] | None = None,
+                    names: tuple[str, ...] = FEATURE_NAMES) -> FloatImage:
+    """The H x W x len(``names``) inputs of the choice for one pair, in the order of ``names``
+    (a selection of :data:`FEATURE_NAMES`): the images (uint8, grey or colour, either channel
+    order: :func:`acv_core.inference.sgbm.as_uint8`) and the network's disparity and
+    confidence and SGBM's (filled) disparity at their resolution, with where SGBM matched
+    (None: everywhere)."""
     from acv_core.nets.refinement import warp_to_left, window_correlation
 
+    unknown = sorted(set(names) - set(FEATURE_NAMES))
+    if unknown:
+        raise ValueError(f'unknown fusion features: {", ".join(unknown)}')
     network = np.asarray(disparity, dtype=np.float32)
-    matched = np.asarray(sgbm, dtype=np.float32)
+    matched_values = np.asarray(sgbm, dtype=np.float32)
     with torch.inference_mode():
         left_t, right_t = _unit_float(left), _unit_float(right)
         grey = left_t.mean(1, keepdim=True)
         measures = []
-        for values in (network, matched):
+        for values in (network, matched_values):
             warped = warp_to_left(right_t, torch.from_numpy(values)[None])
             correlation = window_correlation(grey, warped.mean(1, keepdim=True))[0, 0]
             cost = F.avg_pool2d((left_t - warped).abs().mean(1, keepdim=True), 3, stride=1,
@@ -118,12 +137,30 @@ def fusion_features(left: npt.NDArray[Any], right: npt.NDArray[Any], disparity: 
         clipped: FloatImage = np.clip((columns - values) / _GAP_SCALE_PX, -1.0, 1.0)
         return clipped.astype(np.float32)
 
-    return np.stack([
-        np.asarray(confidence, dtype=np.float32), net_corr, net_cost, sgbm_corr, sgbm_cost,
-        np.abs(network - matched) / _GAP_SCALE_PX, network / _DISPARITY_SCALE_PX,
-        matched / _DISPARITY_SCALE_PX, texture, sgbm_corr - net_corr, net_cost - sgbm_cost,
-        in_frame(network), in_frame(matched),
-    ], axis=-1).astype(np.float32)
+    def roughness(values: FloatImage) -> FloatImage:
+        median = cv2.medianBlur(np.ascontiguousarray(values), _ROUGHNESS_WINDOW_PX)
+        rough: FloatImage = np.minimum(np.abs(values - median), _ROUGHNESS_CAP_PX)
+        return rough
+
+    where_matched = (np.ones(network.shape, np.float32) if matched is None
+                     else np.asarray(matched, dtype=np.float32))
+    columns_of: dict[str, Callable[[], npt.NDArray[Any]]] = {
+        'confidence': lambda: np.asarray(confidence, dtype=np.float32),
+        'network_correlation': lambda: net_corr, 'network_cost': lambda: net_cost,
+        'sgbm_correlation': lambda: sgbm_corr, 'sgbm_cost': lambda: sgbm_cost,
+        'gap': lambda: np.abs(network - matched_values) / _GAP_SCALE_PX,
+        'network_disparity': lambda: network / _DISPARITY_SCALE_PX,
+        'sgbm_disparity': lambda: matched_values / _DISPARITY_SCALE_PX,
+        'texture': lambda: texture,
+        'correlation_gain': lambda: sgbm_corr - net_corr,
+        'cost_gain': lambda: net_cost - sgbm_cost,
+        'network_in_frame': lambda: in_frame(network),
+        'sgbm_in_frame': lambda: in_frame(matched_values),
+        'sgbm_roughness': lambda: roughness(matched_values),
+        'network_roughness': lambda: roughness(network),
+        'sgbm_density': lambda: cv2.blur(where_matched, (_DENSITY_WINDOW_PX,) * 2),
+    }
+    return np.stack([columns_of[name]() for name in names], axis=-1).astype(np.float32)
 
 
 def _numbers(value: Any, count: int, name: str) -> tuple[float, ...]:
@@ -146,9 +183,8 @@ def _regression_json(weight: tuple[float, ...], bias: float, mean: tuple[float, 
     return {'weight': list(weight), 'bias': bias, 'mean': list(mean), 'scale': list(scale)}
 
 
-def _regression_of(data: Mapping[str, Any], where: str
+def _regression_of(data: Mapping[str, Any], where: str, count: int
                    ) -> tuple[tuple[float, ...], float, tuple[float, ...], tuple[float, ...]]:
-    count = len(FEATURE_NAMES)
     scale = _numbers(data.get('scale'), count, f'{where}scale')
     if min(scale) <= 0:
         raise ValueError(f'{where}scale must be positive')
@@ -159,8 +195,9 @@ def _regression_of(data: Mapping[str, Any], where: str
 
 @dataclass(frozen=True)
 class LogisticChoice:
-    """A logistic regression over :data:`FEATURE_NAMES`: the probability that SGBM's
-    disparity is the closer one is ``sigmoid(((features - mean) / scale) . weight + bias)``."""
+    """A logistic regression over the features of its :class:`SgbmFusion`: the probability
+    that SGBM's disparity is the closer one is
+    ``sigmoid(((features - mean) / scale) . weight + bias)``."""
 
     weight: tuple[float, ...]
     bias: float
@@ -168,7 +205,7 @@ class LogisticChoice:
     scale: tuple[float, ...]
 
     def probability(self, features: FloatImage) -> FloatImage:
-        """Per pixel (features N x len(FEATURE_NAMES)), the probability that SGBM's
+        """Per pixel (features N x the fusion's features), the probability that SGBM's
         disparity is the closer one."""
         return _logistic(features, self.weight, self.bias, self.mean, self.scale)
 
@@ -186,9 +223,24 @@ class SgbmFusion:
     scale: tuple[float, ...]
     min_gap_px: float = MIN_GAP_PX
     near: LogisticChoice | None = None
+    #: The measures it was fitted on, in the order of its weights (a selection of
+    #: :data:`FEATURE_NAMES`; fusions fitted before the roughness and density: the first 13).
+    features: tuple[str, ...] = FEATURE_NAMES
+
+    def __post_init__(self) -> None:
+        unknown = [name for name in self.features if name not in FEATURE_NAMES]
+        if unknown or not self.features or len(set(self.features)) != len(self.features):
+            raise ValueError('features must be distinct names of FEATURE_NAMES, got '
+                             f'{", ".join(self.features) or "none"}')
+        count = len(self.features)
+        regressions = [(self.weight, self.mean, self.scale)]
+        if self.near is not None:
+            regressions.append((self.near.weight, self.near.mean, self.near.scale))
+        if any(len(part) != count for regression in regressions for part in regression):
+            raise ValueError(f'each regression needs {count} weights, means and scales')
 
     def to_json(self) -> str:
-        data: dict[str, Any] = {'features': list(FEATURE_NAMES),
+        data: dict[str, Any] = {'features': list(self.features),
                                 **_regression_json(self.weight, self.bias, self.mean, self.scale),
                                 'min_gap_px': self.min_gap_px}
         if self.near is not None:
@@ -205,9 +257,15 @@ class SgbmFusion:
             raise ValueError(f'not JSON ({exc.msg})') from None
         if not isinstance(data, dict):
             raise ValueError('not a JSON object')
-        if data.get('features') != list(FEATURE_NAMES):
-            raise ValueError(f'its features are not {", ".join(FEATURE_NAMES)}')
-        weight, bias, mean, scale = _regression_of(data, '')
+        features = data.get('features')
+        if (not isinstance(features, list) or not features
+                or not all(isinstance(name, str) for name in features)):
+            raise ValueError('features must be a non-empty list of names')
+        unknown = [name for name in features if name not in FEATURE_NAMES]
+        if unknown or len(set(features)) != len(features):
+            raise ValueError(f'unknown or repeated features: {", ".join(unknown or features)}')
+        count = len(features)
+        weight, bias, mean, scale = _regression_of(data, '', count)
         gap = _numbers([data.get('min_gap_px')], 1, 'min_gap_px')[0]
         if gap < 0:
             raise ValueError('min_gap_px must be >= 0')
@@ -215,8 +273,8 @@ class SgbmFusion:
         if 'near' in data:
             if not isinstance(data['near'], dict):
                 raise ValueError('near must be a JSON object')
-            near = LogisticChoice(*_regression_of(data['near'], 'near.'))
-        return cls(weight, bias, mean, scale, gap, near)
+            near = LogisticChoice(*_regression_of(data['near'], 'near.', count))
+        return cls(weight, bias, mean, scale, gap, near, tuple(features))
 
     @classmethod
     def from_metadata(cls, extra: Mapping[str, str], *, source: str) -> SgbmFusion | None:
@@ -249,7 +307,7 @@ class SgbmFusion:
         ys, xs = np.nonzero(candidates)
         # over the whole image, as the fit saw them: on a 370x1226 frame that took 66 ms, and
         # evaluating the windows at 1 % of the pixels only (from integral images) 69 ms
-        features = sgbm.features(disparity, confidence)[ys, xs]
+        features = sgbm.features(disparity, confidence, self.features)[ys, xs]
         far = sgbm.considered[ys, xs]
         fused = np.array(disparity, dtype=np.float32, copy=True)
         fused_confidence = np.array(confidence, dtype=np.float32, copy=True)
@@ -289,5 +347,7 @@ class _Sgbm:
         return cls(left, right, sgbm, matched,
                    matched & (np.abs(disparity - sgbm) >= min_gap_px))
 
-    def features(self, disparity: FloatImage, confidence: FloatImage) -> FloatImage:
-        return fusion_features(self.left, self.right, disparity, confidence, self.disparity)
+    def features(self, disparity: FloatImage, confidence: FloatImage,
+                 names: tuple[str, ...] = FEATURE_NAMES) -> FloatImage:
+        return fusion_features(self.left, self.right, disparity, confidence, self.disparity,
+                               matched=self.matched, names=names)

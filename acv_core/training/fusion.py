@@ -123,7 +123,8 @@ def fit_fusion(samples: Sequence[FusionSample], *, iterations: int = 200) -> Sgb
     choice = _fit_logistic(*far, iterations)
     near = _joined(samples, near=True)
     blend = _fit_logistic(*near, iterations) if len(near[0]) >= minimum else None
-    return SgbmFusion(choice.weight, choice.bias, choice.mean, choice.scale, MIN_GAP_PX, blend)
+    return SgbmFusion(choice.weight, choice.bias, choice.mean, choice.scale, MIN_GAP_PX, blend,
+                      FEATURE_NAMES)
 
 
 #: Added to ``--seed`` for the photograph-like scenes.
