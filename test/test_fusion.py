@@ -390,12 +390,12 @@ def test_train_fusion_writes_the_same_tensors_with_the_fitted_choice(
                          '--max-disparity', '32', '--threads', '2', '--quiet'])
         assert code == 0
     printed = capsys.readouterr().out
-    assert f'wrote {outs[0]} (v7+sgbm-blend): fusion fitted on ' in printed
+    assert f'wrote {outs[0]} (v7+sgbm-blend16): fusion fitted on ' in printed
     assert re.search(r'fitted on (\d+) pixels \((\d+) near\) of 3 scenes$', printed.rstrip())
     written, written_meta = load_weights(outs[0], variant='acvnet_fast')
     again_meta = load_weights(outs[1], variant='acvnet_fast')[1]
     assert again_meta == written_meta  # deterministic (the header's key order is not)
-    assert written_meta is not None and written_meta.version == 'v7+sgbm-blend'
+    assert written_meta is not None and written_meta.version == 'v7+sgbm-blend16'
     assert set(written) == set(state)
     assert all(torch.equal(written[k], state[k]) for k in state)
     fusion = SgbmFusion.from_metadata(written_meta.extra, source='written')
@@ -411,7 +411,7 @@ def test_train_fusion_writes_the_same_tensors_with_the_fitted_choice(
                      '--scenes', '2', '--photographic-scenes', '1', '--size', '64x128',
                      '--max-disparity', '32', '--threads', '2', '--quiet'])
     assert code == 0
-    assert load_weights(outs[1], variant='acvnet_fast')[1].version == 'v7+sgbm-blend'
+    assert load_weights(outs[1], variant='acvnet_fast')[1].version == 'v7+sgbm-blend16'
 
 
 def test_train_fusion_refuses_bad_input(tmp_path: Path,

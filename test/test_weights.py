@@ -465,6 +465,7 @@ def test_load_model_takes_max_disparity_from_metadata(tmp_path: Path) -> None:
 
 
 @pytest.mark.parametrize(('version', 'base', 'steps'), [
+    ('kitti2012-step8220+fullres30000+sgbm-blend16', 'kitti2012-step8220', 30000),
     ('kitti2012-step8220+fullres30000+sgbm-blend', 'kitti2012-step8220', 30000),
     ('synthetic-step8130+fullres700+sgbm-fusion', 'synthetic-step8130', 700),
     ('synthetic-step8130+fullres700', 'synthetic-step8130', 700),
@@ -478,7 +479,7 @@ def test_version_names_read_back(version: str, base: str, steps: int | None) -> 
     if steps is not None:
         assert with_refinement_steps(base, steps) == without_fusion_suffix(version)
     # a refitted fusion replaces the suffix of the one before, never stacks on it
-    for near_blend, suffix in ((True, '+sgbm-blend'), (False, '+sgbm-fusion')):
+    for near_blend, suffix in ((True, '+sgbm-blend16'), (False, '+sgbm-fusion')):
         refitted = with_fusion_suffix(version, near_blend=near_blend)
         assert refitted == without_fusion_suffix(version) + suffix
         assert with_fusion_suffix(refitted, near_blend=near_blend) == refitted

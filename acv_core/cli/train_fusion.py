@@ -7,7 +7,7 @@ scene here is one of them), and ``--data`` adds dataset pairs with ground truth 
 dense); SGBM runs on each; :func:`acv_core.training.fusion.fit_fusion` fits the far choice and
 the near blend on the pixels where SGBM matched; the weights are written again to ``--out``
 with the fitted fusion in their metadata (:data:`acv_core.inference.fusion.METADATA_KEY`), the
-version suffixed ``+sgbm-blend`` (``+sgbm-fusion`` where too few near pixels left the fusion
+version suffixed ``+sgbm-blend16`` (``+sgbm-fusion`` where too few near pixels left the fusion
 without its near blend), and the fit's recipe and pixel counts
 (``sgbm_fusion_recipe``, with the ``--precision`` the network ran at: fp32 unless asked,
 whatever the machine's default). The tensors are the input's, unchanged. Deterministic: the same

@@ -37,6 +37,7 @@ from torch import Tensor, nn
 from acv_core.errors import InputError, WeightsError
 
 __all__ = [
+    'BLEND_13_VERSION_SUFFIX',
     'BLEND_VERSION_SUFFIX',
     'CHECKPOINT_SUFFIXES',
     'DISPARITY_RANGES_KEY',
@@ -91,13 +92,20 @@ DISPARITY_RANGES_KEY = 'disparity_ranges'
 REFINEMENT_VERSION_MARK = '+fullres'
 #: What ``acv-stereo train-fusion`` appends: a fusion with the far choice alone ...
 FUSION_VERSION_SUFFIX = '+sgbm-fusion'
-#: ... and one with the near blend (:attr:`acv_core.inference.fusion.SgbmFusion.near`).
-BLEND_VERSION_SUFFIX = '+sgbm-blend'
+#: ... and one with the near blend (:attr:`acv_core.inference.fusion.SgbmFusion.near`) over
+#: all 16 measures of :data:`acv_core.inference.fusion.FEATURE_NAMES`.
+BLEND_VERSION_SUFFIX = '+sgbm-blend16'
+#: A near blend fitted before the roughness and density measures (over the first 13).
+BLEND_13_VERSION_SUFFIX = '+sgbm-blend'
+_FUSION_SUFFIXES = (BLEND_VERSION_SUFFIX, BLEND_13_VERSION_SUFFIX, FUSION_VERSION_SUFFIX)
 
 
 def without_fusion_suffix(version: str) -> str:
     """``version`` without the suffix a fitted fusion added to it."""
-    return version.removesuffix(FUSION_VERSION_SUFFIX).removesuffix(BLEND_VERSION_SUFFIX)
+    for suffix in _FUSION_SUFFIXES:
+        if version.endswith(suffix):
+            return version.removesuffix(suffix)
+    return version
 
 
 def with_fusion_suffix(version: str, *, near_blend: bool) -> str:
