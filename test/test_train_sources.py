@@ -306,7 +306,7 @@ def test_attach_full_refinement_copies_the_refinement_and_fusion(tmp_path: Path)
     assert donor_meta is not None
     version = attach_full_refinement(plain, shipped)
     assert version == 'kitti2012-step8200+' + donor_meta.version.partition('+')[2]
-    assert version.endswith('+sgbm-blend') and '+fullres' in version
+    assert version.endswith('+sgbm-blend16') and '+fullres' in version
     state, meta = load_weights(plain, variant='acvnet_fast')
     assert meta is not None and meta.version == version
     assert meta.extra['full_refinement_from'] == donor_meta.version
