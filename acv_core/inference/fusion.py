@@ -116,12 +116,12 @@ def fusion_features(left: npt.NDArray[Any], right: npt.NDArray[Any], disparity: 
     if unknown:
         raise ValueError(f'unknown fusion features: {", ".join(unknown)}')
     network = np.asarray(disparity, dtype=np.float32)
-    matched_values = np.asarray(sgbm, dtype=np.float32)
+    sgbm_values = np.asarray(sgbm, dtype=np.float32)
     with torch.inference_mode():
         left_t, right_t = _unit_float(left), _unit_float(right)
         grey = left_t.mean(1, keepdim=True)
         measures = []
-        for values in (network, matched_values):
+        for values in (network, sgbm_values):
             warped = warp_to_left(right_t, torch.from_numpy(values)[None])
             correlation = window_correlation(grey, warped.mean(1, keepdim=True))[0, 0]
             cost = F.avg_pool2d((left_t - warped).abs().mean(1, keepdim=True), 3, stride=1,
@@ -148,15 +148,15 @@ def fusion_features(left: npt.NDArray[Any], right: npt.NDArray[Any], disparity: 
         'confidence': lambda: np.asarray(confidence, dtype=np.float32),
         'network_correlation': lambda: net_corr, 'network_cost': lambda: net_cost,
         'sgbm_correlation': lambda: sgbm_corr, 'sgbm_cost': lambda: sgbm_cost,
-        'gap': lambda: np.abs(network - matched_values) / _GAP_SCALE_PX,
+        'gap': lambda: np.abs(network - sgbm_values) / _GAP_SCALE_PX,
         'network_disparity': lambda: network / _DISPARITY_SCALE_PX,
-        'sgbm_disparity': lambda: matched_values / _DISPARITY_SCALE_PX,
+        'sgbm_disparity': lambda: sgbm_values / _DISPARITY_SCALE_PX,
         'texture': lambda: texture,
         'correlation_gain': lambda: sgbm_corr - net_corr,
         'cost_gain': lambda: net_cost - sgbm_cost,
         'network_in_frame': lambda: in_frame(network),
-        'sgbm_in_frame': lambda: in_frame(matched_values),
-        'sgbm_roughness': lambda: roughness(matched_values),
+        'sgbm_in_frame': lambda: in_frame(sgbm_values),
+        'sgbm_roughness': lambda: roughness(sgbm_values),
         'network_roughness': lambda: roughness(network),
         'sgbm_density': lambda: cv2.blur(where_matched, (_DENSITY_WINDOW_PX,) * 2),
     }
