@@ -365,6 +365,29 @@ def test_info_counts_every_refinement_step(
     assert f'  training         {shown}\n' in capsys.readouterr().out
 
 
+@pytest.mark.parametrize(('fusion', 'shown'), [
+    (None, 'far choice and near blend over 16 measures fitted on 2 synthetic scenes'),
+    ('{', 'far choice and near blend (unreadable: these weights do not load) fitted on 2'),
+])
+def test_info_names_the_fusions_measures(
+    fusion: str | None, shown: str, *, tmp_path: Path, capsys: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    from acv_core.inference.fusion import FEATURE_NAMES, LogisticChoice, SgbmFusion
+
+    count = len(FEATURE_NAMES)
+    fitted = SgbmFusion((0.0,) * count, 0.0, (0.0,) * count, (1.0,) * count,
+                        near=LogisticChoice((0.0,) * count, 0.0, (0.0,) * count, (1.0,) * count))
+    extra = {'sgbm_fusion': fitted.to_json() if fusion is None else fusion,
+             'sgbm_fusion_recipe': json.dumps({'scenes': 1, 'photographic_scenes': 1,
+                                               'near_blend': True})}
+    save_weights(tmp_path / 'acvnet_fast.safetensors', build_model('acvnet_fast'),
+                 WeightsMetadata('acvnet_fast', 192, 'synthetic', 'v1', extra=extra))
+    monkeypatch.setattr(weights_mod, 'PRETRAINED_DIR', tmp_path)
+    assert main(['info']) == 0
+    assert f'  SGBM fusion      {shown}' in capsys.readouterr().out
+
+
 def test_info_counts_a_shipped_refinement(capsys: pytest.CaptureFixture[str]) -> None:
     from acv_core.nets.builder import count_parameters
     from acv_core.nets.refinement import FullResolutionRefinement
@@ -376,8 +399,8 @@ def test_info_counts_a_shipped_refinement(capsys: pytest.CaptureFixture[str]) ->
     assert main(['info']) == 0
     out = capsys.readouterr().out
     assert '4,632,176 + 48,250 in the full-resolution refinement' in out
-    assert ('  SGBM fusion      far choice and near blend fitted on 48 synthetic scenes and '
-            'kitti2012-train (43 pairs);') in out
+    assert ('  SGBM fusion      far choice and near blend over 16 measures fitted on 48 '
+            'synthetic scenes and kitti2012-train (43 pairs);') in out
     # the refinement's own validation, on the whole held-out frames, before the synthetic
     assert ('validation       kitti2012-val: EPE 1.06 px, D1 4.93 %, bad-3 5.18 %\n'
             '                   (before the refinement: EPE 1.56 px, D1 8.10 %, bad-3 8.51 %)\n'

@@ -7,6 +7,7 @@ import json
 from typing import Any
 
 from acv_core import __version__
+from acv_core.inference.fusion import SgbmFusion
 from acv_core.inference.weights import (
     WeightsMetadata,
     default_weights_path,
@@ -169,6 +170,11 @@ def summary_lines(variant: str, entry: dict[str, Any]) -> list[str]:
         if fitted.get('data'):
             fitted_on += (' and ' if scenes else ' on ') + ', '.join(map(str, fitted['data']))
         parts = 'far choice and near blend' if fitted.get('near_blend') else 'far choice'
+        try:
+            measures = len(SgbmFusion.from_json(extra['sgbm_fusion']).features)
+            parts += f' over {measures} measures'
+        except ValueError:
+            parts += ' (unreadable: these weights do not load)'
         lines.append(row('SGBM fusion', f'{parts} fitted{fitted_on}; off with '
                                         '--no-sgbm-fusion or sgbm_fusion:=false'))
     return lines
