@@ -256,6 +256,40 @@ def test_fused_residual_blocks_give_the_refinement_s_output(channels_last: bool)
     assert float((expected - disparity).abs().mean()) > 0.05  # the trunk moved the output
 
 
+def test_channels_last_refinement_builds_its_stem_input_channels_last(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """After :func:`to_channels_last` the refinement writes its stem's input straight into
+    channels-last memory, outside training and export only, with the same output bit for bit."""
+    torch.manual_seed(12)
+    module = randomise_batch_norm(
+        refinement.FullResolutionRefinement(wide_correlations=True), seed=4).eval()
+    with torch.no_grad():
+        for head in (module.select, module.residual):
+            nn.init.normal_(head.weight, 0.0, 0.05)
+    assert module.channels_last_input is False
+    assert to_channels_last(module) > 0 and module.channels_last_input is True
+    height, width = 32, 96
+    inputs = (torch.randn(1, 3, height, width), torch.randn(1, 3, height, width),
+              torch.rand(1, height, width) * 20 + 2, torch.rand(1, height, width))
+    seen: list[Tensor] = []
+    stem = module.stem[0]
+    stem.register_forward_pre_hook(lambda _m, args: seen.append(args[0]))
+    with torch.inference_mode():
+        got = module(*inputs)
+        module.channels_last_input = False
+        expected = module(*inputs)
+    assert seen[0].is_contiguous(memory_format=torch.channels_last)
+    assert not seen[0].is_contiguous() and seen[1].is_contiguous()
+    assert torch.equal(seen[0], seen[1]) and torch.equal(got, expected)
+    module.channels_last_input = True
+    module(*inputs)  # with gradients (training): the plain concatenation
+    assert seen[2].is_contiguous()
+    monkeypatch.setattr(refinement, 'exporting', lambda: True)
+    with torch.inference_mode():
+        module(*inputs)  # an export traces the plain concatenation too
+    assert seen[3].is_contiguous()
+
+
 def test_onednn_is_available_in_this_build() -> None:
     assert onednn_available()
 

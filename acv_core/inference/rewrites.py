@@ -44,7 +44,7 @@ from torch import Tensor, nn
 
 from acv_core.errors import InputError
 from acv_core.nets.layers import WindowAttention3d
-from acv_core.nets.refinement import ResidualBlock
+from acv_core.nets.refinement import FullResolutionRefinement, ResidualBlock
 
 __all__ = [
     'ContiguousOutputs',
@@ -422,10 +422,13 @@ def to_channels_last(module: nn.Module) -> int:
     """Store 4D / 5D convolution weights as channels_last / channels_last_3d, in place.
 
     oneDNN then produces channels-last activations, which the following convolutions take
-    without a reorder.
+    without a reorder; the full-resolution refinement builds its stem's input channels-last
+    too (:attr:`~acv_core.nets.refinement.FullResolutionRefinement.channels_last_input`).
     """
     count = 0
     for sub in module.modules():
+        if isinstance(sub, FullResolutionRefinement):
+            sub.channels_last_input = True
         weight = getattr(sub, 'weight', None)
         if not isinstance(sub, (_FrozenConv, *_CONVS)) or weight is None:
             continue

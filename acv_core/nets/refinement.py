@@ -268,6 +268,10 @@ class FullResolutionRefinement(nn.Module):
         #: Whether the window correlations at :data:`WIDE_SHIFTS_PX` are inputs too (the
         #: stem's last columns).
         self.wide_correlations = wide_correlations
+        #: Assemble the stem's input in channels-last memory outside training and export
+        #: (set by :func:`acv_core.inference.rewrites.to_channels_last`, whose channels-last
+        #: stem would otherwise reorder the whole 114-channel input first).
+        self.channels_last_input = False
         inputs = (_FIRST_LAYOUT_INPUTS + 2 * len(PROPAGATION_OFFSETS_PX) + _CORRELATIONS
                   + (len(WIDE_SHIFTS_PX) if wide_correlations else 0))
         self.stem = nn.Sequential(
@@ -317,16 +321,31 @@ class FullResolutionRefinement(nn.Module):
         # as window sums: on a CPU several times faster than the pooling kernel)
         cost = _window_sum(torch.cat(costs, dim=1), _COST_WINDOW_PX) / _window_counts(
             left, _COST_WINDOW_PX)
-        correlation = torch.cat(correlations, dim=1)
-        x = torch.cat((left, warped, left - warped,
-                       disparity.unsqueeze(1) / DISPARITY_SCALE_PX,
-                       confidence.float().unsqueeze(1), cost,
-                       (candidates - disparity.unsqueeze(1)) / DISPARITY_SCALE_PX,
-                       correlation), dim=1)
+        parts = [left, warped, left - warped, disparity.unsqueeze(1) / DISPARITY_SCALE_PX,
+                 confidence.float().unsqueeze(1), cost,
+                 (candidates - disparity.unsqueeze(1)) / DISPARITY_SCALE_PX, *correlations]
+        if self.channels_last_input and not exporting() and not torch.is_grad_enabled():
+            x = _channels_last_cat(parts)
+        else:
+            x = torch.cat(parts, dim=1)
         features = self.blocks(self.stem(x))
         weights = torch.softmax(self.select(features).float(), dim=1)
         residual = self.residual(features).squeeze(1).float()
         return F.relu((weights * candidates).sum(1) + residual * RESIDUAL_SCALE_PX)
+
+
+def _channels_last_cat(parts: list[Tensor]) -> Tensor:
+    """``torch.cat(parts, dim=1)`` written straight into channels-last memory: one pass over
+    the inputs instead of a concatenation and a reorder."""
+    first = parts[0]
+    batch, _channels, height, width = first.shape
+    out = torch.empty((batch, sum(int(p.shape[1]) for p in parts), height, width),
+                      dtype=first.dtype, device=first.device, memory_format=torch.channels_last)
+    start = 0
+    for part in parts:
+        out[:, start:start + part.shape[1]].copy_(part)
+        start += int(part.shape[1])
+    return out
 
 
 def _init_heads(residual: nn.Conv2d, select: nn.Conv2d) -> None:
