@@ -290,6 +290,33 @@ def test_channels_last_refinement_builds_its_stem_input_channels_last(
     assert seen[3].is_contiguous()
 
 
+def test_sparse_volume_is_built_channels_last_for_the_rewritten_network(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """The rewritten ACVNet-Fast builds its sparse ACV in channels-last-3d memory (what its
+    aggregation's convolutions read), outside training and export, with the same values."""
+    from acv_core.nets import volumes
+
+    model = build_model('acvnet_fast').eval()
+    assert model.channels_last_volume is False
+    assert optimize_for_inference(model).channels_last_volume is True
+    assert model.channels_last_volume is False  # the copy, not the original
+    generator = torch.Generator().manual_seed(5)
+    left, right = (torch.randn(1, 8, 6, 20, generator=generator) for _ in range(2))
+    hypotheses = torch.rand(1, 6, 6, 20, generator=generator) * 8
+    weights = torch.softmax(torch.randn(1, 6, 6, 20, generator=generator), dim=1)
+    with torch.inference_mode():
+        built = volumes.sparse_concat_volume(left, right, hypotheses, weights, channels_last=True)
+        plain = volumes.sparse_concat_volume(left, right, hypotheses, weights)
+    assert built.is_contiguous(memory_format=torch.channels_last_3d) and plain.is_contiguous()
+    assert built.shape == (1, 16, 6, 6, 20) and torch.equal(built, plain)
+    trained = volumes.sparse_concat_volume(left, right, hypotheses, weights, channels_last=True)
+    assert trained.is_contiguous()  # with gradients: the concatenation
+    monkeypatch.setattr(volumes, 'exporting', lambda: True)
+    with torch.inference_mode():
+        assert volumes.sparse_concat_volume(left, right, hypotheses, weights,
+                                            channels_last=True).is_contiguous()
+
+
 def test_onednn_is_available_in_this_build() -> None:
     assert onednn_available()
 

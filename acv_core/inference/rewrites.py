@@ -43,6 +43,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from acv_core.errors import InputError
+from acv_core.nets.acvnet_fast import ACVNetFast
 from acv_core.nets.layers import WindowAttention3d
 from acv_core.nets.refinement import FullResolutionRefinement, ResidualBlock
 
@@ -429,6 +430,8 @@ def to_channels_last(module: nn.Module) -> int:
     for sub in module.modules():
         if isinstance(sub, FullResolutionRefinement):
             sub.channels_last_input = True
+        if isinstance(sub, ACVNetFast):
+            sub.channels_last_volume = True
         weight = getattr(sub, 'weight', None)
         if not isinstance(sub, (_FrozenConv, *_CONVS)) or weight is None:
             continue

@@ -234,6 +234,10 @@ class ACVNetFast(StereoNetwork):
         #: Half-width (half-resolution bins) of :func:`peak_disparity`'s window for the
         #: hypotheses' centre; None: the soft-argmin over the whole range.
         self.peak_radius = peak_radius
+        #: Build the sparse ACV in channels-last-3d memory outside training and export (set by
+        #: :func:`acv_core.inference.rewrites.to_channels_last`, whose channels-last
+        #: aggregation would otherwise reorder the whole volume first).
+        self.channels_last_volume = False
         width = aggregation_channels
 
         self.feature_extraction = FeatureTrunk(layer_blocks=layer_blocks, layer3_stride=2)
@@ -309,7 +313,8 @@ class ACVNetFast(StereoNetwork):
             sparse_attention = torch.softmax(
                 sample_along_disparity(attention_logits, hypotheses), dim=1
             )
-            volume = sparse_concat_volume(concat_left, concat_right, hypotheses, sparse_attention)
+            volume = sparse_concat_volume(concat_left, concat_right, hypotheses, sparse_attention,
+                                          channels_last=self.channels_last_volume)
         with record_function('aggregation'):
             cost = self.dres1(self.dres0(volume))
             logits = self.classif(cost).squeeze(1).float()  # (B, 6, H/2, W/2)

@@ -251,7 +251,8 @@ def sample_along_disparity(volume: Tensor, positions: Tensor) -> Tensor:
 
 
 def sparse_concat_volume(
-    left: Tensor, right: Tensor, hypotheses: Tensor, weights: Tensor
+    left: Tensor, right: Tensor, hypotheses: Tensor, weights: Tensor, *,
+    channels_last: bool = False,
 ) -> Tensor:
     """Sparse attention concatenation volume of ACVNet-Fast.
 
@@ -264,6 +265,8 @@ def sparse_concat_volume(
         left, right: (B, C, H, W) unary features.
         hypotheses: (B, K, H, W) disparities in pixels of this resolution.
         weights: (B, K, H, W) attention weights.
+        channels_last: outside training and export, write the volume straight into
+            channels-last-3d memory (the same values), for channels-last convolutions.
     Returns:
         (B, 2C, K, H, W).
     """
@@ -281,4 +284,10 @@ def sparse_concat_volume(
     )  # (B*H, C, K, W)
     sampled = sampled.view(batch, height, channels, count, width).permute(0, 2, 3, 1, 4)
     attention = weights.float().unsqueeze(1)  # (B, 1, K, H, W)
+    if channels_last and not exporting() and not torch.is_grad_enabled():
+        volume = torch.empty((batch, 2 * channels, count, height, width), dtype=torch.float32,
+                             device=right.device, memory_format=torch.channels_last_3d)
+        torch.mul(left.float().unsqueeze(2), attention, out=volume[:, :channels])
+        torch.mul(sampled, attention, out=volume[:, channels:])
+        return volume
     return torch.cat((left.float().unsqueeze(2) * attention, sampled * attention), dim=1)
