@@ -423,8 +423,8 @@ def to_channels_last(module: nn.Module) -> int:
     """Store 4D / 5D convolution weights as channels_last / channels_last_3d, in place.
 
     oneDNN then produces channels-last activations, which the following convolutions take
-    without a reorder; the full-resolution refinement builds its stem's input channels-last
-    too (:attr:`~acv_core.nets.refinement.FullResolutionRefinement.channels_last_input`).
+    without a reorder; ACVNet-Fast builds its sparse ACV and the full-resolution refinement its
+    stem's input channels-last too (``channels_last_volume``, ``channels_last_input``).
     """
     count = 0
     for sub in module.modules():
