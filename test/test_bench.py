@@ -191,6 +191,14 @@ def test_cpu_peak(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     assert '2 cores' in assumption and '8 fp32 lanes' in assumption and '2000 MHz' in assumption
     monkeypatch.setattr(torch.backends.cpu, 'get_cpu_capability', lambda: 'AVX512')
     assert bench.cpu_peak_gflops(1)[0] == pytest.approx(2 * 16 * 2 * 2.0)
+    # Zen 4 (AMD family 25) runs AVX-512 on 256-bit units: AVX2's lanes
+    cpuinfo.write_text('processor\t: 0\nvendor_id\t: AuthenticAMD\ncpu family\t: 25\n'
+                       'cpu MHz\t\t: 2000.000\n')
+    peak, assumption = bench.cpu_peak_gflops(1)
+    assert peak == pytest.approx(2 * 8 * 2 * 2.0) and 'Zen 4' in assumption
+    cpuinfo.write_text('processor\t: 0\nvendor_id\t: AuthenticAMD\ncpu family\t: 26\n'
+                       'cpu MHz\t\t: 2000.000\n')
+    assert bench.cpu_peak_gflops(1)[0] == pytest.approx(2 * 16 * 2 * 2.0)  # Zen 5: 512-bit
     cpuinfo.write_text('processor\t: 0\n')
     assert bench.cpu_peak_gflops(1)[0] is None
 

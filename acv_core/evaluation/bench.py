@@ -213,12 +213,28 @@ def cpu_peak_gflops(threads: int) -> tuple[float | None, str]:
     mhz = _cpu_mhz()
     if mhz is None:
         return None, 'no cpu MHz in /proc/cpuinfo: peak unknown'
+    datapath = ''
+    if lanes > _SIMD_FP32_LANES['AVX2'] and _is_zen4():
+        # Zen 4 runs AVX-512 on 256-bit units: an FMA unit does 8 fp32 lanes a cycle
+        lanes, datapath = _SIMD_FP32_LANES['AVX2'], ', Zen 4: 512-bit operations on 256-bit units'
     peak = threads * FMA_UNITS_PER_CORE * lanes * 2 * mhz / 1e3
     assumption = (
-        f'{threads} cores x {FMA_UNITS_PER_CORE} FMA units x {lanes} fp32 lanes ({capability})'
-        f' x 2 flops x {mhz:.0f} MHz (/proc/cpuinfo cpu MHz, no boost assumed)'
+        f'{threads} cores x {FMA_UNITS_PER_CORE} FMA units x {lanes} fp32 lanes ({capability}'
+        f'{datapath}) x 2 flops x {mhz:.0f} MHz (/proc/cpuinfo cpu MHz, no boost assumed)'
     )
     return peak, assumption
+
+
+def _is_zen4(cpuinfo: Path | None = None) -> bool:
+    """An AMD CPU of family 25 (Zen 3 and Zen 4; only Zen 4 has AVX-512)."""
+    try:
+        text = (cpuinfo or _CPUINFO).read_text(encoding='ascii', errors='replace')
+    except OSError:
+        return False
+    vendor = re.search(r'^vendor_id\s*:\s*(\S+)', text, re.MULTILINE)
+    family = re.search(r'^cpu family\s*:\s*(\d+)', text, re.MULTILINE)
+    return (vendor is not None and vendor.group(1) == 'AuthenticAMD'
+            and family is not None and int(family.group(1)) == 25)
 
 
 # --------------------------------------------------------------------------------------
