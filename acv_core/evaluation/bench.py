@@ -185,22 +185,26 @@ def count_flops(
     return int(counter.get_total_flops())
 
 
-def _cpu_mhz(cpuinfo: Path | None = None) -> float | None:
+def _cpuinfo_field(name: str) -> str | None:
+    """The first ``name : value`` of ``/proc/cpuinfo`` (:data:`_CPUINFO`), None without it."""
     try:
-        text = (cpuinfo or _CPUINFO).read_text(encoding='ascii', errors='replace')
+        text = _CPUINFO.read_text(encoding='ascii', errors='replace')
     except OSError:
         return None
-    found = re.search(r'^cpu MHz\s*:\s*([0-9.]+)', text, re.MULTILINE)
-    return float(found.group(1)) if found else None
+    found = re.search(rf'^{re.escape(name)}\s*:\s*(.+)$', text, re.MULTILINE)
+    return found.group(1).strip() if found else None
 
 
-def _cpu_name(cpuinfo: Path | None = None) -> str:
+def _cpu_mhz() -> float | None:
+    value = _cpuinfo_field('cpu MHz')
     try:
-        text = (cpuinfo or _CPUINFO).read_text(encoding='ascii', errors='replace')
-    except OSError:
-        return platform.processor() or platform.machine()
-    found = re.search(r'^model name\s*:\s*(.+)$', text, re.MULTILINE)
-    return found.group(1).strip() if found else platform.machine()
+        return None if value is None else float(value)
+    except ValueError:
+        return None
+
+
+def _cpu_name() -> str:
+    return _cpuinfo_field('model name') or platform.processor() or platform.machine()
 
 
 def cpu_peak_gflops(threads: int) -> tuple[float | None, str]:
@@ -225,16 +229,10 @@ def cpu_peak_gflops(threads: int) -> tuple[float | None, str]:
     return peak, assumption
 
 
-def _is_zen4(cpuinfo: Path | None = None) -> bool:
+def _is_zen4() -> bool:
     """An AMD CPU of family 25 (Zen 3 and Zen 4; only Zen 4 has AVX-512)."""
-    try:
-        text = (cpuinfo or _CPUINFO).read_text(encoding='ascii', errors='replace')
-    except OSError:
-        return False
-    vendor = re.search(r'^vendor_id\s*:\s*(\S+)', text, re.MULTILINE)
-    family = re.search(r'^cpu family\s*:\s*(\d+)', text, re.MULTILINE)
-    return (vendor is not None and vendor.group(1) == 'AuthenticAMD'
-            and family is not None and int(family.group(1)) == 25)
+    return (_cpuinfo_field('vendor_id') == 'AuthenticAMD'
+            and _cpuinfo_field('cpu family') == '25')
 
 
 # --------------------------------------------------------------------------------------
