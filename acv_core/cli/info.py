@@ -7,6 +7,7 @@ import json
 from typing import Any
 
 from acv_core import __version__
+from acv_core.inference.fusion import METADATA_KEY as FUSION_METADATA_KEY
 from acv_core.inference.fusion import SgbmFusion
 from acv_core.inference.weights import (
     WeightsMetadata,
@@ -163,7 +164,7 @@ def summary_lines(variant: str, entry: dict[str, Any]) -> list[str]:
                 lines.append(row('', f'(before the refinement: {before})'))
     elif (shown := _figures(extra) or _figures(extra, '_att')) is not None:
         lines.append(row('validation', f'synthetic validation: {shown}'))
-    if 'sgbm_fusion' in extra:
+    if FUSION_METADATA_KEY in extra:
         fitted = _json_field(extra, 'sgbm_fusion_recipe')
         scenes = int(fitted.get('scenes', 0)) + int(fitted.get('photographic_scenes', 0))
         fitted_on = f' on {scenes} synthetic scenes' if scenes else ''
@@ -171,7 +172,7 @@ def summary_lines(variant: str, entry: dict[str, Any]) -> list[str]:
             fitted_on += (' and ' if scenes else ' on ') + ', '.join(map(str, fitted['data']))
         parts = 'far choice and near blend' if fitted.get('near_blend') else 'far choice'
         try:
-            measures = len(SgbmFusion.from_json(extra['sgbm_fusion']).features)
+            measures = len(SgbmFusion.from_json(extra[FUSION_METADATA_KEY]).features)
             parts += f' over {measures} measures'
         except ValueError:
             parts += ' (unreadable: these weights do not load)'

@@ -48,7 +48,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -93,6 +93,19 @@ _WEIGHT_CAP_PX = 32.0
 
 
 
+def _unknown_features(names: Sequence[str]) -> list[str]:
+    """The names of ``names`` that are not in :data:`FEATURE_NAMES`."""
+    return [name for name in names if name not in FEATURE_NAMES]
+
+
+def _check_features(names: Sequence[str]) -> None:
+    """ValueError unless ``names`` are distinct names of :data:`FEATURE_NAMES`, at least one."""
+    unknown = _unknown_features(names)
+    if unknown or not names or len(set(names)) != len(names):
+        raise ValueError(f'unknown or repeated features: {", ".join(unknown or names) or "none"}'
+                         ' (expected distinct names of FEATURE_NAMES)')
+
+
 def _unit_float(image: npt.NDArray[np.uint8]) -> torch.Tensor:
     """(1, C, H, W) float32 in [0, 1] of a uint8 H x W (x C) image."""
     array = np.asarray(image, dtype=np.float32) / 255.0
@@ -112,7 +125,7 @@ def fusion_features(left: npt.NDArray[Any], right: npt.NDArray[Any], disparity: 
     (None: everywhere)."""
     from acv_core.nets.refinement import warp_to_left, window_correlation
 
-    unknown = sorted(set(names) - set(FEATURE_NAMES))
+    unknown = _unknown_features(names)
     if unknown:
         raise ValueError(f'unknown fusion features: {", ".join(unknown)}')
     network = np.asarray(disparity, dtype=np.float32)
@@ -228,10 +241,7 @@ class SgbmFusion:
     features: tuple[str, ...] = FEATURE_NAMES
 
     def __post_init__(self) -> None:
-        unknown = [name for name in self.features if name not in FEATURE_NAMES]
-        if unknown or not self.features or len(set(self.features)) != len(self.features):
-            raise ValueError('features must be distinct names of FEATURE_NAMES, got '
-                             f'{", ".join(self.features) or "none"}')
+        _check_features(self.features)
         count = len(self.features)
         regressions = [(self.weight, self.mean, self.scale)]
         if self.near is not None:
@@ -261,9 +271,7 @@ class SgbmFusion:
         if (not isinstance(features, list) or not features
                 or not all(isinstance(name, str) for name in features)):
             raise ValueError('features must be a non-empty list of names')
-        unknown = [name for name in features if name not in FEATURE_NAMES]
-        if unknown or len(set(features)) != len(features):
-            raise ValueError(f'unknown or repeated features: {", ".join(unknown or features)}')
+        _check_features(features)  # before the regressions' lengths are read against them
         count = len(features)
         weight, bias, mean, scale = _regression_of(data, '', count)
         gap = _numbers([data.get('min_gap_px')], 1, 'min_gap_px')[0]
