@@ -107,9 +107,10 @@ PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec(
         'backend',
         'torch',
-        "Where the network's forward runs: torch, onnxruntime, openvino (CPU, fp32) or auto "
-        '(the fastest installed). The runtimes export the network on the first pair of each '
-        'image size and max disparity (a minute or more) and cache the export.',
+        "Where the network's forward runs: torch, onnxruntime, openvino (CPU; fp32 or bf16), "
+        'onnxruntime-int8 or auto (the fastest installed). The runtimes export the network on '
+        'the first pair of each max disparity (int8: of each image size; a minute or more) '
+        'and cache the export.',
         read_only=True,
         choices=BACKEND_CHOICES,
     ),

@@ -15,7 +15,12 @@ from acv_core.cli import main
 from acv_core.datasets.synthetic import generate_pair
 from acv_core.errors import InputError
 from acv_core.inference import backends
-from acv_core.inference.export import padded_size, read_metadata, state_fingerprint
+from acv_core.inference.export import (
+    normalised_input,
+    padded_size,
+    read_metadata,
+    state_fingerprint,
+)
 from acv_core.inference.session import StereoMatcher, StereoResult
 from acv_core.nets import refinement, volumes
 from acv_core.nets.builder import build_model
@@ -72,8 +77,8 @@ def torch_results(pairs: list[tuple[np.ndarray, np.ndarray]]) -> list[StereoResu
 def test_runtime_backends_match_pytorch(backend: str, cache: Path,
                                         pairs: list[tuple[np.ndarray, np.ndarray]],
                                         torch_results: list[StereoResult]) -> None:
-    matcher = StereoMatcher('acvnet_fast', device='cpu', max_disparity_px=MAX_DISPARITY,
-                            backend=backend, cache_dir=cache)
+    matcher = StereoMatcher('acvnet_fast', device='cpu', precision='fp32',
+                            max_disparity_px=MAX_DISPARITY, backend=backend, cache_dir=cache)
     assert matcher.backend == backend and matcher.fusion is not None
     for (left, right), expected in zip(pairs, torch_results, strict=True):
         got = matcher.match(left, right)
@@ -97,8 +102,8 @@ def test_runtime_backends_match_pytorch(backend: str, cache: Path,
     assert np.array_equal(scaled.valid, reference.valid) or (
         (scaled.valid != reference.valid).mean() <= 1e-3)
     # the exports are cached: a second matcher loads them and exports nothing
-    again = StereoMatcher('acvnet_fast', device='cpu', max_disparity_px=MAX_DISPARITY,
-                          backend=backend, cache_dir=cache)
+    again = StereoMatcher('acvnet_fast', device='cpu', precision='fp32',
+                          max_disparity_px=MAX_DISPARITY, backend=backend, cache_dir=cache)
     repeat = again.match(*pairs[0])
     runtime = again._runtime
     assert runtime is not None and set(runtime.export_seconds.values()) == {0.0}
@@ -238,28 +243,94 @@ def test_a_dynamic_size_export_gives_the_networks_values_at_every_size(
 
 def test_backend_choice(monkeypatch: pytest.MonkeyPatch) -> None:
     cpu = torch.device('cpu')
+    installed = backends.available_backends()
     assert backends.resolve_backend('auto', cpu, 'fp32') == next(
-        b for b in backends.AUTO_ORDER if b in backends.available_backends())
+        b for b in backends.AUTO_ORDER if b in installed)
     assert backends.resolve_backend('auto', cpu, 'bf16') == 'torch'
     assert backends.resolve_backend('auto', torch.device('cuda'), 'fp16') == 'torch'
+    assert backends.resolve_backend('auto', torch.device('cuda'), 'bf16') == 'torch'
     with pytest.raises(InputError, match='unknown backend'):
         backends.resolve_backend('tensorrt', cpu, 'fp32')
-    with pytest.raises(InputError, match='fp32 input only'):
-        backends.resolve_backend('openvino', cpu, 'bf16')
+    assert backends.resolve_backend('openvino', cpu, 'bf16') == 'openvino'
+    for backend in ('onnxruntime', 'onnxruntime-int8'):
+        with pytest.raises(InputError, match=f"'{backend}' computes in fp32 only"):
+            backends.resolve_backend(backend, cpu, 'bf16')
+    with pytest.raises(InputError, match="'openvino' computes in fp32 or bf16 only"):
+        backends.resolve_backend('openvino', cpu, 'fp16')
     with pytest.raises(InputError, match='on the CPU'):
         backends.resolve_backend('onnxruntime', torch.device('cuda'), 'fp32')
-    assert 'onnxruntime-int8' in backends.available_backends()
+    assert 'onnxruntime-int8' in installed
     assert 'onnxruntime-int8' not in backends.AUTO_ORDER  # less accurate: never picked
-    # on a CPU with fast bf16, precision 'auto' is bf16 for PyTorch and fp32 for a runtime
+    # on a CPU with fast bf16, precision 'auto' is bf16 where the backend computes in it
     from acv_core.inference import session
 
     monkeypatch.setattr(session, 'cpu_has_fast_bf16', lambda: True)
-    for backend, precision in (('torch', 'bf16'), ('openvino', 'fp32'),
-                               ('onnxruntime-int8', 'fp32'), ('auto', 'bf16')):
+    for backend, precision in (('torch', 'bf16'), ('openvino', 'bf16'),
+                               ('onnxruntime', 'fp32'), ('onnxruntime-int8', 'fp32'),
+                               ('auto', 'bf16')):
         matcher = StereoMatcher('acvnet_fast', device='cpu', backend=backend)
         assert matcher.precision == precision, backend
-    with pytest.raises(InputError, match='fp32 input only'):
-        StereoMatcher('acvnet_fast', device='cpu', backend='openvino', precision='bf16')
+        if backend == 'auto':
+            assert matcher.backend == 'torch'
+    with pytest.raises(InputError, match="'onnxruntime' computes in fp32 only"):
+        StereoMatcher('acvnet_fast', device='cpu', backend='onnxruntime', precision='bf16')
+    # and fp32 on one without
+    monkeypatch.setattr(session, 'cpu_has_fast_bf16', lambda: False)
+    for backend in ('torch', 'openvino', 'auto'):
+        assert StereoMatcher('acvnet_fast', device='cpu', backend=backend).precision == 'fp32'
+
+
+def test_openvino_bf16_keeps_the_stage_inputs_in_f32(
+        cache: Path, pairs: list[tuple[np.ndarray, np.ndarray]],
+        torch_results: list[StereoResult]) -> None:
+    """OpenVINO in bf16: its convolutions in bf16, the arithmetic that makes their inputs
+    (warps, correlations, volumes) in f32, and the disparities close to PyTorch fp32's."""
+    from acv_core.inference.export import openvino_core
+    from acv_core.inference.session import cpu_has_fast_bf16
+
+    matcher = StereoMatcher('acvnet_fast', device='cpu', precision='bf16',
+                            max_disparity_px=MAX_DISPARITY, backend='openvino', cache_dir=cache)
+    left, right = pairs[1]
+    got = matcher.match(left, right)
+    expected = torch_results[1]
+    assert matcher.precision == 'bf16'
+    # what the plugin computes in: bf16 where the CPU has it, else it falls back to f32
+    native = 'bf16' if cpu_has_fast_bf16() else 'f32'
+    assert matcher.backend_details()['inference_precision'] == [native]
+    assert float(np.abs(got.disparity - expected.disparity).mean()) <= 0.05
+    # the confidence's upsampling is an Interpolate, which the plugin always runs in bf16
+    assert float(np.abs(got.confidence - expected.confidence).mean()) <= 0.02
+    assert (got.valid != expected.valid).mean() <= 1e-3
+    # the outputs kept in f32: each stage's input, none of them a convolution's own output
+    runtime = matcher._runtime
+    assert runtime is not None
+    (key,) = runtime._sessions
+    path = runtime.model_path(*key)
+    assert key[:2] == (96, 160)  # a multiple of the stride: the session runs the pair as it is
+    model = openvino_core().read_model(str(path))
+    model.reshape({name: [1, 3, 96, 160] for name in ('left', 'right')})
+    found = backends.stage_inputs(model)
+    shapes = {tuple(v.get_shape()) for v in found}
+    assert (1, 114, 96, 160) in shapes  # the full-resolution refinement's stem input
+    assert (2, 3, 96, 160) in shapes  # both views, batched for the feature trunk
+    assert any(len(shape) == 5 for shape in shapes)  # the cost volumes
+    kinds = {v.get_node().get_type_name() for v in found}
+    assert not kinds & {'Convolution', 'GroupConvolution', 'Relu', 'PRelu'}
+    assert len(found) == len({(v.get_node().get_friendly_name(), v.get_index())
+                              for v in found})
+    if native == 'bf16':
+        # without them the plugin lowers the warps' coordinates too, and it shows
+        views = [normalised_input(x)[None] for x in (left, right)]
+        reference = backends._Session('openvino', path, 2, (96, 160), 'fp32').run(*views)[0]
+        kept = backends._Session('openvino', path, 2, (96, 160), 'bf16').run(*views)[0]
+        request = openvino_core().compile_model(model, 'CPU', {
+            'INFERENCE_NUM_THREADS': 2, 'INFERENCE_PRECISION_HINT': 'bf16'}
+        ).create_infer_request()
+        request.infer({0: views[0], 1: views[1]})
+        lowered = np.asarray(request.get_output_tensor(0).data)
+        error_kept = float(np.abs(kept - reference).mean())
+        error_lowered = float(np.abs(lowered - reference).mean())
+        assert error_kept < 0.5 * error_lowered, (error_kept, error_lowered)
 
 
 def test_cache_folder(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:

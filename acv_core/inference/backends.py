@@ -8,14 +8,17 @@ only ``model(left, right, max_disparity_px=...)`` inside
 - ``torch``: the (rewritten) PyTorch network, any device and precision;
 - ``onnxruntime``: the network exported to ONNX (:mod:`acv_core.inference.export`), run by
   ONNX Runtime's CPU execution provider, fp32;
-- ``openvino``: the network as OpenVINO IR, run by OpenVINO's CPU plugin, fp32 (inference
-  precision hint ``f32``: no bf16 or fp16 arithmetic);
+- ``openvino``: the network as OpenVINO IR, run by OpenVINO's CPU plugin in fp32 (inference
+  precision hint ``f32``) or, asked for bf16, with its convolutions in bf16 and the arithmetic
+  that prepares their inputs (warps, correlations, cost volumes) kept in f32
+  (:func:`stage_inputs`);
 - ``onnxruntime-int8``: the ONNX export quantised to int8 (:mod:`acv_core.inference.quantize`:
   calibrated on synthetic scenes at the export's size), run by ONNX Runtime: faster on an AVX2
   CPU, less accurate (docs/performance.md#int8), never picked by ``auto``;
 - ``auto``: :data:`AUTO_ORDER`, the fastest measured on a 2-core AVX2 EPYC
   (``acv-stereo bench --backend all``; docs/performance.md), that is installed; PyTorch on
-  a GPU or outside fp32.
+  a GPU or outside fp32 (in bf16 OpenVINO and PyTorch were level on a 2-core Zen 4 EPYC,
+  and PyTorch's first frame waits for no export).
 
 Exports are made on first use and cached (:func:`cache_dir`): one file per weights
 (:func:`acv_core.inference.export.state_fingerprint`), disparity range, format and versions
@@ -60,12 +63,14 @@ __all__ = [
     'BACKENDS',
     'CACHE_ENV',
     'RUNTIME_BACKENDS',
+    'RUNTIME_PRECISIONS',
     'RuntimeForward',
     'available_backends',
     'backend_version',
     'cache_dir',
     'cache_path',
     'resolve_backend',
+    'stage_inputs',
 ]
 
 BACKENDS = ('torch', 'onnxruntime', 'openvino', 'onnxruntime-int8', 'auto')
@@ -73,6 +78,9 @@ RUNTIME_BACKENDS = ('onnxruntime', 'openvino', 'onnxruntime-int8')
 #: What ``auto`` picks on a CPU in fp32, first installed wins: the order of the measured
 #: latencies at 384x1248 and 256x512 on 2 AVX2 cores (docs/performance.md).
 AUTO_ORDER = ('openvino', 'onnxruntime', 'torch')
+#: The precisions each runtime backend computes in (``torch``: every one).
+RUNTIME_PRECISIONS = {'onnxruntime': ('fp32',), 'openvino': ('fp32', 'bf16'),
+                      'onnxruntime-int8': ('fp32',)}
 #: Overrides the export cache folder.
 CACHE_ENV = 'ACV_ROS_CACHE_DIR'
 _MODULES = {'onnxruntime': 'onnxruntime', 'openvino': 'openvino',
@@ -89,7 +97,8 @@ def available_backends() -> tuple[str, ...]:
 def resolve_backend(backend: str, device: torch.device, precision: str) -> str:
     """The backend to run: ``backend`` checked against the device and precision, or what
     ``auto`` picks. InputError for an unknown name, a runtime that is not installed, a
-    non-CPU device or a precision other than fp32 with a runtime backend."""
+    non-CPU device or a precision the runtime does not compute in
+    (:data:`RUNTIME_PRECISIONS`)."""
     name = str(backend).strip().lower()
     if name not in BACKENDS:
         raise InputError(f'unknown backend {backend!r}: expected one of {", ".join(BACKENDS)}')
@@ -106,10 +115,15 @@ def resolve_backend(backend: str, device: torch.device, precision: str) -> str:
     if device.type != 'cpu':
         raise InputError(f'backend {name!r} runs on the CPU here (device is {device}); '
                          "use backend 'torch' on a GPU (docs/performance.md#gpus)")
-    if precision != 'fp32':
-        raise InputError(f'backend {name!r} takes fp32 input only (precision {precision!r} '
-                         'asked for)')
+    _check_precision(name, precision)
     return name
+
+
+def _check_precision(backend: str, precision: str) -> None:
+    if precision not in RUNTIME_PRECISIONS[backend]:
+        raise InputError(f'backend {backend!r} computes in '
+                         f'{" or ".join(RUNTIME_PRECISIONS[backend])} only (precision '
+                         f'{precision!r} asked for)')
 
 
 def backend_version(backend: str) -> str:
@@ -156,17 +170,67 @@ def _precision_name(value: Any) -> str:
     return {'float32': 'f32', 'bfloat16': 'bf16', 'float16': 'f16'}.get(text, text)
 
 
+#: OpenVINO's convolution operations (what its CPU plugin runs in bf16 first).
+_OV_CONVOLUTIONS = frozenset({'Convolution', 'GroupConvolution', 'ConvolutionBackpropData',
+                              'GroupConvolutionBackpropData'})
+#: Operations that pass a convolution's output on as the next one's input (activations, the
+#: folded BatchNorms' scale and shift, residual additions).
+_OV_PASS_ON = frozenset({'Relu', 'PRelu', 'Clamp', 'Maximum', 'Add', 'Multiply'})
+
+
+def stage_inputs(model: Any) -> list[Any]:
+    """The outputs that feed an OpenVINO model's convolutions and do not come from another
+    convolution (through activations, scales, shifts and residual sums): the inputs of the
+    stages, made by arithmetic rather than learnt layers (the two views, the cost volumes,
+    the full-resolution refinement's warped views, costs and correlations).
+
+    With bf16 inference precision the CPU plugin computes in f32 only the tail of the graph
+    that reaches a result without a convolution; everything between convolutions, such as
+    the warp coordinates (up to the image width, in steps of 8 px at 1,248 in bf16) and the
+    correlations' window variances, goes to bf16. Made results too, these stay f32: on a
+    textured 256x512 pair the disparity differs from f32 by 0.008 px on average instead of
+    0.097 px (docs/performance.md#precision), at no measured cost in time."""
+    from_convolution: dict[int, bool] = {}
+
+    def made_by_convolution(node: Any) -> bool:
+        key = id(node)
+        if key not in from_convolution:
+            kind = node.get_type_name()
+            if kind in _OV_CONVOLUTIONS:
+                from_convolution[key] = True
+            elif kind in _OV_PASS_ON:
+                sources = [v.get_node() for v in node.input_values()
+                           if v.get_node().get_type_name() != 'Constant']
+                from_convolution[key] = bool(sources) and all(
+                    made_by_convolution(n) for n in sources)
+            else:
+                from_convolution[key] = False
+        return from_convolution[key]
+
+    found: dict[tuple[str, int], Any] = {}
+    for op in model.get_ordered_ops():
+        if op.get_type_name() in _OV_CONVOLUTIONS:
+            source = op.input_value(0)
+            if not made_by_convolution(source.get_node()):
+                found.setdefault((source.get_node().get_friendly_name(), source.get_index()),
+                                 source)
+    return list(found.values())
+
+
 class _Session:
     """One loaded export: ``run(left, right) -> (disparity, confidence)`` NumPy arrays; a
-    dynamic-size export is fixed to ``size`` (padded H, W) as it loads."""
+    dynamic-size export is fixed to ``size`` (padded H, W) as it loads; ``precision``
+    ``bf16`` (OpenVINO only) compiles its convolutions in bf16 (:func:`stage_inputs`)."""
 
     def __init__(self, backend: str, path: Path, threads: int,
-                 size: tuple[int, int] | None = None) -> None:
+                 size: tuple[int, int] | None = None, precision: str = 'fp32') -> None:
         self.backend = backend
         #: The precision the runtime computes in: ``f32`` (OpenVINO as compiled; fp32 ONNX
-        #: Runtime), ``int8`` (the quantised form's convolutions and matrix products).
+        #: Runtime), ``bf16`` (OpenVINO's convolutions, when asked for and the CPU has it),
+        #: ``int8`` (the quantised form's convolutions and matrix products).
         self.inference_precision = 'int8' if backend == 'onnxruntime-int8' else 'f32'
         self._run: Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
+        _check_precision(backend, precision)
         if backend in ('onnxruntime', 'onnxruntime-int8'):
             import onnxruntime as ort
 
@@ -193,11 +257,15 @@ class _Session:
             model = core.read_model(str(path))
             if size is not None and model.input(0).get_partial_shape().is_dynamic:
                 model.reshape({name: [1, 3, *size] for name in INPUT_NAMES})
-            # f32 explicitly: on CPUs with native bf16 the plugin's own default is bf16, which
-            # also lowers the element-wise disparity arithmetic (Motorcycle bad-3 +2.5 points;
-            # docs/performance.md#precision)
+            if precision == 'bf16':
+                # results after the two outputs keep the stages' inputs in f32; never read
+                model.add_outputs(stage_inputs(model))
+            # the precision explicitly: on CPUs with native bf16 the plugin's own default is
+            # bf16 everywhere between convolutions, which also lowers the disparity arithmetic
+            # (Motorcycle bad-3 +2.5 points; docs/performance.md#precision)
             compiled = core.compile_model(model, 'CPU', {
-                'INFERENCE_NUM_THREADS': threads, 'INFERENCE_PRECISION_HINT': 'f32',
+                'INFERENCE_NUM_THREADS': threads,
+                'INFERENCE_PRECISION_HINT': 'bf16' if precision == 'bf16' else 'f32',
                 'PERFORMANCE_HINT': 'LATENCY', 'NUM_STREAMS': 1})
             self.inference_precision = _precision_name(
                 compiled.get_property('INFERENCE_PRECISION_HINT'))
@@ -225,15 +293,20 @@ class RuntimeForward:
         backend: one of :data:`RUNTIME_BACKENDS`.
         threads: CPU threads of the runtime; None: PyTorch's current number.
         folder: export cache (default :func:`cache_dir`).
+        precision: ``fp32``, or ``bf16`` for OpenVINO (:data:`RUNTIME_PRECISIONS`); the
+            export is the same, only its compilation differs.
     """
 
     def __init__(self, network: nn.Module, backend: str, *, threads: int | None = None,
-                 folder: str | os.PathLike[str] | None = None) -> None:
+                 folder: str | os.PathLike[str] | None = None,
+                 precision: str = 'fp32') -> None:
         if not isinstance(network, StereoNetwork):
             raise InputError(f'expected an acv_core network, got {type(network).__name__}')
         if backend not in RUNTIME_BACKENDS:
             raise InputError(f'not a runtime backend: {backend!r}')
+        _check_precision(backend, precision)
         self.network = network
+        self.precision = precision
         self.backend = backend
         self.threads = threads
         self.folder = Path(folder) if folder is not None else cache_dir()
@@ -285,7 +358,7 @@ class RuntimeForward:
                 self.export_seconds[key] = time.perf_counter() - start
             threads = self.threads if self.threads is not None else torch.get_num_threads()
             created = _Session(self.backend, path, threads,
-                               (height, width) if self.dynamic_size else None)
+                               (height, width) if self.dynamic_size else None, self.precision)
             self._sessions[key] = created
             return created
 

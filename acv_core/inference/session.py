@@ -44,7 +44,12 @@ from torch import Tensor, nn
 from torch.profiler import record_function
 
 from acv_core.errors import DeviceError, InputError
-from acv_core.inference.backends import RUNTIME_BACKENDS, RuntimeForward, resolve_backend
+from acv_core.inference.backends import (
+    RUNTIME_BACKENDS,
+    RUNTIME_PRECISIONS,
+    RuntimeForward,
+    resolve_backend,
+)
 from acv_core.inference.export import IMAGENET_MEAN, IMAGENET_STD
 from acv_core.inference.fusion import SgbmFusion
 from acv_core.inference.rewrites import InferenceOptions, optimize_for_inference
@@ -270,8 +275,10 @@ class StereoMatcher:
         weights: weights file (``.safetensors`` or an official checkpoint); ``None`` uses the
             shipped default weights of the variant (:class:`WeightsError` when none are).
         device: ``'auto'``, ``'cpu'``, ``'cuda'`` or ``'cuda:N'``.
-        precision: ``'auto'``, ``'fp32'``, ``'bf16'`` or ``'fp16'`` (autocast); ``'auto'``
-            with a runtime backend named (not ``'auto'``) is fp32, what the runtimes take.
+        precision: ``'auto'``, ``'fp32'``, ``'bf16'`` or ``'fp16'`` (autocast for PyTorch;
+            OpenVINO computes in fp32 or bf16, ONNX Runtime in fp32); ``'auto'`` with a runtime
+            backend named is the device's ``auto`` where that runtime computes in it, else
+            fp32.
         max_disparity_px: default max disparity in input pixels; each call may override it.
         input_scale: default factor in (0, 1] to shrink the images by before the network.
         threads: CPU threads for PyTorch (process wide); ``None`` leaves the setting alone.
@@ -313,9 +320,11 @@ class StereoMatcher:
                 raise InputError(f'threads must be a positive integer: got {threads!r}')
             torch.set_num_threads(threads)
         self._device = resolve_device(device)
-        runtime_named = str(backend).strip().lower() in RUNTIME_BACKENDS
-        self._precision = ('fp32' if runtime_named and str(precision).strip().lower() == 'auto'
-                           else resolve_precision(precision, self._device))
+        self._precision = resolve_precision(precision, self._device)
+        named = str(backend).strip().lower()
+        if (named in RUNTIME_BACKENDS and str(precision).strip().lower() == 'auto'
+                and self._precision not in RUNTIME_PRECISIONS[named]):
+            self._precision = 'fp32'  # what the runtime computes in
         self._max_disparity_px = _check_max_disparity(max_disparity_px)
         self._input_scale = _check_input_scale(input_scale)
         #: The backend the network's forward runs in (``auto`` resolved).
@@ -342,7 +351,7 @@ class StereoMatcher:
         self._runtime: RuntimeForward | None = None
         if self.backend != 'torch':
             self._runtime = RuntimeForward(self.model, self.backend, threads=threads,
-                                           folder=cache_dir)
+                                           folder=cache_dir, precision=self._precision)
             self._network: nn.Module = self.model
         elif optimize is False:
             self._network = self.model
