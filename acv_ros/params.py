@@ -41,7 +41,8 @@ VARIANT_CHOICES = ('acvnet_fast', 'acvnet')
 #: Values of ``image_transport``: the input message kind, named as image_transport's plugins.
 IMAGE_TRANSPORTS = ('raw', 'compressed')
 PRECISION_CHOICES = ('auto', 'fp32', 'bf16', 'fp16')
-BACKEND_CHOICES = ('torch', 'onnxruntime', 'openvino', 'onnxruntime-int8', 'auto')
+BACKEND_CHOICES = ('torch', 'onnxruntime', 'openvino', 'onnxruntime-int8', 'openvino-int8',
+                   'auto')
 _DEVICE_PATTERN = re.compile(r'^(auto|cpu|cuda(:\d+)?)$')
 
 ParamValue = bool | int | float | str
@@ -108,9 +109,9 @@ PARAMETERS: tuple[ParamSpec, ...] = (
         'backend',
         'torch',
         "Where the network's forward runs: torch, onnxruntime, openvino (CPU; fp32 or bf16), "
-        'onnxruntime-int8 or auto (the fastest installed). The runtimes export the network on '
-        'the first pair of each max disparity (int8: of each image size; a minute or more) '
-        'and cache the export.',
+        'onnxruntime-int8, openvino-int8 or auto (the fastest installed). The runtimes export '
+        'the network on the first pair of each max disparity (int8: of each image size; a '
+        'minute or more) and cache the export.',
         read_only=True,
         choices=BACKEND_CHOICES,
     ),

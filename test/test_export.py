@@ -125,7 +125,7 @@ def test_int8_backend_quantises_the_export_and_stays_close(
         torch_results: list[StereoResult]) -> None:
     """onnxruntime-int8: the cached file is the QDQ form of the fp32 export (int8 weights
     outside the layers kept fp32), its metadata names the recipe, and the disparities stay
-    near PyTorch's (not equal: int8 rounding)."""
+    near PyTorch's (not equal: int8 rounding); openvino-int8 runs the same file."""
     import onnx
 
     from acv_core.inference.quantize import FP32_LAYERS, QUANTIZATION_RECIPE
@@ -158,6 +158,20 @@ def test_int8_backend_quantises_the_export_and_stays_close(
     assert np.array_equal(again.match(left, right).disparity, got.disparity)
     runtime = again._runtime
     assert runtime is not None and set(runtime.export_seconds.values()) == {0.0}
+    assert again.backend_details()['inference_precision'] == ['int8']
+    # OpenVINO runs the same file: nothing quantised afresh, int8 rounding alike
+    vino = StereoMatcher('acvnet_fast', device='cpu', max_disparity_px=MAX_DISPARITY,
+                         backend='openvino-int8', cache_dir=cache)
+    assert vino.precision == 'fp32'
+    by_openvino = vino.match(left, right)
+    runtime = vino._runtime
+    assert runtime is not None and set(runtime.export_seconds.values()) == {0.0}
+    assert [p for p in cache.iterdir() if QUANTIZATION_RECIPE in p.name] == files
+    details = vino.backend_details()
+    assert details['backend'] == 'openvino-int8' and details['inference_precision'] == ['int8']
+    assert float(np.abs(by_openvino.disparity - got.disparity).mean()) <= 0.1
+    assert 0.0 < float(np.abs(by_openvino.disparity - expected.disparity).mean()) <= 1.5
+    assert (by_openvino.valid != expected.valid).mean() <= 0.01
 
 
 def test_acvnet_exports_too(tmp_path: Path) -> None:
@@ -259,15 +273,29 @@ def test_backend_choice(monkeypatch: pytest.MonkeyPatch) -> None:
         backends.resolve_backend('openvino', cpu, 'fp16')
     with pytest.raises(InputError, match='on the CPU'):
         backends.resolve_backend('onnxruntime', torch.device('cuda'), 'fp32')
-    assert 'onnxruntime-int8' in installed
-    assert 'onnxruntime-int8' not in backends.AUTO_ORDER  # less accurate: never picked
+    assert {'onnxruntime-int8', 'openvino-int8'} <= set(installed)
+    assert not set(backends.INT8_BACKENDS) & set(backends.AUTO_ORDER)  # less accurate
+    with pytest.raises(InputError, match="'openvino-int8' computes in fp32 only"):
+        backends.resolve_backend('openvino-int8', cpu, 'bf16')
+    # openvino-int8 needs ONNX Runtime too: its quantiser makes the file
+    real_find_spec = backends.importlib.util.find_spec
+    monkeypatch.setattr(backends.importlib.util, 'find_spec', lambda name, *a: (
+        None if name == 'onnxruntime' else real_find_spec(name, *a)))
+    assert backends.available_backends() == ('torch', 'openvino')
+    with pytest.raises(InputError, match="'openvino-int8' needs the openvino and onnxruntime "):
+        backends.resolve_backend('openvino-int8', cpu, 'fp32')
+    monkeypatch.undo()
+    # the node's parameter takes every backend there is
+    from acv_ros.params import BACKEND_CHOICES
+
+    assert BACKEND_CHOICES == backends.BACKENDS
     # on a CPU with fast bf16, precision 'auto' is bf16 where the backend computes in it
     from acv_core.inference import session
 
     monkeypatch.setattr(session, 'cpu_has_fast_bf16', lambda: True)
     for backend, precision in (('torch', 'bf16'), ('openvino', 'bf16'),
                                ('onnxruntime', 'fp32'), ('onnxruntime-int8', 'fp32'),
-                               ('auto', 'bf16')):
+                               ('openvino-int8', 'fp32'), ('auto', 'bf16')):
         matcher = StereoMatcher('acvnet_fast', device='cpu', backend=backend)
         assert matcher.precision == precision, backend
         if backend == 'auto':

@@ -72,8 +72,8 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument('--backend', choices=BACKENDS, default='torch',
                         help="where the network's forward runs: torch (default), onnxruntime, "
-                             'openvino or auto (the fastest installed; exports are cached: '
-                             'docs/performance.md)')
+                             'openvino, their int8 forms or auto (the fastest installed; '
+                             'exports are cached: docs/performance.md)')
     parser.add_argument(
         '--no-sgbm-fusion', action='store_true',
         help="the network alone, without the choice of SGBM's disparity the weights may hold",

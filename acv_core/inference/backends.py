@@ -15,6 +15,9 @@ only ``model(left, right, max_disparity_px=...)`` inside
 - ``onnxruntime-int8``: the ONNX export quantised to int8 (:mod:`acv_core.inference.quantize`:
   calibrated on synthetic scenes at the export's size), run by ONNX Runtime: faster on an AVX2
   CPU, less accurate (docs/performance.md#int8), never picked by ``auto``;
+- ``openvino-int8``: the same int8 file (quantised by ONNX Runtime's tools, so both packages
+  are needed) run by OpenVINO's CPU plugin, whose int8 convolutions are faster (1.8x its f32
+  forward at 384x1248 on 2 Zen 4 cores); the same accuracy, never picked by ``auto``;
 - ``auto``: :data:`AUTO_ORDER`, the fastest measured on a 2-core AVX2 EPYC
   (``acv-stereo bench --backend all``; docs/performance.md), that is installed; PyTorch on
   a GPU or outside fp32 (in bf16 OpenVINO and PyTorch were level on a 2-core Zen 4 EPYC,
@@ -62,6 +65,7 @@ __all__ = [
     'AUTO_ORDER',
     'BACKENDS',
     'CACHE_ENV',
+    'INT8_BACKENDS',
     'RUNTIME_BACKENDS',
     'RUNTIME_PRECISIONS',
     'RuntimeForward',
@@ -73,25 +77,29 @@ __all__ = [
     'stage_inputs',
 ]
 
-BACKENDS = ('torch', 'onnxruntime', 'openvino', 'onnxruntime-int8', 'auto')
-RUNTIME_BACKENDS = ('onnxruntime', 'openvino', 'onnxruntime-int8')
+BACKENDS = ('torch', 'onnxruntime', 'openvino', 'onnxruntime-int8', 'openvino-int8', 'auto')
+RUNTIME_BACKENDS = ('onnxruntime', 'openvino', 'onnxruntime-int8', 'openvino-int8')
+#: The backends that run the int8 form (one file per padded size, shared by both).
+INT8_BACKENDS = ('onnxruntime-int8', 'openvino-int8')
 #: What ``auto`` picks on a CPU in fp32, first installed wins: the order of the measured
 #: latencies at 384x1248 and 256x512 on 2 AVX2 cores (docs/performance.md).
 AUTO_ORDER = ('openvino', 'onnxruntime', 'torch')
 #: The precisions each runtime backend computes in (``torch``: every one).
 RUNTIME_PRECISIONS = {'onnxruntime': ('fp32',), 'openvino': ('fp32', 'bf16'),
-                      'onnxruntime-int8': ('fp32',)}
+                      'onnxruntime-int8': ('fp32',), 'openvino-int8': ('fp32',)}
 #: Overrides the export cache folder.
 CACHE_ENV = 'ACV_ROS_CACHE_DIR'
-_MODULES = {'onnxruntime': 'onnxruntime', 'openvino': 'openvino',
-            'onnxruntime-int8': 'onnxruntime'}
-_SUFFIX = {'onnxruntime': '.onnx', 'openvino': '.xml', 'onnxruntime-int8': '.onnx'}
+#: The packages each runtime backend needs, the one that runs it first.
+_MODULES = {'onnxruntime': ('onnxruntime',), 'openvino': ('openvino',),
+            'onnxruntime-int8': ('onnxruntime',), 'openvino-int8': ('openvino', 'onnxruntime')}
+_SUFFIX = {'onnxruntime': '.onnx', 'openvino': '.xml', 'onnxruntime-int8': '.onnx',
+           'openvino-int8': '.onnx'}
 
 
 def available_backends() -> tuple[str, ...]:
     """The backends whose runtime is installed (``torch`` always)."""
     return ('torch', *(name for name in RUNTIME_BACKENDS
-                       if importlib.util.find_spec(_MODULES[name]) is not None))
+                       if all(importlib.util.find_spec(m) is not None for m in _MODULES[name])))
 
 
 def resolve_backend(backend: str, device: torch.device, precision: str) -> str:
@@ -110,8 +118,8 @@ def resolve_backend(backend: str, device: torch.device, precision: str) -> str:
     if name == 'torch':
         return name
     if name not in available_backends():
-        raise InputError(f'backend {name!r}: the {_MODULES[name]} package is not installed '
-                         '(pip install acv_ros[runtimes])')
+        raise InputError(f'backend {name!r} needs the {" and ".join(_MODULES[name])} '
+                         'packages (pip install acv_ros[runtimes])')
     if device.type != 'cpu':
         raise InputError(f'backend {name!r} runs on the CPU here (device is {device}); '
                          "use backend 'torch' on a GPU (docs/performance.md#gpus)")
@@ -127,8 +135,8 @@ def _check_precision(backend: str, precision: str) -> None:
 
 
 def backend_version(backend: str) -> str:
-    """Version of a runtime backend's package."""
-    module = __import__(_MODULES[backend])
+    """Version of the package that runs a runtime backend."""
+    module = __import__(_MODULES[backend][0])
     return str(getattr(module, '__version__', 'unknown')).split('-')[0]
 
 
@@ -149,17 +157,18 @@ def cache_path(folder: Path, variant: str, fingerprint: str,
     exports afresh, a new OpenVINO converts afresh):
     ``<variant>-<weights>-<H>x<W>-d<range>-torch<v>-acv<v>.onnx`` (``dynamic`` for
     ``<H>x<W>``), which ONNX Runtime runs and OpenVINO converts, that name with
-    ``-openvino<v>.xml``, and with ``-<recipe>-onnxruntime<v>.onnx`` for the int8 form."""
+    ``-openvino<v>.xml``, and with ``-<recipe>-onnxruntime<v>.onnx`` for the int8 form (the
+    quantiser's version: both int8 backends run that one file)."""
     height, width, max_disparity_px = shape
     size = 'dynamic' if height is None or width is None else f'{height}x{width}'
     name = (f'{variant}-{fingerprint[:16]}-{size}-d{max_disparity_px}-'
             f'torch{torch.__version__.split("+")[0]}-acv{__version__}')
     if backend == 'openvino':
         name += f'-openvino{backend_version(backend)}'
-    elif backend == 'onnxruntime-int8':
+    elif backend in INT8_BACKENDS:
         from acv_core.inference.quantize import QUANTIZATION_RECIPE
 
-        name += f'-{QUANTIZATION_RECIPE}-onnxruntime{backend_version(backend)}'
+        name += f'-{QUANTIZATION_RECIPE}-onnxruntime{backend_version("onnxruntime")}'
     return folder / f'{name}{_SUFFIX[backend]}'
 
 
@@ -228,7 +237,7 @@ class _Session:
         #: The precision the runtime computes in: ``f32`` (OpenVINO as compiled; fp32 ONNX
         #: Runtime), ``bf16`` (OpenVINO's convolutions, when asked for and the CPU has it),
         #: ``int8`` (the quantised form's convolutions and matrix products).
-        self.inference_precision = 'int8' if backend == 'onnxruntime-int8' else 'f32'
+        self.inference_precision = 'int8' if backend in INT8_BACKENDS else 'f32'
         self._run: Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
         _check_precision(backend, precision)
         if backend in ('onnxruntime', 'onnxruntime-int8'):
@@ -267,8 +276,9 @@ class _Session:
                 'INFERENCE_NUM_THREADS': threads,
                 'INFERENCE_PRECISION_HINT': 'bf16' if precision == 'bf16' else 'f32',
                 'PERFORMANCE_HINT': 'LATENCY', 'NUM_STREAMS': 1})
-            self.inference_precision = _precision_name(
-                compiled.get_property('INFERENCE_PRECISION_HINT'))
+            if backend not in INT8_BACKENDS:  # int8: the quantised convolutions, whatever
+                self.inference_precision = _precision_name(  # the hint for the rest
+                    compiled.get_property('INFERENCE_PRECISION_HINT'))
             request = compiled.create_infer_request()
 
             def run_ov(left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -319,7 +329,7 @@ class RuntimeForward:
     @property
     def dynamic_size(self) -> bool:
         """Whether this backend runs one dynamic-size export for every size."""
-        return self.backend != 'onnxruntime-int8'
+        return self.backend not in INT8_BACKENDS
 
     def model_path(self, height: int, width: int, max_disparity_px: int) -> Path:
         """The cached export for a padded size (ignored by a dynamic-size backend) and a
@@ -340,7 +350,7 @@ class RuntimeForward:
             start = time.perf_counter()
             self.export_seconds[key] = 0.0
             if not path.exists():
-                if self.backend == 'onnxruntime-int8':
+                if self.backend in INT8_BACKENDS:
                     from acv_core.inference.quantize import export_int8
 
                     export_int8(self.network, path, height=height, width=width,

@@ -291,8 +291,8 @@ class StereoMatcher:
             ``model`` later do not reach it. Applies to the ``torch`` backend.
         sgbm_fusion: apply the SGBM fusion the weights hold (:mod:`acv_core.inference.fusion`).
         backend: where the network's forward runs (:mod:`acv_core.inference.backends`):
-            ``'torch'``, ``'onnxruntime'``, ``'openvino'``, ``'onnxruntime-int8'`` or
-            ``'auto'``; everything around
+            ``'torch'``, ``'onnxruntime'``, ``'openvino'``, ``'onnxruntime-int8'``,
+            ``'openvino-int8'`` or ``'auto'``; everything around
             the forward (normalisation, ``input_scale``, padding, the disparity range, the
             confidence, the fusion) is the same code for each. The runtimes export the
             network on first use of an image size and range and cache the export in
