@@ -174,6 +174,33 @@ def test_int8_backend_quantises_the_export_and_stays_close(
     assert (by_openvino.valid != expected.valid).mean() <= 0.01
 
 
+def test_int8_quantisation_refuses_without_the_memory_it_needs(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+        pairs: list[tuple[np.ndarray, np.ndarray]]) -> None:
+    from acv_core.inference import quantize
+
+    info = tmp_path / 'meminfo'
+    info.write_text('MemTotal:       24000000 kB\nMemFree:  1000 kB\n'
+                    'MemAvailable:    2000000 kB\n')
+    assert quantize.available_memory_bytes(info) == 2_048_000_000
+    quantize.check_quantization_memory(64, 96, meminfo=info)  # about 0.14 GB
+    with pytest.raises(InputError, match=r'^int8 quantisation at 384x1248 needs about 11\.0 GB '
+                                         r'of memory and 2\.0 GB is available: use backend '):
+        quantize.check_quantization_memory(384, 1248, meminfo=info)
+    assert quantize.available_memory_bytes(tmp_path / 'absent') is None
+    quantize.check_quantization_memory(384, 1248, meminfo=tmp_path / 'absent')  # unknown: on
+    # a matcher's first pair: the one-line error before any export, nothing written
+    info.write_text('MemAvailable:      100000 kB\n')
+    monkeypatch.setattr(quantize, '_MEMINFO', info)
+    cache = tmp_path / 'cache'
+    for backend in backends.INT8_BACKENDS:
+        matcher = StereoMatcher('acvnet_fast', device='cpu', max_disparity_px=MAX_DISPARITY,
+                                backend=backend, cache_dir=cache)
+        with pytest.raises(InputError, match=r'int8 quantisation at 64x96 needs about 0\.1 GB'):
+            matcher.match(*pairs[0])
+    assert not cache.exists() or not any(cache.iterdir())
+
+
 def test_acvnet_exports_too(tmp_path: Path) -> None:
     torch.manual_seed(0)
     model = build_model('acvnet', max_disparity_px=64).eval()
@@ -293,6 +320,7 @@ def test_backend_choice(monkeypatch: pytest.MonkeyPatch) -> None:
     from acv_core.inference import session
 
     monkeypatch.setattr(session, 'cpu_has_fast_bf16', lambda: True)
+    monkeypatch.setattr(backends, 'cpu_has_int8_dot_product', lambda: False)
     for backend, precision in (('torch', 'bf16'), ('openvino', 'bf16'),
                                ('onnxruntime', 'fp32'), ('onnxruntime-int8', 'fp32'),
                                ('openvino-int8', 'fp32'), ('auto', 'bf16')):
@@ -306,6 +334,38 @@ def test_backend_choice(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(session, 'cpu_has_fast_bf16', lambda: False)
     for backend in ('torch', 'openvino', 'auto'):
         assert StereoMatcher('acvnet_fast', device='cpu', backend=backend).precision == 'fp32'
+    assert StereoMatcher('acvnet_fast', device='cpu', backend='auto').backend == next(
+        b for b in backends.AUTO_ORDER if b in installed)
+    # with int8 dot products, auto's own choice of precision runs OpenVINO's int8, and a
+    # precision asked for is kept
+    monkeypatch.setattr(backends, 'cpu_has_int8_dot_product', lambda: True)
+    for fast_bf16 in (True, False):
+        monkeypatch.setattr(session, 'cpu_has_fast_bf16', lambda fast=fast_bf16: fast)
+        matcher = StereoMatcher('acvnet_fast', device='cpu', backend='auto')
+        assert (matcher.backend, matcher.precision) == ('openvino-int8', 'fp32')
+        assert backends.resolve_backend('auto', cpu, 'bf16' if fast_bf16 else 'fp32',
+                                        automatic_precision=True) == 'openvino-int8'
+    for precision, expected in (('fp32', backends.AUTO_ORDER[0]), ('bf16', 'torch')):
+        matcher = StereoMatcher('acvnet_fast', device='cpu', backend='auto',
+                                precision=precision)
+        assert (matcher.backend, matcher.precision) == (expected, precision)
+    assert backends.resolve_backend('auto', torch.device('cuda'), 'fp16',
+                                    automatic_precision=True) == 'torch'
+
+
+def test_cpu_flags(tmp_path: Path) -> None:
+    info = tmp_path / 'cpuinfo'
+    info.write_text('processor\t: 0\nflags\t\t: fpu sse2 avx2 fma avx512_vnni\n\n'
+                    'processor\t: 1\nflags\t\t: fpu\n')
+    assert backends.cpu_flags(info) == frozenset({'fpu', 'sse2', 'avx2', 'fma', 'avx512_vnni'})
+    assert backends.cpu_has_int8_dot_product(info)
+    info.write_text('flags\t\t: fpu avx2 fma\n')
+    assert not backends.cpu_has_int8_dot_product(info)
+    info.write_text('Features\t: fp asimd\n')  # Arm: no VNNI
+    assert backends.cpu_flags(info) == frozenset({'fp', 'asimd'})
+    assert not backends.cpu_has_int8_dot_product(info)
+    assert backends.cpu_flags(tmp_path / 'absent') is None
+    assert not backends.cpu_has_int8_dot_product(tmp_path / 'absent')
 
 
 def test_openvino_bf16_keeps_the_stage_inputs_in_f32(

@@ -278,7 +278,7 @@ def build_setup(args: argparse.Namespace) -> BenchSetup:
         )
     first = next(iter(matchers.values()))
     headline = resolve_backend('auto' if requested == 'all' else requested, first.device,
-                               first.precision)
+                               first.precision, automatic_precision=args.precision == 'auto')
     matcher = matchers.get(headline, first)
     scene = generate_pair(
         BENCH_SEED, height=args.height, width=args.width,

@@ -18,10 +18,13 @@ only ``model(left, right, max_disparity_px=...)`` inside
 - ``openvino-int8``: the same int8 file (quantised by ONNX Runtime's tools, so both packages
   are needed) run by OpenVINO's CPU plugin, whose int8 convolutions are faster (1.8x its f32
   forward at 384x1248 on 2 Zen 4 cores); the same accuracy, never picked by ``auto``;
-- ``auto``: :data:`AUTO_ORDER`, the fastest measured on a 2-core AVX2 EPYC
-  (``acv-stereo bench --backend all``; docs/performance.md), that is installed; PyTorch on
-  a GPU or outside fp32 (in bf16 OpenVINO and PyTorch were level on a 2-core Zen 4 EPYC,
-  and PyTorch's first frame waits for no export).
+- ``auto``: the fastest measured whose accuracy holds (``acv-stereo bench --backend all``;
+  docs/performance.md): with ``precision`` ``auto`` on a CPU with int8 dot products
+  (:func:`cpu_has_int8_dot_product`), ``openvino-int8`` where installed (within 0.015 px EPE
+  and 0.18 points of bad-3 of fp32 on the validation sets, 1.4x faster than PyTorch bf16 on
+  2 Zen 4 cores); otherwise in fp32 :data:`AUTO_ORDER` (on a 2-core AVX2 EPYC), that is
+  installed; PyTorch on a GPU or in another precision (in bf16 OpenVINO and PyTorch were
+  level on the Zen 4 EPYC, and PyTorch's first frame waits for no export).
 
 Exports are made on first use and cached (:func:`cache_dir`): one file per weights
 (:func:`acv_core.inference.export.state_fingerprint`), disparity range, format and versions
@@ -66,6 +69,7 @@ __all__ = [
     'BACKENDS',
     'CACHE_ENV',
     'INT8_BACKENDS',
+    'INT8_CPU_FLAGS',
     'RUNTIME_BACKENDS',
     'RUNTIME_PRECISIONS',
     'RuntimeForward',
@@ -73,6 +77,8 @@ __all__ = [
     'backend_version',
     'cache_dir',
     'cache_path',
+    'cpu_flags',
+    'cpu_has_int8_dot_product',
     'resolve_backend',
     'stage_inputs',
 ]
@@ -87,8 +93,13 @@ AUTO_ORDER = ('openvino', 'onnxruntime', 'torch')
 #: The precisions each runtime backend computes in (``torch``: every one).
 RUNTIME_PRECISIONS = {'onnxruntime': ('fp32',), 'openvino': ('fp32', 'bf16'),
                       'onnxruntime-int8': ('fp32',), 'openvino-int8': ('fp32',)}
+#: CPU flags of int8 dot-product instructions (VNNI, AMX), where ``auto`` runs int8: OpenVINO's
+#: int8 took 0.6x its f32 time with VNNI; on an AVX2 CPU without them an int8 OpenVINO model
+#: was slower than fp32 (docs/performance.md#int8).
+INT8_CPU_FLAGS = frozenset({'avx512_vnni', 'avx_vnni', 'amx_int8'})
 #: Overrides the export cache folder.
 CACHE_ENV = 'ACV_ROS_CACHE_DIR'
+_CPUINFO = Path('/proc/cpuinfo')
 #: The packages each runtime backend needs, the one that runs it first.
 _MODULES = {'onnxruntime': ('onnxruntime',), 'openvino': ('openvino',),
             'onnxruntime-int8': ('onnxruntime',), 'openvino-int8': ('openvino', 'onnxruntime')}
@@ -102,18 +113,44 @@ def available_backends() -> tuple[str, ...]:
                        if all(importlib.util.find_spec(m) is not None for m in _MODULES[name])))
 
 
-def resolve_backend(backend: str, device: torch.device, precision: str) -> str:
+def cpu_flags(cpuinfo: Path = _CPUINFO) -> frozenset[str] | None:
+    """The CPU's feature flags (``/proc/cpuinfo``'s ``flags``, on Arm ``Features``); None
+    where the file cannot be read or has neither."""
+    try:
+        text = cpuinfo.read_text(encoding='ascii', errors='replace')
+    except OSError:
+        return None
+    for line in text.splitlines():
+        if line.startswith(('flags', 'Features')):
+            return frozenset(line.partition(':')[2].split())
+    return None
+
+
+def cpu_has_int8_dot_product(cpuinfo: Path = _CPUINFO) -> bool:
+    """Whether this CPU has int8 dot-product instructions (:data:`INT8_CPU_FLAGS`); False
+    where its flags cannot be read."""
+    return bool(INT8_CPU_FLAGS & (cpu_flags(cpuinfo) or frozenset()))
+
+
+def resolve_backend(backend: str, device: torch.device, precision: str, *,
+                    automatic_precision: bool = False) -> str:
     """The backend to run: ``backend`` checked against the device and precision, or what
-    ``auto`` picks. InputError for an unknown name, a runtime that is not installed, a
-    non-CPU device or a precision the runtime does not compute in
+    ``auto`` picks (module docstring; ``automatic_precision``: ``precision`` is what
+    ``auto`` resolved to, so int8 may be chosen). InputError for an unknown name, a runtime
+    that is not installed, a non-CPU device or a precision the runtime does not compute in
     (:data:`RUNTIME_PRECISIONS`)."""
     name = str(backend).strip().lower()
     if name not in BACKENDS:
         raise InputError(f'unknown backend {backend!r}: expected one of {", ".join(BACKENDS)}')
     if name == 'auto':
-        if device.type != 'cpu' or precision != 'fp32':
+        if device.type != 'cpu':
             return 'torch'
         installed = available_backends()
+        if (automatic_precision and 'openvino-int8' in installed
+                and cpu_has_int8_dot_product()):
+            return 'openvino-int8'
+        if precision != 'fp32':
+            return 'torch'
         return next(b for b in AUTO_ORDER if b in installed)
     if name == 'torch':
         return name

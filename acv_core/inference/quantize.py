@@ -37,8 +37,11 @@ __all__ = [
     'CALIBRATION_SCENES',
     'CALIBRATION_SEED',
     'FP32_LAYERS',
+    'QUANTIZATION_BYTES_PER_PIXEL',
     'QUANTIZATION_RECIPE',
+    'available_memory_bytes',
     'calibration_inputs',
+    'check_quantization_memory',
     'export_int8',
     'quantize_int8',
 ]
@@ -52,6 +55,11 @@ CALIBRATION_SEED = 900_000
 FP32_LAYERS = ('feature_extraction/firstconv',)
 #: Names the recipe in the cached file's name and metadata: a change of it quantises afresh.
 QUANTIZATION_RECIPE = f'qdq-u8s8-minmax-c{CALIBRATION_SCENES}-f1g'
+#: Memory the export and quantisation take per pixel of the padded size, beyond the process's
+#: own: peaks of 3.6, 7.6 and 11.7 GB resident at 192x640, 480x640 and 384x1248 (2026-12-24),
+#: 0.8 GB and 23 kB a pixel.
+QUANTIZATION_BYTES_PER_PIXEL = 23_000
+_MEMINFO = Path('/proc/meminfo')
 
 def _grouped(node: Any) -> bool:
     """A convolution with more than one group."""
@@ -132,11 +140,40 @@ def quantize_int8(onnx_file: str | os.PathLike[str], output: str | os.PathLike[s
     return metadata
 
 
+def available_memory_bytes(meminfo: Path | None = None) -> int | None:
+    """The memory the kernel says new work can have without swapping (``MemAvailable``);
+    None where that cannot be read (``meminfo``: default ``/proc/meminfo``)."""
+    try:
+        text = (meminfo or _MEMINFO).read_text(encoding='ascii', errors='replace')
+    except OSError:
+        return None
+    for line in text.splitlines():
+        name, _, value = line.partition(':')
+        if name == 'MemAvailable' and value.split() and value.split()[0].isdigit():
+            return int(value.split()[0]) * 1024
+    return None
+
+
+def check_quantization_memory(height: int, width: int, *, meminfo: Path | None = None) -> None:
+    """InputError, before any work, where quantising at ``height`` x ``width`` would need
+    more memory than is available (:data:`QUANTIZATION_BYTES_PER_PIXEL`): the process would
+    otherwise be ended by the kernel part way."""
+    needed = QUANTIZATION_BYTES_PER_PIXEL * height * width
+    available = available_memory_bytes(meminfo)
+    if available is not None and needed > available:
+        raise InputError(f'int8 quantisation at {height}x{width} needs about {needed / 1e9:.1f} '
+                         f'GB of memory and {available / 1e9:.1f} GB is available: use backend '
+                         'openvino, a smaller input_scale, or a cached int8 file made elsewhere')
+
+
 def export_int8(network: Any, output: str | os.PathLike[str], *, height: int, width: int,
                 max_disparity_px: int, extra: dict[str, str] | None = None) -> dict[str, str]:
     """:func:`~acv_core.inference.export.export_onnx` to a temporary file, then
-    :func:`quantize_int8` of it to ``output``; return the metadata written."""
-    from acv_core.inference.export import export_via_onnx
+    :func:`quantize_int8` of it to ``output``; return the metadata written. InputError first
+    where the memory it needs is not available (:func:`check_quantization_memory`)."""
+    from acv_core.inference.export import export_via_onnx, padded_size
+
+    check_quantization_memory(*padded_size(network, height, width))
 
     return export_via_onnx(network, output, quantize_int8, height=height, width=width,
                            max_disparity_px=max_disparity_px, extra=extra)

@@ -48,6 +48,7 @@ from acv_core.inference.backends import (
     RUNTIME_BACKENDS,
     RUNTIME_PRECISIONS,
     RuntimeForward,
+    cpu_flags,
     resolve_backend,
 )
 from acv_core.inference.export import IMAGENET_MEAN, IMAGENET_STD
@@ -131,16 +132,17 @@ def _trained_ranges(variant: str, metadata: WeightsMetadata | None,
 
 def cpu_has_fast_bf16(cpuinfo: Path = _CPUINFO) -> bool:
     """Whether this CPU has AMX or AVX512-BF16 (bf16 autocast then pays off)."""
-    try:
-        text = cpuinfo.read_text(encoding='ascii', errors='replace')
-    except OSError:
-        text = ''
-    for line in text.splitlines():
-        if line.startswith(('flags', 'Features')):
-            return bool(_BF16_CPU_FLAGS & set(line.partition(':')[2].split()))
+    flags = cpu_flags(cpuinfo)
+    if flags is not None:
+        return bool(_BF16_CPU_FLAGS & flags)
     # No /proc/cpuinfo (not Linux): ask PyTorch's own CPU feature probe.
     probes = ('_is_amx_tile_supported', '_is_avx512_bf16_supported')
     return any(bool(getattr(torch.cpu, name, lambda: False)()) for name in probes)
+
+
+def _runtime_precision(backend: str, precision: str) -> str:
+    """``precision`` (what ``auto`` resolved to) where the runtime computes in it, else fp32."""
+    return precision if precision in RUNTIME_PRECISIONS[backend] else 'fp32'
 
 
 def resolve_device(device: str | torch.device) -> torch.device:
@@ -321,14 +323,17 @@ class StereoMatcher:
             torch.set_num_threads(threads)
         self._device = resolve_device(device)
         self._precision = resolve_precision(precision, self._device)
+        automatic = str(precision).strip().lower() == 'auto'
         named = str(backend).strip().lower()
-        if (named in RUNTIME_BACKENDS and str(precision).strip().lower() == 'auto'
-                and self._precision not in RUNTIME_PRECISIONS[named]):
-            self._precision = 'fp32'  # what the runtime computes in
+        if automatic and named in RUNTIME_BACKENDS:
+            self._precision = _runtime_precision(named, self._precision)
         self._max_disparity_px = _check_max_disparity(max_disparity_px)
         self._input_scale = _check_input_scale(input_scale)
         #: The backend the network's forward runs in (``auto`` resolved).
-        self.backend: str = resolve_backend(backend, self._device, self._precision)
+        self.backend: str = resolve_backend(backend, self._device, self._precision,
+                                            automatic_precision=automatic)
+        if automatic and self.backend in RUNTIME_BACKENDS:  # auto's pick: int8 takes fp32
+            self._precision = _runtime_precision(self.backend, self._precision)
         metadata: WeightsMetadata | None = None
         given = model
         if model is None:
