@@ -54,6 +54,29 @@ def test_export_forms_equal_the_ordinary_ones() -> None:
     assert torch.all(exported[:, :, 5, :, :5] == 0)
 
 
+@pytest.mark.parametrize('wide', (False, True))
+def test_the_refinements_export_form_gives_its_stem_the_same_input(wide: bool) -> None:
+    """Exported, the refinement correlates every warped view in one tensor; its stem's
+    114 (or fewer) input channels are the ordinary forward's, in the same order."""
+    generator = torch.Generator().manual_seed(3)
+    module = refinement.FullResolutionRefinement(wide_correlations=wide).eval()
+    left = torch.randn(1, 3, 40, 72, generator=generator)
+    right = torch.roll(left, shifts=-3, dims=3) + 0.05 * torch.randn(1, 3, 40, 72,
+                                                                    generator=generator)
+    disparity = 3.0 + torch.rand(1, 40, 72, generator=generator)
+    confidence = torch.rand(1, 40, 72, generator=generator)
+    seen: list[torch.Tensor] = []
+    hook = module.stem.register_forward_pre_hook(lambda _m, args: seen.append(args[0]))
+    with torch.no_grad():
+        ordinary = module(left, right, disparity, confidence)
+        with volumes.export_forms():
+            exported = module(left, right, disparity, confidence)
+    hook.remove()
+    assert seen[0].shape == seen[1].shape == (1, module.stem[0].in_channels, 40, 72)
+    torch.testing.assert_close(seen[1], seen[0], rtol=0, atol=1e-4)
+    torch.testing.assert_close(exported, ordinary, rtol=0, atol=1e-4)
+
+
 @pytest.fixture(scope='module')
 def cache(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return tmp_path_factory.mktemp('exports')

@@ -54,6 +54,7 @@ from acv_core import __version__
 from acv_core.errors import InputError
 from acv_core.inference.export import (
     DYNAMIC_TRACE_SIZE,
+    GRAPH_REVISION,
     INPUT_NAMES,
     SIZE_DIMENSIONS,
     export_onnx,
@@ -190,16 +191,16 @@ def cache_dir() -> Path:
 def cache_path(folder: Path, variant: str, fingerprint: str,
                shape: tuple[int | None, int | None, int], backend: str) -> Path:
     """The cached export of one weights, size (None, None: a dynamic-size export), range
-    and backend, the versions it depends on in its name (a new PyTorch or package version
-    exports afresh, a new OpenVINO converts afresh):
-    ``<variant>-<weights>-<H>x<W>-d<range>-torch<v>-acv<v>.onnx`` (``dynamic`` for
-    ``<H>x<W>``), which ONNX Runtime runs and OpenVINO converts, that name with
+    and backend, the versions it depends on in its name (a new PyTorch or package version or
+    :data:`~acv_core.inference.export.GRAPH_REVISION` exports afresh, a new OpenVINO converts
+    afresh): ``<variant>-<weights>-<H>x<W>-d<range>-torch<v>-acv<v>-g<revision>.onnx``
+    (``dynamic`` for ``<H>x<W>``), which ONNX Runtime runs and OpenVINO converts, that name with
     ``-openvino<v>.xml``, and with ``-<recipe>-onnxruntime<v>.onnx`` for the int8 form (the
     quantiser's version: both int8 backends run that one file)."""
     height, width, max_disparity_px = shape
     size = 'dynamic' if height is None or width is None else f'{height}x{width}'
     name = (f'{variant}-{fingerprint[:16]}-{size}-d{max_disparity_px}-'
-            f'torch{torch.__version__.split("+")[0]}-acv{__version__}')
+            f'torch{torch.__version__.split("+")[0]}-acv{__version__}-g{GRAPH_REVISION}')
     if backend == 'openvino':
         name += f'-openvino{backend_version(backend)}'
     elif backend in INT8_BACKENDS:

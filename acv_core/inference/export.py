@@ -57,6 +57,7 @@ from acv_core.nets.volumes import export_forms
 __all__ = [
     'DYNAMIC_TRACE_SIZE',
     'EXPORT_FORMATS',
+    'GRAPH_REVISION',
     'IMAGENET_MEAN',
     'IMAGENET_STD',
     'INPUT_NAMES',
@@ -94,6 +95,11 @@ SIZE_DIMENSIONS = ('height', 'width')
 DYNAMIC_TRACE_SIZE = (128, 256)
 #: ONNX opset of the exports (GridSample needs 16).
 OPSET = 17
+#: The exported graph's revision, in the cache's file names and the metadata: raised when
+#: the graph a network exports as changes (its operations, not only its values), so that
+#: cached exports of an older form are made afresh. 2: the refinement's correlations of
+#: every view in one tensor.
+GRAPH_REVISION = 2
 #: Prefix of the metadata keys (ONNX ``metadata_props``, OpenVINO ``rt_info``).
 METADATA_PREFIX = 'acv_'
 
@@ -166,6 +172,7 @@ def export_metadata(network: StereoNetwork, height: int, width: int, max_dispari
                               for name in INPUT_NAMES}),
         'outputs': json.dumps({'disparity': 'float32 1xHxW, px', 'confidence': 'float32 1xHxW'}),
         'format': fmt,
+        'graph_revision': str(GRAPH_REVISION),
         'acv_core': __version__,
         'torch': torch.__version__,
         **dict(extra or {}),

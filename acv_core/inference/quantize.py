@@ -15,10 +15,15 @@ quantised +0.54 px / +1.3 points, 0.64x; refinement and classifiers also fp32 +0
 0.70x; grouped convolutions fp32 +0.50 / +1.0, 0.74x; these two kept fp32 +0.01 / +0.5, 0.66x
 (the time against the fp32 export's, one process, on the CPU above).
 
-It is an option, not a default (docs/performance.md#int8): on a 2-core Zen 4 (AVX-512 VNNI) it
-took 0.72-0.76x the fp32 ONNX Runtime backend's time (about OpenVINO fp32's), and the whole
-output stayed within 0.01 px of fp32 on the real validation sets but lost 0.11 px EPE and 0.66
-points of bad-3 on synthetic-val, beyond the bar a default needs.
+Run by ONNX Runtime (``onnxruntime-int8``) it is an option, not a default
+(docs/performance.md#int8): on a 2-core Zen 4 (AVX-512 VNNI) it took 0.72-0.76x the fp32 ONNX
+Runtime backend's time (about OpenVINO fp32's), and the whole output stayed within 0.01 px of
+fp32 on the real validation sets but lost 0.09 px EPE and 0.50 points of bad-3 on
+synthetic-val, beyond the bar a default needs. Run by OpenVINO (``openvino-int8``) the same
+file took 0.6x OpenVINO f32's time and stayed within 0.015 px and 0.18 points on every set,
+and ``auto`` picks it on CPUs with int8 dot products. The quantisation itself needs memory in
+proportion to the image (:data:`QUANTIZATION_BYTES_PER_PIXEL`; 11.7 GB at 384x1248) and
+refuses where that is not available (:func:`check_quantization_memory`).
 """
 
 from __future__ import annotations

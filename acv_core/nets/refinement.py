@@ -298,25 +298,37 @@ class FullResolutionRefinement(nn.Module):
             return ((left - view).abs().mean(1, keepdim=True),
                     _correlate(windows, grey, view.mean(1, keepdim=True)))
 
-        at_d = compare(warped)
         # the disparities compared: the shifts about d, then the candidates; None is d itself
         # (the 0 px shift and the first candidate), compared once
         samples: list[Tensor | None] = [None if s == 0 else disparity + s
                                         for s in COST_SHIFTS_PX]
         samples += [None if offset == (0, 0) else candidates[:, k]
                     for k, offset in enumerate(PROPAGATION_OFFSETS_PX)]
+        # correlations only, of the grey right view warped (the mean of the warped channels,
+        # a third of the work): the cost is for the module's reach
+        wide = [disparity + s for s in WIDE_SHIFTS_PX] if self.wide_correlations else []
+        grey_right = right.mean(1, keepdim=True)
         costs, correlations = [], []
-        # one warped view at a time: its correlation's temporaries stay in the CPU's cache
-        for sampled in samples:
-            cost_k, correlation_k = (at_d if sampled is None
-                                     else compare(warp_to_left(right, sampled)))
-            costs.append(cost_k)
-            correlations.append(correlation_k)
-        if self.wide_correlations:  # correlations only: the cost is for the module's reach
-            # the grey right view warped (the mean of the warped channels, a third of the work)
-            grey_right = right.mean(1, keepdim=True)
-            correlations += [_correlate(windows, grey, warp_to_left(grey_right, disparity + s))
-                             for s in WIDE_SHIFTS_PX]
+        if exporting():
+            # every view's correlation at once: the runtimes pool each channel of one tensor
+            # (window sums over 1-channel tensors, one per view, use a sixteenth of their
+            # vector lanes: 0.8 of OpenVINO's 2.5 s at 384x1248)
+            views = [warped if sampled is None else warp_to_left(right, sampled)
+                     for sampled in samples]
+            costs = [(left - view).abs().mean(1, keepdim=True) for view in views]
+            greys = [view.mean(1, keepdim=True) for view in views]
+            greys += [warp_to_left(grey_right, shifted) for shifted in wide]
+            correlations = [_correlate(windows, grey, torch.cat(greys, dim=1))]
+        else:
+            at_d = compare(warped)
+            # one warped view at a time: its correlation's temporaries stay in the CPU's cache
+            for sampled in samples:
+                cost_k, correlation_k = (at_d if sampled is None
+                                         else compare(warp_to_left(right, sampled)))
+                costs.append(cost_k)
+                correlations.append(correlation_k)
+            correlations += [_correlate(windows, grey, warp_to_left(grey_right, shifted))
+                             for shifted in wide]
         # the 3x3 mean of the pixels inside the image (average pooling without the padding,
         # as window sums: on a CPU several times faster than the pooling kernel)
         cost = _window_sum(torch.cat(costs, dim=1), _COST_WINDOW_PX) / _window_counts(
