@@ -110,8 +110,8 @@ PARAMETERS: tuple[ParamSpec, ...] = (
         'torch',
         "Where the network's forward runs: torch, onnxruntime, openvino (CPU; fp32 or bf16), "
         'onnxruntime-int8, openvino-int8 or auto (the fastest installed). The runtimes export '
-        'the network on the first pair of each max disparity (int8: of each image size; a '
-        'minute or more) and cache the export.',
+        'the network on the first pair of each max disparity (int8: and quantise it; up to a '
+        'minute) and cache the export.',
         read_only=True,
         choices=BACKEND_CHOICES,
     ),

@@ -14,7 +14,7 @@ import torch
 from acv_core.cli import main
 from acv_core.datasets.synthetic import generate_pair
 from acv_core.errors import InputError
-from acv_core.inference import backends
+from acv_core.inference import backends, quantize
 from acv_core.inference.export import (
     normalised_input,
     padded_size,
@@ -162,10 +162,12 @@ def test_int8_backend_quantises_the_export_and_stays_close(
     assert 0.0 < difference <= 1.5
     assert (got.valid != expected.valid).mean() <= 0.01
     files = [p for p in cache.iterdir() if QUANTIZATION_RECIPE in p.name]
-    assert len(files) == 1 and '64x96-d192' in files[0].name and files[0].suffix == '.onnx'
+    # one dynamic-size file, calibrated at the validation scenes' size, for every size
+    assert len(files) == 1 and '-dynamic-d192-' in files[0].name and files[0].suffix == '.onnx'
     meta = read_metadata(files[0])
     assert meta['format'] == 'onnx-int8' and meta['quantization'] == QUANTIZATION_RECIPE
-    assert meta['height'] == '64' and meta['weights_sha256'] == state_fingerprint(matcher.model)
+    assert (meta['height'], meta['calibration_size']) == ('dynamic', '256x512')
+    assert meta['weights_sha256'] == state_fingerprint(matcher.model)
     graph = onnx.load(str(files[0])).graph
     producer = {out: node.op_type for node in graph.node for out in node.output}
     convs = [n for n in graph.node if n.op_type in ('Conv', 'ConvTranspose')]
@@ -193,6 +195,12 @@ def test_int8_backend_quantises_the_export_and_stays_close(
     details = vino.backend_details()
     assert details['backend'] == 'openvino-int8' and details['inference_precision'] == ['int8']
     assert float(np.abs(by_openvino.disparity - got.disparity).mean()) <= 0.1
+    # another size: a session of the same file, nothing quantised
+    other = vino.match(*pairs[1])
+    assert other.disparity.shape == pairs[1][0].shape[:2]
+    assert float(np.abs(other.disparity - torch_results[1].disparity).mean()) <= 1.5
+    assert list(runtime.export_seconds.values()) == [0.0, 0.0]
+    assert [p for p in cache.iterdir() if QUANTIZATION_RECIPE in p.name] == files
     assert 0.0 < float(np.abs(by_openvino.disparity - expected.disparity).mean()) <= 1.5
     assert (by_openvino.valid != expected.valid).mean() <= 0.01
 
@@ -200,7 +208,6 @@ def test_int8_backend_quantises_the_export_and_stays_close(
 def test_int8_quantisation_refuses_without_the_memory_it_needs(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
         pairs: list[tuple[np.ndarray, np.ndarray]]) -> None:
-    from acv_core.inference import quantize
 
     info = tmp_path / 'meminfo'
     info.write_text('MemTotal:       24000000 kB\nMemFree:  1000 kB\n'
@@ -219,7 +226,7 @@ def test_int8_quantisation_refuses_without_the_memory_it_needs(
     for backend in backends.INT8_BACKENDS:
         matcher = StereoMatcher('acvnet_fast', device='cpu', max_disparity_px=MAX_DISPARITY,
                                 backend=backend, cache_dir=cache)
-        with pytest.raises(InputError, match=r'int8 quantisation at 64x96 needs about 0\.1 GB'):
+        with pytest.raises(InputError, match=r'int8 quantisation at 256x512 needs about 3\.0 GB'):
             matcher.match(*pairs[0])
     assert not cache.exists() or not any(cache.iterdir())
 
@@ -254,11 +261,13 @@ def test_export_command_writes_metadata(tmp_path: Path, capsys: pytest.CaptureFi
                  '--width', '90', '--max-disparity', '64']) == 0
     meta = read_metadata(quantised)
     assert meta['format'] == 'onnx-int8' and meta['height'] == '64'
+    assert meta['calibration_size'] == '64x96'  # a fixed-size file: at its own size
     assert meta['requested_max_disparity_px'] == '64' and 'quantization' in meta
 
 
 def test_a_dynamic_size_export_gives_the_networks_values_at_every_size(
-        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+        tmp_path: Path, capsys: pytest.CaptureFixture[str],
+        monkeypatch: pytest.MonkeyPatch) -> None:
     """``export --dynamic-size``: one file, free dimensions ``height`` and ``width``, run
     directly by ONNX Runtime and OpenVINO at sizes other than the traced one, each equal to
     PyTorch's forward at that size."""
@@ -300,9 +309,13 @@ def test_a_dynamic_size_export_gives_the_networks_values_at_every_size(
     assert main(['export', '--format', 'onnx', '--output', str(target), '--dynamic-size',
                  '--height', '64']) == 2
     assert 'leave out --height and --width' in capsys.readouterr().err
+    # the int8 form of a dynamic-size export (calibrated at 256x512: the backends test it)
+    calls: list[dict[str, object]] = []
+    monkeypatch.setattr(quantize, 'export_int8', lambda *a, **k: calls.append(k) or {})
     assert main(['export', '--format', 'onnx-int8', '--output', str(target),
-                 '--dynamic-size']) == 2
-    assert 'calibrated at one size' in capsys.readouterr().err
+                 '--dynamic-size']) == 0
+    assert len(calls) == 1 and calls[0]['dynamic_size'] is True
+    assert (calls[0]['height'], calls[0]['width']) == DYNAMIC_TRACE_SIZE
 
 
 def test_backend_choice(monkeypatch: pytest.MonkeyPatch) -> None:

@@ -2,7 +2,8 @@
 full-resolution refinement, as an ONNX or OpenVINO IR file at one image size (or, with
 ``--dynamic-size``, any) and one disparity range (:mod:`acv_core.inference.export`, which
 documents its inputs and outputs), or as ONNX quantised to int8
-(:mod:`acv_core.inference.quantize`, calibrated on synthetic scenes at its one size).
+(:mod:`acv_core.inference.quantize`, calibrated on synthetic scenes at its one size, or for
+``--dynamic-size`` at 256x512).
 
 The size is rounded up to the network's stride (32) and the range to the one the weights run
 at for the requested maximum
@@ -58,9 +59,6 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f'cannot write {output}: folder {output.parent} does not exist')
     if args.dynamic_size and (args.height is not None or args.width is not None):
         raise InputError('--dynamic-size exports every size: leave out --height and --width')
-    if args.dynamic_size and args.format == 'onnx-int8':
-        raise InputError('--dynamic-size: the int8 form is calibrated at one size; give '
-                         '--height and --width instead')
     matcher = StereoMatcher(args.model, weights=args.weights, device='cpu', precision='fp32',
                             max_disparity_px=args.max_disparity, optimize=False,
                             sgbm_fusion=False)
@@ -77,7 +75,7 @@ def run(args: argparse.Namespace) -> int:
         from acv_core.inference.quantize import export_int8
 
         export_int8(matcher.model, output, height=height, width=width,
-                    max_disparity_px=disparity, extra=extra)
+                    max_disparity_px=disparity, extra=extra, dynamic_size=args.dynamic_size)
     else:
         export_network(matcher.model, output, fmt=args.format, height=height, width=width,
                        max_disparity_px=disparity, extra=extra, dynamic_size=args.dynamic_size)

@@ -12,17 +12,17 @@ only ``model(left, right, max_disparity_px=...)`` inside
   precision hint ``f32``) or, asked for bf16, with its convolutions in bf16 and the arithmetic
   that prepares their inputs (warps, correlations, cost volumes) kept in f32
   (:func:`stage_inputs`);
-- ``onnxruntime-int8``: the ONNX export quantised to int8 (:mod:`acv_core.inference.quantize`:
-  calibrated on synthetic scenes at the export's size), run by ONNX Runtime: faster on an AVX2
-  CPU, less accurate (docs/performance.md#int8), never picked by ``auto``;
+- ``onnxruntime-int8``: the dynamic-size ONNX export quantised to int8
+  (:mod:`acv_core.inference.quantize`: calibrated on synthetic scenes), run by ONNX Runtime:
+  faster on an AVX2 CPU, less accurate (docs/performance.md#int8), never picked by ``auto``;
 - ``openvino-int8``: the same int8 file (quantised by ONNX Runtime's tools, so both packages
-  are needed) run by OpenVINO's CPU plugin, whose int8 convolutions are faster (1.8x its f32
-  forward at 384x1248 on 2 Zen 4 cores); the same accuracy, never picked by ``auto``;
+  are needed) run by OpenVINO's CPU plugin, whose int8 convolutions are faster (1.9x its f32
+  forward at 384x1248 on 2 Zen 4 cores) and closer to fp32;
 - ``auto``: the fastest measured whose accuracy holds (``acv-stereo bench --backend all``;
   docs/performance.md): with ``precision`` ``auto`` on a CPU with int8 dot products
-  (:func:`cpu_has_int8_dot_product`), ``openvino-int8`` where installed (within 0.015 px EPE
-  and 0.18 points of bad-3 of fp32 on the validation sets, 1.4x faster than PyTorch bf16 on
-  2 Zen 4 cores); otherwise in fp32 :data:`AUTO_ORDER` (on a 2-core AVX2 EPYC), that is
+  (:func:`cpu_has_int8_dot_product`), ``openvino-int8`` where installed (within 0.03 px EPE
+  and 0.2 points of bad-3 of fp32 on the validation sets, the fastest backend on 2 Zen 4
+  cores); otherwise in fp32 :data:`AUTO_ORDER` (on a 2-core AVX2 EPYC), that is
   installed; PyTorch on a GPU or in another precision (in bf16 OpenVINO and PyTorch were
   level on the Zen 4 EPYC, and PyTorch's first frame waits for no export).
 
@@ -32,8 +32,9 @@ of the runtime, PyTorch and this package (:func:`cache_path`), so a second start
 them. ONNX Runtime and OpenVINO run a dynamic-size export (seconds to make, traced at
 :data:`~acv_core.inference.export.DYNAMIC_TRACE_SIZE`), fixed to each padded size as it is
 loaded (:class:`_Session`: free-dimension overrides, ``reshape``), so a new image size or
-``input_scale`` costs a session, not an export; the int8 form is quantised and cached per
-padded size, since its calibration runs at that size. Nothing is downloaded.
+``input_scale`` costs a session, not an export; the int8 form is that export quantised once
+(calibrated at :data:`~acv_core.inference.quantize.DYNAMIC_CALIBRATION_SIZE`) and loaded the
+same way. Nothing is downloaded.
 """
 
 from __future__ import annotations
@@ -86,7 +87,7 @@ __all__ = [
 
 BACKENDS = ('torch', 'onnxruntime', 'openvino', 'onnxruntime-int8', 'openvino-int8', 'auto')
 RUNTIME_BACKENDS = ('onnxruntime', 'openvino', 'onnxruntime-int8', 'openvino-int8')
-#: The backends that run the int8 form (one file per padded size, shared by both).
+#: The backends that run the int8 form (one dynamic-size file, shared by both).
 INT8_BACKENDS = ('onnxruntime-int8', 'openvino-int8')
 #: What ``auto`` picks on a CPU in fp32, first installed wins: the order of the measured
 #: latencies at 384x1248 and 256x512 on 2 AVX2 cores (docs/performance.md).
@@ -196,7 +197,8 @@ def cache_path(folder: Path, variant: str, fingerprint: str,
     afresh): ``<variant>-<weights>-<H>x<W>-d<range>-torch<v>-acv<v>-g<revision>.onnx``
     (``dynamic`` for ``<H>x<W>``), which ONNX Runtime runs and OpenVINO converts, that name with
     ``-openvino<v>.xml``, and with ``-<recipe>-onnxruntime<v>.onnx`` for the int8 form (the
-    quantiser's version: both int8 backends run that one file)."""
+    quantiser's version: both int8 backends run that one file; ``<H>x<W>``: the size of a
+    fixed-size int8 export, ``acv-stereo export --height --width``)."""
     height, width, max_disparity_px = shape
     size = 'dynamic' if height is None or width is None else f'{height}x{width}'
     name = (f'{variant}-{fingerprint[:16]}-{size}-d{max_disparity_px}-'
@@ -336,8 +338,8 @@ class RuntimeForward:
     with the forward itself in ONNX Runtime or OpenVINO.
 
     Args:
-        network: the eval-mode network as loaded (exported on first use: of each disparity
-            range, and for int8 of each size).
+        network: the eval-mode network as loaded (exported on first use of each disparity
+            range).
         backend: one of :data:`RUNTIME_BACKENDS`.
         threads: CPU threads of the runtime; None: PyTorch's current number.
         folder: export cache (default :func:`cache_dir`).
@@ -364,17 +366,11 @@ class RuntimeForward:
         #: Seconds each (size, range) took to export (0: loaded from the cache), for logs.
         self.export_seconds: dict[tuple[int, int, int], float] = {}
 
-    @property
-    def dynamic_size(self) -> bool:
-        """Whether this backend runs one dynamic-size export for every size."""
-        return self.backend not in INT8_BACKENDS
-
     def model_path(self, height: int, width: int, max_disparity_px: int) -> Path:
-        """The cached export for a padded size (ignored by a dynamic-size backend) and a
-        rounded range."""
-        size = (None, None) if self.dynamic_size else (height, width)
+        """The cached export for a rounded range: one dynamic-size file serves every padded
+        size (``height``, ``width``: unused)."""
         return cache_path(self.folder, self.network.variant, self.fingerprint,
-                          (*size, max_disparity_px), self.backend)
+                          (None, None, max_disparity_px), self.backend)
 
     def session(self, height: int, width: int, max_disparity_px: int) -> _Session:
         """The loaded export for a padded size and rounded range: from the cache, else
@@ -388,25 +384,27 @@ class RuntimeForward:
             start = time.perf_counter()
             self.export_seconds[key] = 0.0
             if not path.exists():
-                if self.backend in INT8_BACKENDS:
-                    from acv_core.inference.quantize import export_int8
+                onnx_file = cache_path(self.folder, self.network.variant, self.fingerprint,
+                                       (None, None, max_disparity_px), 'onnxruntime')
+                if self.backend in INT8_BACKENDS:  # first, where its memory is not there
+                    from acv_core.inference.quantize import (
+                        DYNAMIC_CALIBRATION_SIZE,
+                        check_quantization_memory,
+                        quantize_int8,
+                    )
 
-                    export_int8(self.network, path, height=height, width=width,
-                                max_disparity_px=max_disparity_px)
-                else:
-                    onnx_file = cache_path(self.folder, self.network.variant,
-                                           self.fingerprint, (None, None, max_disparity_px),
-                                           'onnxruntime')
-                    if not onnx_file.exists():
-                        export_onnx(self.network, onnx_file, height=DYNAMIC_TRACE_SIZE[0],
-                                    width=DYNAMIC_TRACE_SIZE[1],
-                                    max_disparity_px=max_disparity_px, dynamic_size=True)
-                    if self.backend == 'openvino':
-                        onnx_to_openvino(onnx_file, path)
+                    check_quantization_memory(*DYNAMIC_CALIBRATION_SIZE)
+                if not onnx_file.exists():
+                    export_onnx(self.network, onnx_file, height=DYNAMIC_TRACE_SIZE[0],
+                                width=DYNAMIC_TRACE_SIZE[1],
+                                max_disparity_px=max_disparity_px, dynamic_size=True)
+                if self.backend == 'openvino':
+                    onnx_to_openvino(onnx_file, path)
+                elif self.backend in INT8_BACKENDS:
+                    quantize_int8(onnx_file, path)
                 self.export_seconds[key] = time.perf_counter() - start
             threads = self.threads if self.threads is not None else torch.get_num_threads()
-            created = _Session(self.backend, path, threads,
-                               (height, width) if self.dynamic_size else None, self.precision)
+            created = _Session(self.backend, path, threads, (height, width), self.precision)
             self._sessions[key] = created
             return created
 

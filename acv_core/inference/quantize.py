@@ -5,11 +5,13 @@ convolutions and matrix products in int8 (QDQ format: uint8 activations with per
 scales, int8 weights with per-channel scales, 7-bit ranges so that AVX2's ``vpmaddubsw``
 cannot saturate), the rest in fp32. The scales are calibrated by running the fp32 export on
 :data:`CALIBRATION_SCENES` synthetic scenes of the training distribution (seeds from
-:data:`CALIBRATION_SEED`; the validation set's start at 2**40) at the export's own size and
-disparity range, min-max over each tensor. The layers whose int8 rounding cost the most
-accuracy stay fp32: the first convolutions of the feature trunk (:data:`FP32_LAYERS`), which
-see the images themselves, and every grouped convolution (the depthwise adaptive patch
-matching of the correlation volume, whose small values int8 scales round away). Measured on
+:data:`CALIBRATION_SEED`; the validation set's start at 2**40) at the export's disparity range
+and its own size, or for a dynamic-size export (what the backends run: one int8 file for every
+image size) at :data:`DYNAMIC_CALIBRATION_SIZE`, min-max over each tensor. The layers whose
+int8 rounding cost the most accuracy stay fp32: the first convolutions of the feature trunk
+(:data:`FP32_LAYERS`), which see the images themselves, and every grouped convolution (the
+depthwise adaptive patch matching of the correlation volume, whose small values int8 scales
+round away). Measured on
 4 synthetic-val pairs at 256x512 against the fp32 export (EPE / bad-3 change, time): all
 quantised +0.54 px / +1.3 points, 0.64x; refinement and classifiers also fp32 +0.54 / +1.1,
 0.70x; grouped convolutions fp32 +0.50 / +1.0, 0.74x; these two kept fp32 +0.01 / +0.5, 0.66x
@@ -20,17 +22,18 @@ Run by ONNX Runtime (``onnxruntime-int8``) it is an option, not a default
 Runtime backend's time (about OpenVINO fp32's), and the whole output stayed within 0.01 px of
 fp32 on the real validation sets but lost 0.09 px EPE and 0.50 points of bad-3 on
 synthetic-val, beyond the bar a default needs. Run by OpenVINO (``openvino-int8``) the same
-file took 0.6x OpenVINO f32's time and stayed within 0.015 px and 0.18 points on every set,
-and ``auto`` picks it on CPUs with int8 dot products. The quantisation itself needs memory in
-proportion to the image (:data:`QUANTIZATION_BYTES_PER_PIXEL`; 11.7 GB at 384x1248) and
-refuses where that is not available (:func:`check_quantization_memory`).
+file took 0.6x OpenVINO f32's time and stayed within 0.03 px and 0.2 points on every set
+(calibrated at 256x512 and run at each set's size), and ``auto`` picks it on CPUs with int8
+dot products. The quantisation itself needs memory in proportion to the calibration size
+(:data:`QUANTIZATION_BYTES_PER_PIXEL`: 3.3 GB at 256x512, 11.7 GB at 384x1248) and refuses
+where that is not available (:func:`check_quantization_memory`).
 """
 
 from __future__ import annotations
 
 import os
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -41,11 +44,13 @@ from acv_core.errors import InputError
 __all__ = [
     'CALIBRATION_SCENES',
     'CALIBRATION_SEED',
+    'DYNAMIC_CALIBRATION_SIZE',
     'FP32_LAYERS',
     'QUANTIZATION_BYTES_PER_PIXEL',
     'QUANTIZATION_RECIPE',
     'available_memory_bytes',
     'calibration_inputs',
+    'calibration_size',
     'check_quantization_memory',
     'export_int8',
     'quantize_int8',
@@ -58,6 +63,11 @@ CALIBRATION_SEED = 900_000
 #: Module paths (in the exported graph's node names) whose layers stay fp32; grouped
 #: convolutions stay fp32 too.
 FP32_LAYERS = ('feature_extraction/firstconv',)
+#: The size a dynamic-size export is calibrated at: the synthetic validation scenes' (the
+#: scales are per tensor, so they carry to other sizes: at 384x1248 on KITTI val the whole
+#: output was within 0.001 px of a file calibrated at that size; docs/performance.md#int8),
+#: and a fifth of the memory 384x1248 would take.
+DYNAMIC_CALIBRATION_SIZE = (256, 512)
 #: Names the recipe in the cached file's name and metadata: a change of it quantises afresh.
 QUANTIZATION_RECIPE = f'qdq-u8s8-minmax-c{CALIBRATION_SCENES}-f1g'
 #: Memory the export and quantisation take per pixel of the padded size, beyond the process's
@@ -85,11 +95,26 @@ def calibration_inputs(height: int, width: int, max_disparity_px: int, *,
                INPUT_NAMES[1]: normalised_input(pair.right)[None]}
 
 
+def calibration_size(metadata: Mapping[str, str], *, source: str = 'the export'
+                     ) -> tuple[int, int]:
+    """The size an export's int8 form is calibrated at: its own, or for a dynamic-size one
+    :data:`DYNAMIC_CALIBRATION_SIZE`. InputError for metadata without a size."""
+    if metadata.get('height') == 'dynamic':
+        return DYNAMIC_CALIBRATION_SIZE
+    try:
+        return int(metadata['height']), int(metadata['width'])
+    except (KeyError, ValueError):
+        raise InputError(f'{source}: not an export of acv-stereo (no size in its '
+                         'metadata)') from None
+
+
 def quantize_int8(onnx_file: str | os.PathLike[str], output: str | os.PathLike[str], *,
                   scenes: int = CALIBRATION_SCENES) -> dict[str, str]:
     """Write the int8 form of an fp32 export of :func:`~acv_core.inference.export.export_onnx`
-    to ``output`` (its metadata kept, ``format`` set to ``onnx-int8`` and the recipe added);
-    return the metadata."""
+    to ``output`` (its metadata kept, ``format`` set to ``onnx-int8``, the recipe and the
+    calibration size added), calibrated at :func:`calibration_size`; return the metadata.
+    InputError first where the memory that takes is not available
+    (:func:`check_quantization_memory`)."""
     import onnx
     from onnxruntime.quantization import (
         CalibrationDataReader,
@@ -104,12 +129,13 @@ def quantize_int8(onnx_file: str | os.PathLike[str], output: str | os.PathLike[s
     if scenes < 1:
         raise InputError(f'int8 calibration needs at least one scene, got {scenes}')
     metadata = read_metadata(onnx_file)
+    height, width = calibration_size(metadata, source=str(onnx_file))
     try:
-        height, width = int(metadata['height']), int(metadata['width'])
         max_disparity_px = int(metadata['max_disparity_px'])
     except (KeyError, ValueError):
-        raise InputError(f'{onnx_file}: not an export of acv-stereo (no size in its '
+        raise InputError(f'{onnx_file}: not an export of acv-stereo (no range in its '
                          'metadata)') from None
+    check_quantization_memory(height, width)
 
     class _Scenes(CalibrationDataReader):  # type: ignore[misc]
         def __init__(self) -> None:
@@ -133,7 +159,8 @@ def quantize_int8(onnx_file: str | os.PathLike[str], output: str | os.PathLike[s
                         op_types_to_quantize=['Conv', 'ConvTranspose', 'MatMul'],
                         nodes_to_exclude=kept)
         model = onnx.load(str(quantized))
-        metadata = {**metadata, 'format': 'onnx-int8', 'quantization': QUANTIZATION_RECIPE}
+        metadata = {**metadata, 'format': 'onnx-int8', 'quantization': QUANTIZATION_RECIPE,
+                    'calibration_size': f'{height}x{width}'}
         del model.metadata_props[:]
         for key, value in metadata.items():
             entry = model.metadata_props.add()
@@ -172,13 +199,17 @@ def check_quantization_memory(height: int, width: int, *, meminfo: Path | None =
 
 
 def export_int8(network: Any, output: str | os.PathLike[str], *, height: int, width: int,
-                max_disparity_px: int, extra: dict[str, str] | None = None) -> dict[str, str]:
-    """:func:`~acv_core.inference.export.export_onnx` to a temporary file, then
-    :func:`quantize_int8` of it to ``output``; return the metadata written. InputError first
-    where the memory it needs is not available (:func:`check_quantization_memory`)."""
+                max_disparity_px: int, extra: dict[str, str] | None = None,
+                dynamic_size: bool = False) -> dict[str, str]:
+    """:func:`~acv_core.inference.export.export_onnx` to a temporary file (``dynamic_size``:
+    any size, traced at ``height`` x ``width``), then :func:`quantize_int8` of it to
+    ``output``; return the metadata written. InputError first where the memory it needs is
+    not available (:func:`check_quantization_memory`)."""
     from acv_core.inference.export import export_via_onnx, padded_size
 
-    check_quantization_memory(*padded_size(network, height, width))
+    check_quantization_memory(*(DYNAMIC_CALIBRATION_SIZE if dynamic_size
+                                else padded_size(network, height, width)))
 
     return export_via_onnx(network, output, quantize_int8, height=height, width=width,
-                           max_disparity_px=max_disparity_px, extra=extra)
+                           max_disparity_px=max_disparity_px, extra=extra,
+                           dynamic_size=dynamic_size)
