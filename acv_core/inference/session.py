@@ -297,8 +297,10 @@ class StereoMatcher:
             ``'openvino-int8'`` or ``'auto'``; everything around
             the forward (normalisation, ``input_scale``, padding, the disparity range, the
             confidence, the fusion) is the same code for each. The runtimes export the
-            network on first use of an image size and range and cache the export in
-            ``cache_dir`` (default :func:`acv_core.inference.backends.cache_dir`).
+            network (the int8 ones quantise it too) on first use of a disparity range, for
+            every image size, and cache the export in ``cache_dir`` (default
+            :func:`acv_core.inference.backends.cache_dir`); ``auto`` with ``precision``
+            ``auto`` runs int8 on CPUs with int8 dot products (the module's docstring).
     """
 
     def __init__(
