@@ -219,7 +219,7 @@ def test_int8_quantisation_refuses_without_the_memory_it_needs(
         quantize.check_quantization_memory(384, 1248, meminfo=info)
     assert quantize.available_memory_bytes(tmp_path / 'absent') is None
     quantize.check_quantization_memory(384, 1248, meminfo=tmp_path / 'absent')  # unknown: on
-    # a matcher's first pair: the one-line error before any export, nothing written
+    # a matcher's first pair: the one-line error before quantising, no int8 file written
     info.write_text('MemAvailable:      100000 kB\n')
     monkeypatch.setattr(quantize, '_MEMINFO', info)
     cache = tmp_path / 'cache'
@@ -228,7 +228,7 @@ def test_int8_quantisation_refuses_without_the_memory_it_needs(
                                 backend=backend, cache_dir=cache)
         with pytest.raises(InputError, match=r'int8 quantisation at 256x512 needs about 3\.0 GB'):
             matcher.match(*pairs[0])
-    assert not cache.exists() or not any(cache.iterdir())
+    assert not [p for p in cache.iterdir() if quantize.QUANTIZATION_RECIPE in p.name]
 
 
 def test_acvnet_exports_too(tmp_path: Path) -> None:

@@ -75,7 +75,7 @@ from torch.utils.flop_counter import FlopCounterMode
 from acv_core.datasets.synthetic import SceneConfig, generate_pair
 from acv_core.errors import InputError
 from acv_core.evaluation.reference import ReferenceFastACVNet, reference_forward
-from acv_core.inference.backends import available_backends, resolve_backend
+from acv_core.inference.backends import available_backends, cpuinfo_field, resolve_backend
 from acv_core.inference.rewrites import InferenceOptions, optimize_for_inference
 from acv_core.inference.session import StereoMatcher, scaled_size
 from acv_core.inference.weights import build_for_weights, default_weights_path, load_weights
@@ -187,12 +187,7 @@ def count_flops(
 
 def _cpuinfo_field(name: str) -> str | None:
     """The first ``name : value`` of ``/proc/cpuinfo`` (:data:`_CPUINFO`), None without it."""
-    try:
-        text = _CPUINFO.read_text(encoding='ascii', errors='replace')
-    except OSError:
-        return None
-    found = re.search(rf'^{re.escape(name)}\s*:\s*(.+)$', text, re.MULTILINE)
-    return found.group(1).strip() if found else None
+    return cpuinfo_field(name, _CPUINFO) or None
 
 
 def _cpu_mhz() -> float | None:

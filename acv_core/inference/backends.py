@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import importlib.util
 import os
+import re
 import threading
 import time
 from collections.abc import Callable
@@ -81,6 +82,7 @@ __all__ = [
     'cache_path',
     'cpu_flags',
     'cpu_has_int8_dot_product',
+    'cpuinfo_field',
     'resolve_backend',
     'stage_inputs',
 ]
@@ -115,16 +117,24 @@ def available_backends() -> tuple[str, ...]:
                        if all(importlib.util.find_spec(m) is not None for m in _MODULES[name])))
 
 
-def cpu_flags(cpuinfo: Path = _CPUINFO) -> frozenset[str] | None:
-    """The CPU's feature flags (``/proc/cpuinfo``'s ``flags``, on Arm ``Features``); None
-    where the file cannot be read or has neither."""
+def cpuinfo_field(name: str, cpuinfo: Path = _CPUINFO) -> str | None:
+    """The first ``name : value`` of ``/proc/cpuinfo``; None where the file cannot be read or
+    has no such field."""
     try:
         text = cpuinfo.read_text(encoding='ascii', errors='replace')
     except OSError:
         return None
-    for line in text.splitlines():
-        if line.startswith(('flags', 'Features')):
-            return frozenset(line.partition(':')[2].split())
+    found = re.search(rf'^{re.escape(name)}\s*:\s*(.*)$', text, re.MULTILINE)
+    return found.group(1).strip() if found else None
+
+
+def cpu_flags(cpuinfo: Path = _CPUINFO) -> frozenset[str] | None:
+    """The CPU's feature flags (``/proc/cpuinfo``'s ``flags``, on Arm ``Features``); None
+    where the file cannot be read or has neither."""
+    for name in ('flags', 'Features'):
+        value = cpuinfo_field(name, cpuinfo)
+        if value is not None:
+            return frozenset(value.split())
     return None
 
 
@@ -279,7 +289,6 @@ class _Session:
         #: ``int8`` (the quantised form's convolutions and matrix products).
         self.inference_precision = 'int8' if backend in INT8_BACKENDS else 'f32'
         self._run: Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
-        _check_precision(backend, precision)
         if backend in ('onnxruntime', 'onnxruntime-int8'):
             import onnxruntime as ort
 
@@ -386,14 +395,6 @@ class RuntimeForward:
             if not path.exists():
                 onnx_file = cache_path(self.folder, self.network.variant, self.fingerprint,
                                        (None, None, max_disparity_px), 'onnxruntime')
-                if self.backend in INT8_BACKENDS:  # first, where its memory is not there
-                    from acv_core.inference.quantize import (
-                        DYNAMIC_CALIBRATION_SIZE,
-                        check_quantization_memory,
-                        quantize_int8,
-                    )
-
-                    check_quantization_memory(*DYNAMIC_CALIBRATION_SIZE)
                 if not onnx_file.exists():
                     export_onnx(self.network, onnx_file, height=DYNAMIC_TRACE_SIZE[0],
                                 width=DYNAMIC_TRACE_SIZE[1],
@@ -401,6 +402,8 @@ class RuntimeForward:
                 if self.backend == 'openvino':
                     onnx_to_openvino(onnx_file, path)
                 elif self.backend in INT8_BACKENDS:
+                    from acv_core.inference.quantize import quantize_int8
+
                     quantize_int8(onnx_file, path)
                 self.export_seconds[key] = time.perf_counter() - start
             threads = self.threads if self.threads is not None else torch.get_num_threads()

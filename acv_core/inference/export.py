@@ -95,10 +95,10 @@ SIZE_DIMENSIONS = ('height', 'width')
 DYNAMIC_TRACE_SIZE = (128, 256)
 #: ONNX opset of the exports (GridSample needs 16).
 OPSET = 17
-#: The exported graph's revision, in the cache's file names and the metadata: raised when
-#: the graph a network exports as changes (its operations, not only its values), so that
-#: cached exports of an older form are made afresh. 2: the refinement's correlations of
-#: every view in one tensor.
+#: The exported graph's revision, in the cache's file names and the metadata: raised when a
+#: change of the graph a network exports as matters to how it runs (its speed, not only its
+#: values), so that cached exports of an older form are made afresh. 2: the refinement's
+#: correlations of every view in one tensor.
 GRAPH_REVISION = 2
 #: Prefix of the metadata keys (ONNX ``metadata_props``, OpenVINO ``rt_info``).
 METADATA_PREFIX = 'acv_'

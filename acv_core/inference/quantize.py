@@ -203,12 +203,9 @@ def export_int8(network: Any, output: str | os.PathLike[str], *, height: int, wi
                 dynamic_size: bool = False) -> dict[str, str]:
     """:func:`~acv_core.inference.export.export_onnx` to a temporary file (``dynamic_size``:
     any size, traced at ``height`` x ``width``), then :func:`quantize_int8` of it to
-    ``output``; return the metadata written. InputError first where the memory it needs is
-    not available (:func:`check_quantization_memory`)."""
-    from acv_core.inference.export import export_via_onnx, padded_size
-
-    check_quantization_memory(*(DYNAMIC_CALIBRATION_SIZE if dynamic_size
-                                else padded_size(network, height, width)))
+    ``output``; return the metadata written (InputError where the quantisation's memory is
+    not available: :func:`quantize_int8`)."""
+    from acv_core.inference.export import export_via_onnx
 
     return export_via_onnx(network, output, quantize_int8, height=height, width=width,
                            max_disparity_px=max_disparity_px, extra=extra,

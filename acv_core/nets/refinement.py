@@ -308,15 +308,18 @@ class FullResolutionRefinement(nn.Module):
         # a third of the work): the cost is for the module's reach
         wide = [disparity + s for s in WIDE_SHIFTS_PX] if self.wide_correlations else []
         grey_right = right.mean(1, keepdim=True)
-        costs, correlations = [], []
+        costs, correlations, greys = [], [], []
         if exporting():
             # every view's correlation at once: the runtimes pool each channel of one tensor
             # (window sums over 1-channel tensors, one per view, use a sixteenth of their
             # vector lanes: 0.8 of OpenVINO's 2.5 s at 384x1248)
-            views = [warped if sampled is None else warp_to_left(right, sampled)
-                     for sampled in samples]
-            costs = [(left - view).abs().mean(1, keepdim=True) for view in views]
-            greys = [view.mean(1, keepdim=True) for view in views]
+            at_d_cost, at_d_grey = (left - warped).abs().mean(1, keepdim=True), warped.mean(
+                1, keepdim=True)
+            for sampled in samples:
+                view = None if sampled is None else warp_to_left(right, sampled)
+                costs.append(at_d_cost if view is None
+                             else (left - view).abs().mean(1, keepdim=True))
+                greys.append(at_d_grey if view is None else view.mean(1, keepdim=True))
             greys += [warp_to_left(grey_right, shifted) for shifted in wide]
             correlations = [_correlate(windows, grey, torch.cat(greys, dim=1))]
         else:
