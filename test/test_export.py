@@ -429,7 +429,7 @@ def test_openvino_bf16_keeps_the_stage_inputs_in_f32(
     runtime = matcher._runtime
     assert runtime is not None
     (key,) = runtime._sessions
-    path = runtime.model_path(*key)
+    path = runtime.model_path(key[2])
     assert key[:2] == (96, 160)  # a multiple of the stride: the session runs the pair as it is
     model = openvino_core().read_model(str(path))
     model.reshape({name: [1, 3, 96, 160] for name in ('left', 'right')})

@@ -375,9 +375,9 @@ class RuntimeForward:
         #: Seconds each (size, range) took to export (0: loaded from the cache), for logs.
         self.export_seconds: dict[tuple[int, int, int], float] = {}
 
-    def model_path(self, height: int, width: int, max_disparity_px: int) -> Path:
+    def model_path(self, max_disparity_px: int) -> Path:
         """The cached export for a rounded range: one dynamic-size file serves every padded
-        size (``height``, ``width``: unused)."""
+        size."""
         return cache_path(self.folder, self.network.variant, self.fingerprint,
                           (None, None, max_disparity_px), self.backend)
 
@@ -389,7 +389,7 @@ class RuntimeForward:
             found = self._sessions.get(key)
             if found is not None:
                 return found
-            path = self.model_path(*key)
+            path = self.model_path(max_disparity_px)
             start = time.perf_counter()
             self.export_seconds[key] = 0.0
             if not path.exists():

@@ -195,7 +195,8 @@ def check_quantization_memory(height: int, width: int, *, meminfo: Path | None =
     if available is not None and needed > available:
         raise InputError(f'int8 quantisation at {height}x{width} needs about {needed / 1e9:.1f} '
                          f'GB of memory and {available / 1e9:.1f} GB is available: use backend '
-                         'openvino, a smaller input_scale, or a cached int8 file made elsewhere')
+                         'openvino (or onnxruntime), or copy in the cached int8 file from a '
+                         'machine with more memory')
 
 
 def export_int8(network: Any, output: str | os.PathLike[str], *, height: int, width: int,

@@ -294,9 +294,11 @@ class FullResolutionRefinement(nn.Module):
         grey = left.mean(1, keepdim=True)
         windows = _grey_windows(grey)
 
+        def cost_of(view: Tensor) -> Tensor:
+            return (left - view).abs().mean(1, keepdim=True)
+
         def compare(view: Tensor) -> tuple[Tensor, Tensor]:
-            return ((left - view).abs().mean(1, keepdim=True),
-                    _correlate(windows, grey, view.mean(1, keepdim=True)))
+            return cost_of(view), _correlate(windows, grey, view.mean(1, keepdim=True))
 
         # the disparities compared: the shifts about d, then the candidates; None is d itself
         # (the 0 px shift and the first candidate), compared once
@@ -306,22 +308,24 @@ class FullResolutionRefinement(nn.Module):
                     for k, offset in enumerate(PROPAGATION_OFFSETS_PX)]
         # correlations only, of the grey right view warped (the mean of the warped channels,
         # a third of the work): the cost is for the module's reach
-        wide = [disparity + s for s in WIDE_SHIFTS_PX] if self.wide_correlations else []
-        grey_right = right.mean(1, keepdim=True)
-        costs, correlations, greys = [], [], []
+        wide: list[Tensor] = []
+        if self.wide_correlations:
+            grey_right = right.mean(1, keepdim=True)
+            wide = [warp_to_left(grey_right, disparity + s) for s in WIDE_SHIFTS_PX]
+        costs, correlations = [], []
         if exporting():
             # every view's correlation at once: the runtimes pool each channel of one tensor
             # (window sums over 1-channel tensors, one per view, use a sixteenth of their
             # vector lanes: 0.8 of OpenVINO's 2.5 s at 384x1248)
-            at_d_cost, at_d_grey = (left - warped).abs().mean(1, keepdim=True), warped.mean(
-                1, keepdim=True)
+            at_d = cost_of(warped), warped.mean(1, keepdim=True)
+            greys = []
             for sampled in samples:
                 view = None if sampled is None else warp_to_left(right, sampled)
-                costs.append(at_d_cost if view is None
-                             else (left - view).abs().mean(1, keepdim=True))
-                greys.append(at_d_grey if view is None else view.mean(1, keepdim=True))
-            greys += [warp_to_left(grey_right, shifted) for shifted in wide]
-            correlations = [_correlate(windows, grey, torch.cat(greys, dim=1))]
+                cost_k, grey_k = at_d if view is None else (cost_of(view),
+                                                            view.mean(1, keepdim=True))
+                costs.append(cost_k)
+                greys.append(grey_k)
+            correlations = [_correlate(windows, grey, torch.cat(greys + wide, dim=1))]
         else:
             at_d = compare(warped)
             # one warped view at a time: its correlation's temporaries stay in the CPU's cache
@@ -330,8 +334,7 @@ class FullResolutionRefinement(nn.Module):
                                          else compare(warp_to_left(right, sampled)))
                 costs.append(cost_k)
                 correlations.append(correlation_k)
-            correlations += [_correlate(windows, grey, warp_to_left(grey_right, shifted))
-                             for shifted in wide]
+            correlations += [_correlate(windows, grey, view) for view in wide]
         # the 3x3 mean of the pixels inside the image (average pooling without the padding,
         # as window sums: on a CPU several times faster than the pooling kernel)
         cost = _window_sum(torch.cat(costs, dim=1), _COST_WINDOW_PX) / _window_counts(
