@@ -16,13 +16,15 @@ from acv_core.datasets.synthetic import generate_pair
 from acv_core.errors import InputError
 from acv_core.inference import backends, quantize
 from acv_core.inference.export import (
+    INPUT_NAMES,
+    import_openvino,
     normalised_input,
     padded_size,
     read_metadata,
     state_fingerprint,
 )
 from acv_core.inference.session import StereoMatcher, StereoResult
-from acv_core.nets import refinement, volumes
+from acv_core.nets import heads, refinement, volumes
 from acv_core.nets.builder import build_model
 
 pytest.importorskip('onnxruntime')
@@ -39,17 +41,23 @@ def test_export_forms_equal_the_ordinary_ones() -> None:
     ordinary = volumes.groupwise_correlation_volume(left, right, 8, 4)
     concat = volumes.concat_volume(left, right, 8)
     window = refinement._window_sum(left)
+    logits = torch.randn(2, 1, 5, 6, 20, generator=generator)
+    upsampled = heads.upsample_logits(logits, (10, 12, 40))
     assert not volumes.exporting()
     with volumes.export_forms():
         assert volumes.exporting()
         exported = volumes.groupwise_correlation_volume(left, right, 8, 4)
         concat_exported = volumes.concat_volume(left, right, 8)
         window_exported = refinement._window_sum(left)
+        upsampled_exported = heads.upsample_logits(logits, (10, 12, 40))
     assert not volumes.exporting()
     assert exported.shape == ordinary.shape == (2, 4, 8, 6, 20)
     torch.testing.assert_close(exported, ordinary, rtol=0, atol=1e-6)
     torch.testing.assert_close(concat_exported, concat, rtol=0, atol=0)
     torch.testing.assert_close(window_exported, window, rtol=0, atol=1e-5)
+    # trilinear, as a linear interpolation along the disparities and a bilinear one
+    assert upsampled_exported.shape == upsampled.shape == (2, 10, 12, 40)
+    torch.testing.assert_close(upsampled_exported, upsampled, rtol=0, atol=1e-5)
     # zeros left of the shift, as the definition says
     assert torch.all(exported[:, :, 5, :, :5] == 0)
 
@@ -177,6 +185,30 @@ def test_int8_backend_quantises_the_export_and_stays_close(
                if any(a.name == 'group' and a.i > 1 for a in n.attribute)}
     assert len(int8) > len(convs) // 2 and first and grouped
     assert not int8 & (first | grouped)
+    # transposed convolutions read int8 without a zero point where their input takes either
+    # sign (OpenVINO runs them in int8 only so), uint8 after a ReLU
+    zero_points = {i.name: onnx.numpy_helper.to_array(i) for i in graph.initializer}
+    dequantise = {n.output[0]: n for n in graph.node if n.op_type == 'DequantizeLinear'}
+    quantise = {n.output[0]: n for n in graph.node if n.op_type == 'QuantizeLinear'}
+    transposed = [n for n in convs if n.op_type == 'ConvTranspose']
+    signs = set()
+    for node in transposed:
+        dq = dequantise[node.input[0]]
+        zero_point = zero_points[dq.input[2]]
+        after_relu = producer[quantise[dq.input[0]].input[0]] == 'Relu'
+        assert zero_point.dtype == (np.uint8 if after_relu else np.int8), node.name
+        assert after_relu or int(zero_point) == 0
+        signs.add(after_relu)
+    assert len(transposed) == 4 and signs == {True, False}
+    ov = import_openvino()
+    ov_model = ov.Core().read_model(str(files[0]))
+    ov_model.reshape({name: [1, 3, *SIZES[0]] for name in INPUT_NAMES})
+    compiled = ov.Core().compile_model(ov_model, 'CPU', {'INFERENCE_NUM_THREADS': 1,
+                                                         'INFERENCE_PRECISION_HINT': 'f32'})
+    runs = [op.get_rt_info()['runtimePrecision'].astype(str)
+            for op in compiled.get_runtime_model().get_ops()
+            if op.get_rt_info()['layerType'].astype(str) == 'Deconvolution']
+    assert len(runs) == 4 and all(run.lower() in ('i8', 'u8') for run in runs), runs
     # the cache holds it: a second matcher loads it and quantises nothing
     again = StereoMatcher('acvnet_fast', device='cpu', max_disparity_px=MAX_DISPARITY,
                           backend='onnxruntime-int8', cache_dir=cache)

@@ -2,8 +2,9 @@
 
 The ``onnxruntime-int8`` backend (:mod:`acv_core.inference.backends`) runs the network's
 convolutions and matrix products in int8 (QDQ format: uint8 activations with per-tensor
-scales, int8 weights with per-channel scales, 7-bit ranges so that AVX2's ``vpmaddubsw``
-cannot saturate), the rest in fp32. The scales are calibrated by running the fp32 export on
+scales, symmetric int8 ones where a transposed convolution reads values of either sign
+(:func:`signed_transposed_inputs`), int8 weights with per-channel scales, 7-bit ranges so
+that AVX2's ``vpmaddubsw`` cannot saturate), the rest in fp32. The scales are calibrated by running the fp32 export on
 :data:`CALIBRATION_SCENES` synthetic scenes of the training distribution (seeds from
 :data:`CALIBRATION_SEED`; the validation set's start at 2**40) at the export's disparity range
 and its own size, or for a dynamic-size export (what the backends run: one int8 file for every
@@ -54,6 +55,7 @@ __all__ = [
     'check_quantization_memory',
     'export_int8',
     'quantize_int8',
+    'signed_transposed_inputs',
 ]
 
 #: Synthetic scenes the scales are calibrated on.
@@ -68,8 +70,9 @@ FP32_LAYERS = ('feature_extraction/firstconv',)
 #: output was within 0.001 px of a file calibrated at that size; docs/performance.md#int8),
 #: and a fifth of the memory 384x1248 would take.
 DYNAMIC_CALIBRATION_SIZE = (256, 512)
-#: Names the recipe in the cached file's name and metadata: a change of it quantises afresh.
-QUANTIZATION_RECIPE = f'qdq-u8s8-minmax-c{CALIBRATION_SCENES}-f1g'
+#: Names the recipe in the cached file's name and metadata: a change of it quantises afresh
+#: (``t8``: the signed inputs of transposed convolutions in symmetric int8).
+QUANTIZATION_RECIPE = f'qdq-u8s8-minmax-c{CALIBRATION_SCENES}-f1g-t8'
 #: Memory the export and quantisation take per pixel of the padded size, beyond the process's
 #: own: peaks of 3.6, 7.6 and 11.7 GB resident at 192x640, 480x640 and 384x1248 (2026-12-24),
 #: 0.8 GB and 23 kB a pixel.
@@ -80,6 +83,17 @@ def _grouped(node: Any) -> bool:
     """A convolution with more than one group."""
     return node.op_type in ('Conv', 'ConvTranspose') and any(
         attribute.name == 'group' and attribute.i > 1 for attribute in node.attribute)
+
+
+def signed_transposed_inputs(graph: Any) -> list[str]:
+    """The inputs of the graph's transposed convolutions that no ReLU makes (so they take
+    either sign): quantised symmetric int8 (zero point 0), not uint8 about a zero point,
+    because OpenVINO's CPU plugin runs a transposed convolution in int8 only without an input
+    zero point (with one it ran the largest, 82 ms at 384x1248, in f32)."""
+    made_by = {output: node.op_type for node in graph.node for output in node.output}
+    return sorted({node.input[0] for node in graph.node
+                   if node.op_type == 'ConvTranspose' and not _grouped(node)
+                   and made_by.get(node.input[0]) != 'Relu'})
 
 
 def calibration_inputs(height: int, width: int, max_disparity_px: int, *,
@@ -153,11 +167,14 @@ def quantize_int8(onnx_file: str | os.PathLike[str], output: str | os.PathLike[s
         kept = [node.name for node in graph.node
                 if any(f'/{layer}/' in node.name for layer in FP32_LAYERS) or _grouped(node)]
         quantized = Path(tmp_dir) / 'int8.onnx'
+        signed = {name: [{'quant_type': QuantType.QInt8, 'symmetric': True}]
+                  for name in signed_transposed_inputs(graph)}
         quantize_static(str(prepared), str(quantized), _Scenes(),
                         quant_format=QuantFormat.QDQ, activation_type=QuantType.QUInt8,
                         weight_type=QuantType.QInt8, per_channel=True, reduce_range=True,
                         op_types_to_quantize=['Conv', 'ConvTranspose', 'MatMul'],
-                        nodes_to_exclude=kept)
+                        nodes_to_exclude=kept,
+                        extra_options={'TensorQuantOverrides': signed} if signed else None)
         model = onnx.load(str(quantized))
         metadata = {**metadata, 'format': 'onnx-int8', 'quantization': QUANTIZATION_RECIPE,
                     'calibration_size': f'{height}x{width}'}

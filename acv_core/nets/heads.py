@@ -14,6 +14,7 @@ from torch import Tensor
 
 from acv_core.errors import InputError
 from acv_core.nets.layers import Triple
+from acv_core.nets.volumes import exporting
 
 __all__ = [
     'DisparityPrediction',
@@ -45,8 +46,24 @@ def upsample_logits(logits: Tensor, size: Triple) -> Tensor:
     align_corners=False, as the official code (which calls the deprecated ``upsample`` alias
     without the argument). Runs in float32; returns (B, D', H', W').
     """
-    upsampled = F.interpolate(logits.float(), size=size, mode='trilinear', align_corners=False)
+    logits = logits.float()
+    if exporting():
+        return _upsample_separably(logits, size)
+    upsampled = F.interpolate(logits, size=size, mode='trilinear', align_corners=False)
     return upsampled.squeeze(1)
+
+
+def _upsample_separably(logits: Tensor, size: Triple) -> Tensor:
+    """:func:`upsample_logits`' export form: the same trilinear weights (float rounding
+    aside) as a linear interpolation along the disparities, then a bilinear one of the
+    planes; the runtimes' 4D interpolation is about 2.7x faster than their 5D one (OpenVINO,
+    (48, 96, 312) to (96, 192, 624): 33 against 88 ms on 2 cores)."""
+    batch, _one, depth, height, width = logits.shape
+    bins, rows, columns = size
+    along = F.interpolate(logits.reshape(batch, 1, depth, height * width),
+                          size=(bins, height * width), mode='bilinear', align_corners=False)
+    return F.interpolate(along.reshape(batch, bins, height, width), size=(rows, columns),
+                         mode='bilinear', align_corners=False)
 
 
 def regress_disparity(logits: Tensor, values: Tensor | None = None) -> tuple[Tensor, Tensor]:

@@ -88,6 +88,7 @@ __all__ = [
     'layout_words',
     'refinement_for',
     'upgrade_state',
+    'warp_all_to_left',
     'warp_to_left',
     'window_correlation',
 ]
@@ -158,6 +159,56 @@ def warp_to_left(right: Tensor, disparity: Tensor) -> Tensor:
     grid = torch.stack((grid_x, grid_y), dim=-1)
     return F.grid_sample(right.to(disparity.dtype), grid, mode='bilinear',
                          padding_mode='zeros', align_corners=True)
+
+
+def warp_all_to_left(right: Tensor, disparities: Tensor) -> Tensor:
+    """The right image (B, C, H, W) warped at each of K disparity maps (B, K, H, W), as
+    :func:`warp_to_left` warps it at each (the same coordinates up to float rounding), in one
+    sampling: (B, C, K, H, W). The K grids are stacked along the rows of one grid, built by
+    broadcasting (an interleaving of its x and y planes is a slow copy in the runtimes)."""
+    batch, channels, height, width = right.shape
+    views = disparities.shape[1]
+    xs = torch.arange(width, dtype=disparities.dtype, device=disparities.device)
+    ys = torch.arange(height, dtype=disparities.dtype, device=disparities.device)
+    to_x = disparities.new_tensor((1.0, 0.0))
+    # (H, 2): x -1, y normalised; then x - d scaled into the first coordinate only
+    rows = torch.stack((torch.full_like(ys, -1.0), 2.0 * ys / max(height - 1, 1) - 1.0), dim=-1)
+    grid = ((xs.view(1, 1, 1, width) - disparities).unsqueeze(-1) * (to_x * (
+        2.0 / max(width - 1, 1))) + rows.view(1, 1, height, 1, 2))
+    sampled = F.grid_sample(right.to(disparities.dtype),
+                            grid.view(batch, views * height, width, 2), mode='bilinear',
+                            padding_mode='zeros', align_corners=True)
+    return sampled.view(batch, channels, views, height, width)
+
+
+def _shifted(disparity: Tensor, shifts: tuple[float, ...]) -> Tensor:
+    """(B, H, W) -> (B, len(shifts), H, W): ``disparity + s`` for each shift."""
+    return disparity.unsqueeze(1) + disparity.new_tensor(shifts).view(1, -1, 1, 1)
+
+
+def _compare_each(left: Tensor, right: Tensor, disparity: Tensor, warped: Tensor,
+                  candidates: Tensor, *, grey: Tensor,
+                  windows: tuple[Tensor, Tensor, Tensor]) -> tuple[list[Tensor], list[Tensor]]:
+    """The costs and the correlations of the 9 shifts about ``disparity`` and of the
+    candidates, one warped view at a time (its correlation's temporaries stay in the CPU's
+    cache); ``disparity`` itself (the 0 px shift and the first candidate, ``warped``) is
+    compared once."""
+
+    def compare(view: Tensor) -> tuple[Tensor, Tensor]:
+        return ((left - view).abs().mean(1, keepdim=True),
+                _correlate(windows, grey, view.mean(1, keepdim=True)))
+
+    at_d = compare(warped)
+    samples: list[Tensor | None] = [None if s == 0 else disparity + s for s in COST_SHIFTS_PX]
+    samples += [None if offset == (0, 0) else candidates[:, k]
+                for k, offset in enumerate(PROPAGATION_OFFSETS_PX)]
+    costs, correlations = [], []
+    for sampled in samples:
+        cost_k, correlation_k = (at_d if sampled is None
+                                 else compare(warp_to_left(right, sampled)))
+        costs.append(cost_k)
+        correlations.append(correlation_k)
+    return costs, correlations
 
 
 class ResidualBlock(nn.Module):
@@ -289,52 +340,36 @@ class FullResolutionRefinement(nn.Module):
         disparity = disparity.float()
         left = left.float()
         right = right.float()
-        warped = warp_to_left(right, disparity)
         candidates = _candidates(disparity)
         grey = left.mean(1, keepdim=True)
         windows = _grey_windows(grey)
-
-        def cost_of(view: Tensor) -> Tensor:
-            return (left - view).abs().mean(1, keepdim=True)
-
-        def compare(view: Tensor) -> tuple[Tensor, Tensor]:
-            return cost_of(view), _correlate(windows, grey, view.mean(1, keepdim=True))
-
-        # the disparities compared: the shifts about d, then the candidates; None is d itself
-        # (the 0 px shift and the first candidate), compared once
-        samples: list[Tensor | None] = [None if s == 0 else disparity + s
-                                        for s in COST_SHIFTS_PX]
-        samples += [None if offset == (0, 0) else candidates[:, k]
-                    for k, offset in enumerate(PROPAGATION_OFFSETS_PX)]
-        # correlations only, of the grey right view warped (the mean of the warped channels,
-        # a third of the work): the cost is for the module's reach
-        wide: list[Tensor] = []
-        if self.wide_correlations:
-            grey_right = right.mean(1, keepdim=True)
-            wide = [warp_to_left(grey_right, disparity + s) for s in WIDE_SHIFTS_PX]
-        costs, correlations = [], []
         if exporting():
-            # every view's correlation at once: the runtimes pool each channel of one tensor
-            # (window sums over 1-channel tensors, one per view, use a sixteenth of their
-            # vector lanes: 0.8 of OpenVINO's 2.5 s at 384x1248)
-            at_d = cost_of(warped), warped.mean(1, keepdim=True)
-            greys = []
-            for sampled in samples:
-                view = None if sampled is None else warp_to_left(right, sampled)
-                cost_k, grey_k = at_d if view is None else (cost_of(view),
-                                                            view.mean(1, keepdim=True))
-                costs.append(cost_k)
-                greys.append(grey_k)
-            correlations = [_correlate(windows, grey, torch.cat(greys + wide, dim=1))]
+            # every view at once: one sampling of the right image at all 34 disparities (the
+            # shifts about d, then the candidates) and one of its grey at the wide shifts;
+            # their costs and correlations in one tensor each. One view at a time, the
+            # runtimes ran 34 samplings, 68 channel means, window sums of 1-channel tensors
+            # (a sixteenth of their vector lanes) and joins of them: about 0.4 s of OpenVINO's
+            # 1.7 s at 384x1248
+            views = warp_all_to_left(right, torch.cat(
+                (_shifted(disparity, COST_SHIFTS_PX), candidates), dim=1))  # (B, 3, 34, H, W)
+            warped = views[:, :, COST_SHIFTS_PX.index(0.0)]
+            costs = [(left.unsqueeze(2) - views).abs().mean(1)]
+            greys = [views.mean(1)]
+            if self.wide_correlations:
+                greys.append(warp_all_to_left(right.mean(1, keepdim=True),
+                                              _shifted(disparity, WIDE_SHIFTS_PX))[:, 0])
+            correlations = [_correlate(windows, grey, torch.cat(greys, dim=1))]
         else:
-            at_d = compare(warped)
-            # one warped view at a time: its correlation's temporaries stay in the CPU's cache
-            for sampled in samples:
-                cost_k, correlation_k = (at_d if sampled is None
-                                         else compare(warp_to_left(right, sampled)))
-                costs.append(cost_k)
-                correlations.append(correlation_k)
-            correlations += [_correlate(windows, grey, view) for view in wide]
+            warped = warp_to_left(right, disparity)
+            costs, correlations = _compare_each(left, right, disparity, warped, candidates,
+                                                grey=grey, windows=windows)
+            if self.wide_correlations:
+                # correlations only, of the grey right view warped (the mean of the warped
+                # channels, a third of the work): the cost is for the module's reach
+                grey_right = right.mean(1, keepdim=True)
+                correlations += [_correlate(windows, grey, warp_to_left(grey_right,
+                                                                         disparity + s))
+                                 for s in WIDE_SHIFTS_PX]
         # the 3x3 mean of the pixels inside the image (average pooling without the padding,
         # as window sums: on a CPU several times faster than the pooling kernel)
         cost = _window_sum(torch.cat(costs, dim=1), _COST_WINDOW_PX) / _window_counts(
