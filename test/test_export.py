@@ -200,6 +200,20 @@ def test_int8_backend_quantises_the_export_and_stays_close(
         assert after_relu or int(zero_point) == 0
         signs.add(after_relu)
     assert len(transposed) == 4 and signs == {True, False}
+    # matrix products: the projections (weight operands) int8, the attention's products of
+    # two activations fp32
+    initialised = {i.name for i in graph.initializer}
+    by_output = {out: node for node in graph.node for out in node.output}
+    weighted, products = [], []
+    for node in graph.node:
+        if node.op_type == 'MatMul':
+            sources = [by_output.get(name) for name in node.input]
+            quantised = [s is not None and s.op_type == 'DequantizeLinear' for s in sources]
+            has_weight = any(s is not None and s.op_type == 'DequantizeLinear'
+                             and s.input[0] in initialised for s in sources)
+            (weighted if has_weight else products).append(node.name)
+            assert all(quantised) if has_weight else not any(quantised), node.name
+    assert len(weighted) == 2 and len(products) == 4
     ov = import_openvino()
     ov_model = ov.Core().read_model(str(files[0]))
     ov_model.reshape({name: [1, 3, *SIZES[0]] for name in INPUT_NAMES})

@@ -12,11 +12,12 @@ image size) at :data:`DYNAMIC_CALIBRATION_SIZE`, min-max over each tensor. The l
 int8 rounding cost the most accuracy stay fp32: the first convolutions of the feature trunk
 (:data:`FP32_LAYERS`), which see the images themselves, and every grouped convolution (the
 depthwise adaptive patch matching of the correlation volume, whose small values int8 scales
-round away). Measured on
-4 synthetic-val pairs at 256x512 against the fp32 export (EPE / bad-3 change, time): all
-quantised +0.54 px / +1.3 points, 0.64x; refinement and classifiers also fp32 +0.54 / +1.1,
-0.70x; grouped convolutions fp32 +0.50 / +1.0, 0.74x; these two kept fp32 +0.01 / +0.5, 0.66x
-(the time against the fp32 export's, one process, on the CPU above).
+round away); so do the windowed attention's products of two activations, which OpenVINO runs
+in f32 anyway (:func:`fp32_nodes`). Measured on 4 synthetic-val pairs at 256x512 against the
+fp32 export (EPE / bad-3 change, time): all quantised +0.54 px / +1.3 points, 0.64x;
+refinement and classifiers also fp32 +0.54 / +1.1, 0.70x; grouped convolutions fp32 +0.50 /
++1.0, 0.74x; these two kept fp32 +0.01 / +0.5, 0.66x (the time against the fp32 export's, one
+process, on the CPU above).
 
 Run by ONNX Runtime (``onnxruntime-int8``) it is an option, not a default
 (docs/performance.md#int8): on a 2-core Zen 4 (AVX-512 VNNI) it took 0.72-0.76x the fp32 ONNX
@@ -54,6 +55,7 @@ __all__ = [
     'calibration_size',
     'check_quantization_memory',
     'export_int8',
+    'fp32_nodes',
     'quantize_int8',
     'signed_transposed_inputs',
 ]
@@ -63,7 +65,8 @@ CALIBRATION_SCENES = 6
 #: Seed of the first calibration scene.
 CALIBRATION_SEED = 900_000
 #: Module paths (in the exported graph's node names) whose layers stay fp32; grouped
-#: convolutions stay fp32 too.
+#: convolutions and the attention's products of two activations stay fp32 too
+#: (:func:`fp32_nodes`).
 FP32_LAYERS = ('feature_extraction/firstconv',)
 #: The size a dynamic-size export is calibrated at: the synthetic validation scenes' (the
 #: scales are per tensor, so they carry to other sizes: at 384x1248 on KITTI val the whole
@@ -71,8 +74,9 @@ FP32_LAYERS = ('feature_extraction/firstconv',)
 #: and a fifth of the memory 384x1248 would take.
 DYNAMIC_CALIBRATION_SIZE = (256, 512)
 #: Names the recipe in the cached file's name and metadata: a change of it quantises afresh
-#: (``t8``: the signed inputs of transposed convolutions in symmetric int8).
-QUANTIZATION_RECIPE = f'qdq-u8s8-minmax-c{CALIBRATION_SCENES}-f1g-t8'
+#: (``t8``: the signed inputs of transposed convolutions in symmetric int8; ``a32``: the
+#: attention's activation products fp32).
+QUANTIZATION_RECIPE = f'qdq-u8s8-minmax-c{CALIBRATION_SCENES}-f1g-t8-a32'
 #: Memory the export and quantisation take per pixel of the padded size, beyond the process's
 #: own: peaks of 3.6, 7.6 and 11.7 GB resident at 192x640, 480x640 and 384x1248 (2026-12-24),
 #: 0.8 GB and 23 kB a pixel.
@@ -83,6 +87,21 @@ def _grouped(node: Any) -> bool:
     """A convolution with more than one group."""
     return node.op_type in ('Conv', 'ConvTranspose') and any(
         attribute.name == 'group' and attribute.i > 1 for attribute in node.attribute)
+
+
+def fp32_nodes(graph: Any) -> list[str]:
+    """The names of the nodes of an fp32 export's graph that stay fp32: those of
+    :data:`FP32_LAYERS`, the grouped convolutions, and the matrix products of two activations
+    (the windowed attention's ``q k^T`` and its weights times ``v``; the projections, whose
+    second operand is a weight, are quantised). OpenVINO runs those products in f32 whatever
+    their form, so quantised they only added the rounding of their inputs and outputs: 80 ms
+    of its int8 forward at 384x1248."""
+    weights = {initializer.name for initializer in graph.initializer}
+    weights |= {output for node in graph.node if node.op_type == 'Constant'
+                for output in node.output}
+    return [node.name for node in graph.node
+            if any(f'/{layer}/' in node.name for layer in FP32_LAYERS) or _grouped(node)
+            or (node.op_type == 'MatMul' and not weights & set(node.input))]
 
 
 def signed_transposed_inputs(graph: Any) -> list[str]:
@@ -164,8 +183,7 @@ def quantize_int8(onnx_file: str | os.PathLike[str], output: str | os.PathLike[s
         prepared = Path(tmp_dir) / 'prepared.onnx'
         quant_pre_process(str(onnx_file), str(prepared), skip_symbolic_shape=True)
         graph = onnx.load(str(prepared), load_external_data=False).graph
-        kept = [node.name for node in graph.node
-                if any(f'/{layer}/' in node.name for layer in FP32_LAYERS) or _grouped(node)]
+        kept = fp32_nodes(graph)
         quantized = Path(tmp_dir) / 'int8.onnx'
         signed = {name: [{'quant_type': QuantType.QInt8, 'symmetric': True}]
                   for name in signed_transposed_inputs(graph)}
