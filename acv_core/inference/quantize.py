@@ -4,20 +4,21 @@ The ``onnxruntime-int8`` backend (:mod:`acv_core.inference.backends`) runs the n
 convolutions and matrix products in int8 (QDQ format: uint8 activations with per-tensor
 scales, symmetric int8 ones where a transposed convolution reads values of either sign
 (:func:`signed_transposed_inputs`), int8 weights with per-channel scales, 7-bit ranges so
-that AVX2's ``vpmaddubsw`` cannot saturate), the rest in fp32. The scales are calibrated by running the fp32 export on
-:data:`CALIBRATION_SCENES` synthetic scenes of the training distribution (seeds from
-:data:`CALIBRATION_SEED`; the validation set's start at 2**40) at the export's disparity range
-and its own size, or for a dynamic-size export (what the backends run: one int8 file for every
-image size) at :data:`DYNAMIC_CALIBRATION_SIZE`, min-max over each tensor. The layers whose
-int8 rounding cost the most accuracy stay fp32: the first convolutions of the feature trunk
-(:data:`FP32_LAYERS`), which see the images themselves, and every grouped convolution (the
-depthwise adaptive patch matching of the correlation volume, whose small values int8 scales
-round away); so do the windowed attention's products of two activations, which OpenVINO runs
-in f32 anyway (:func:`fp32_nodes`). Measured on 4 synthetic-val pairs at 256x512 against the
-fp32 export (EPE / bad-3 change, time): all quantised +0.54 px / +1.3 points, 0.64x;
-refinement and classifiers also fp32 +0.54 / +1.1, 0.70x; grouped convolutions fp32 +0.50 /
-+1.0, 0.74x; these two kept fp32 +0.01 / +0.5, 0.66x (the time against the fp32 export's, one
-process, on the CPU above).
+that AVX2's ``vpmaddubsw`` cannot saturate), the rest in fp32. The scales are calibrated by
+running the fp32 export on :data:`CALIBRATION_SCENES` synthetic scenes of the training
+distribution (seeds from :data:`CALIBRATION_SEED`; the validation set's start at 2**40) at
+the export's disparity range and its own size, or for a dynamic-size export (what the
+backends run: one int8 file for every image size) at :data:`DYNAMIC_CALIBRATION_SIZE`,
+min-max over each tensor. The layers whose int8 rounding cost the most accuracy stay fp32:
+the first convolutions of the feature trunk (:data:`FP32_LAYERS`), which see the images
+themselves, and every grouped convolution (the depthwise adaptive patch matching of the
+correlation volume, whose small values int8 scales round away); so do the windowed
+attention's products of two activations, which OpenVINO runs in f32 anyway
+(:func:`fp32_nodes`). Measured on 4 synthetic-val pairs at 256x512 against the fp32 export
+(EPE / bad-3 change, time): all quantised +0.54 px / +1.3 points, 0.64x; refinement and
+classifiers also fp32 +0.54 / +1.1, 0.70x; grouped convolutions fp32 +0.50 / +1.0, 0.74x;
+these two kept fp32 +0.01 / +0.5, 0.66x (the time against the fp32 export's, one process, on
+the CPU above).
 
 Run by ONNX Runtime (``onnxruntime-int8``) it is an option, not a default
 (docs/performance.md#int8): on a 2-core Zen 4 (AVX-512 VNNI) it took 0.72-0.76x the fp32 ONNX
