@@ -85,6 +85,21 @@ def test_the_refinements_export_form_gives_its_stem_the_same_input(wide: bool) -
     torch.testing.assert_close(exported, ordinary, rtol=0, atol=1e-4)
 
 
+def test_all_views_warped_in_one_sampling_equal_each_warped_alone() -> None:
+    """The export form's one sampling of every view gives what :func:`warp_to_left` gives
+    at each disparity map, zeros left of the image included."""
+    generator = torch.Generator().manual_seed(4)
+    right = torch.randn(2, 3, 9, 30, generator=generator)
+    disparities = torch.rand(2, 5, 9, 30, generator=generator) * 12 - 1
+    disparities[:, 0] = 40.0  # every pixel sampled left of the image: zeros
+    together = refinement.warp_all_to_left(right, disparities)
+    assert together.shape == (2, 3, 5, 9, 30)
+    for k in range(5):
+        alone = refinement.warp_to_left(right, disparities[:, k])
+        torch.testing.assert_close(together[:, :, k], alone, rtol=0, atol=1e-5)
+    assert torch.all(together[:, :, 0] == 0)
+
+
 @pytest.fixture(scope='module')
 def cache(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return tmp_path_factory.mktemp('exports')
