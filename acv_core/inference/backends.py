@@ -20,7 +20,7 @@ only ``model(left, right, max_disparity_px=...)`` inside
   forward at 384x1248 on 2 Zen 4 cores) and closer to fp32;
 - ``auto``: the fastest measured whose accuracy holds (``acv-stereo bench --backend all``;
   docs/performance.md): with ``precision`` ``auto`` on a CPU with int8 dot products
-  (:func:`cpu_has_int8_dot_product`), ``openvino-int8`` where installed (within 0.03 px EPE
+  (:func:`cpu_has_int8_dot_product`), ``openvino-int8`` where installed (within 0.04 px EPE
   and 0.2 points of bad-3 of fp32 on the validation sets, the fastest backend on 2 Zen 4
   cores); otherwise in fp32 :data:`AUTO_ORDER` (on a 2-core AVX2 EPYC), that is
   installed; PyTorch on a GPU or in another precision (in bf16 OpenVINO and PyTorch were
