@@ -43,6 +43,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
                      "fit the choice between the network's disparity and SGBM's"),
     'bench': ('acv_core.cli.bench', 'measure inference latency per stage against SGBM'),
     'export': ('acv_core.cli.export', 'write the network as an ONNX or OpenVINO model'),
+    'cache': ('acv_core.cli.cache',
+              'list the export cache; --prune removes what is never read again'),
 }
 
 EXIT_USAGE_OR_INPUT = 2

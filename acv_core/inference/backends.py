@@ -34,7 +34,9 @@ them. ONNX Runtime and OpenVINO run a dynamic-size export (seconds to make, trac
 loaded (:class:`_Session`: free-dimension overrides, ``reshape``), so a new image size or
 ``input_scale`` costs a session, not an export; the int8 form is that export quantised once
 (calibrated at :data:`~acv_core.inference.quantize.DYNAMIC_CALIBRATION_SIZE`) and loaded the
-same way. Nothing is downloaded.
+same way. Nothing is downloaded. Files of older versions stay until removed:
+:func:`cache_files` tells which this installation still reads, :func:`prune_cache` (``acv-stereo
+cache --prune``) removes the others.
 """
 
 from __future__ import annotations
@@ -46,7 +48,7 @@ import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
@@ -65,7 +67,7 @@ from acv_core.inference.export import (
     state_fingerprint,
 )
 from acv_core.nets.base import StereoNetwork
-from acv_core.nets.builder import StereoOutput, pad_to_stride, round_max_disparity
+from acv_core.nets.builder import VARIANTS, StereoOutput, pad_to_stride, round_max_disparity
 
 __all__ = [
     'AUTO_ORDER',
@@ -75,14 +77,17 @@ __all__ = [
     'INT8_CPU_FLAGS',
     'RUNTIME_BACKENDS',
     'RUNTIME_PRECISIONS',
+    'CacheFile',
     'RuntimeForward',
     'available_backends',
     'backend_version',
     'cache_dir',
+    'cache_files',
     'cache_path',
     'cpu_flags',
     'cpu_has_int8_dot_product',
     'cpuinfo_field',
+    'prune_cache',
     'resolve_backend',
     'stage_inputs',
 ]
@@ -220,6 +225,72 @@ def cache_path(folder: Path, variant: str, fingerprint: str,
 
         name += f'-{QUANTIZATION_RECIPE}-onnxruntime{backend_version("onnxruntime")}'
     return folder / f'{name}{_SUFFIX[backend]}'
+
+
+class CacheFile(NamedTuple):
+    """One file of the export cache that this package wrote."""
+
+    path: Path
+    size_bytes: int
+    #: Whether this installation still reads it: a name :func:`cache_path` gives now (for
+    #: any weights and range). Files of an older graph revision, int8 recipe or PyTorch,
+    #: package, OpenVINO or ONNX Runtime version, and fixed-size exports (which the backends
+    #: no longer make), are never read again.
+    current: bool
+
+
+#: The names of the files :func:`cache_path` writes, whatever the versions.
+_CACHE_NAME = re.compile(rf'(?:{"|".join(VARIANTS)})-[0-9a-f]{{16}}-.+\.(?:onnx|xml|bin)')
+
+
+def _version_pattern(backend: str) -> str:
+    """The runtime's version as a pattern; any version where it is not installed (its
+    files cannot be judged, so they count as current)."""
+    if importlib.util.find_spec(_MODULES[backend][0]) is None:
+        return r'[^-]+'
+    return re.escape(backend_version(backend))
+
+
+def _current_cache_name() -> re.Pattern[str]:
+    from acv_core.inference.quantize import QUANTIZATION_RECIPE
+
+    stem = (rf'(?:{"|".join(VARIANTS)})-[0-9a-f]{{16}}-dynamic-d\d+-'
+            rf'torch{re.escape(torch.__version__.split("+")[0])}-acv{re.escape(__version__)}'
+            rf'-g{GRAPH_REVISION}')
+    endings = (r'\.onnx', rf'-openvino{_version_pattern("openvino")}\.(?:xml|bin)',
+               rf'-{re.escape(QUANTIZATION_RECIPE)}-onnxruntime'
+               rf'{_version_pattern("onnxruntime")}\.onnx')
+    return re.compile(rf'{stem}(?:{"|".join(endings)})')
+
+
+def cache_files(folder: Path | None = None) -> list[CacheFile]:
+    """The files of the export cache (default :func:`cache_dir`) named as this package names
+    them, by name; other files are not listed (and never removed)."""
+    folder = cache_dir() if folder is None else Path(folder)
+    if not folder.is_dir():
+        return []
+    current = _current_cache_name()
+    found = []
+    for path in sorted(folder.iterdir()):
+        if path.is_file() and _CACHE_NAME.fullmatch(path.name):
+            found.append(CacheFile(path, path.stat().st_size,
+                                   current.fullmatch(path.name) is not None))
+    return found
+
+
+def prune_cache(folder: Path | None = None) -> list[CacheFile]:
+    """Remove the export cache's files that this installation never reads again
+    (:attr:`CacheFile.current` false); return them. A file another process removed first
+    is skipped."""
+    removed = []
+    for entry in cache_files(folder):
+        if not entry.current:
+            try:
+                entry.path.unlink()
+            except FileNotFoundError:
+                continue
+            removed.append(entry)
+    return removed
 
 
 def _precision_name(value: Any) -> str:
