@@ -98,7 +98,8 @@ OPSET = 17
 #: The exported graph's revision, in the cache's file names and the metadata: raised when a
 #: change of the graph a network exports as matters to how it runs (its speed, not only its
 #: values), so that cached exports of an older form are made afresh. 2: the refinement's
-#: correlations of every view in one tensor; 3: its warped views in one sampling too.
+#: correlations of every view in one tensor; 3: its warped views in one sampling too, and
+#: the attention logits upsampled separably.
 GRAPH_REVISION = 3
 #: Prefix of the metadata keys (ONNX ``metadata_props``, OpenVINO ``rt_info``).
 METADATA_PREFIX = 'acv_'
