@@ -84,3 +84,37 @@ def test_cache_folder_missing_or_not_a_folder(tmp_path: Path,
     assert main(['cache', '--folder', str(tmp_path / 'file')]) == 2
     assert capsys.readouterr().err == (f'acv-stereo cache: error: {tmp_path / "file"}: '
                                        'not a folder\n')
+
+
+def test_prepare_makes_what_the_first_pair_would(tmp_path: Path,
+                                                 capsys: pytest.CaptureFixture[str]) -> None:
+    """``--prepare`` exports for the backend's first pair, which then only loads the file."""
+    import numpy as np
+
+    from acv_core.datasets.synthetic import generate_pair
+    from acv_core.inference.session import StereoMatcher
+
+    command = ['cache', '--prepare', '--backend', 'onnxruntime', '--max-disparity', '64',
+               '--folder', str(tmp_path)]
+    assert main(command) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].startswith('backend onnxruntime, acvnet_fast, max disparity 64: made in ')
+    assert len(lines) == 3 and lines[1].startswith('current ') and lines[1].endswith('.onnx')
+    assert main([*command, '--json']) == 0  # again: nothing to make
+    report = json.loads(capsys.readouterr().out)
+    assert report['prepared'].endswith(': already there') and len(report['current']) == 1
+    matcher = StereoMatcher('acvnet_fast', device='cpu', precision='fp32', max_disparity_px=64,
+                            backend='onnxruntime', cache_dir=tmp_path, sgbm_fusion=False)
+    assert matcher.prepare() == 0.0 and matcher.prepare(input_scale=0.5) == 0.0
+    scene = generate_pair(5, height=64, width=96, max_disparity_px=20.0)
+    result = matcher.match(scene.left, scene.right)
+    assert np.isfinite(result.disparity[result.valid]).all() and result.valid.mean() > 0.5
+    runtime = matcher._runtime
+    assert runtime is not None and list(runtime.export_seconds.values()) == [0.0]
+    assert StereoMatcher('acvnet_fast', device='cpu', backend='torch').prepare() is None
+    assert main(['cache', '--prepare', '--backend', 'torch', '--folder', str(tmp_path)]) == 0
+    assert capsys.readouterr().out.splitlines()[0] == (
+        'backend torch: nothing to prepare (it exports nothing)')
+    assert main(['cache', '--prepare', '--prune', '--folder', str(tmp_path)]) == 2
+    assert capsys.readouterr().err == (
+        'acv-stereo cache: error: --prepare and --prune: one at a time\n')

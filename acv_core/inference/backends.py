@@ -452,6 +452,32 @@ class RuntimeForward:
         return cache_path(self.folder, self.network.variant, self.fingerprint,
                           (None, None, max_disparity_px), self.backend)
 
+    def prepare(self, max_disparity_px: int) -> float:
+        """Make the cached export of a rounded range now where it is not there yet (the
+        ONNX export, then its OpenVINO or int8 form), without loading it: the seconds that
+        took (0.0: it was there)."""
+        with self._lock:
+            return self._prepare(max_disparity_px)
+
+    def _prepare(self, max_disparity_px: int) -> float:
+        path = self.model_path(max_disparity_px)
+        if path.exists():
+            return 0.0
+        start = time.perf_counter()
+        onnx_file = cache_path(self.folder, self.network.variant, self.fingerprint,
+                               (None, None, max_disparity_px), 'onnxruntime')
+        if not onnx_file.exists():
+            export_onnx(self.network, onnx_file, height=DYNAMIC_TRACE_SIZE[0],
+                        width=DYNAMIC_TRACE_SIZE[1], max_disparity_px=max_disparity_px,
+                        dynamic_size=True)
+        if self.backend == 'openvino':
+            onnx_to_openvino(onnx_file, path)
+        elif self.backend in INT8_BACKENDS:
+            from acv_core.inference.quantize import quantize_int8
+
+            quantize_int8(onnx_file, path)
+        return time.perf_counter() - start
+
     def session(self, height: int, width: int, max_disparity_px: int) -> _Session:
         """The loaded export for a padded size and rounded range: from the cache, else
         exported now."""
@@ -460,23 +486,8 @@ class RuntimeForward:
             found = self._sessions.get(key)
             if found is not None:
                 return found
+            self.export_seconds[key] = self._prepare(max_disparity_px)
             path = self.model_path(max_disparity_px)
-            start = time.perf_counter()
-            self.export_seconds[key] = 0.0
-            if not path.exists():
-                onnx_file = cache_path(self.folder, self.network.variant, self.fingerprint,
-                                       (None, None, max_disparity_px), 'onnxruntime')
-                if not onnx_file.exists():
-                    export_onnx(self.network, onnx_file, height=DYNAMIC_TRACE_SIZE[0],
-                                width=DYNAMIC_TRACE_SIZE[1],
-                                max_disparity_px=max_disparity_px, dynamic_size=True)
-                if self.backend == 'openvino':
-                    onnx_to_openvino(onnx_file, path)
-                elif self.backend in INT8_BACKENDS:
-                    from acv_core.inference.quantize import quantize_int8
-
-                    quantize_int8(onnx_file, path)
-                self.export_seconds[key] = time.perf_counter() - start
             threads = self.threads if self.threads is not None else torch.get_num_threads()
             created = _Session(self.backend, path, threads, (height, width), self.precision)
             self._sessions[key] = created

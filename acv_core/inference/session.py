@@ -413,6 +413,23 @@ class StereoMatcher:
         covering = [r for r in self.trained_ranges if r >= max_disparity_px]
         return min(covering) if covering else max_disparity_px
 
+    def prepare(self, *, max_disparity_px: int | None = None,
+                input_scale: float | None = None) -> float | None:
+        """Make the runtime backend's cached export for a maximum disparity and input scale
+        (default: the matcher's) now, so that the first pair only loads it (the int8
+        backends' first start otherwise waits about 25 s in its first pair): the seconds that
+        took, 0.0 where it was cached; None for the ``torch`` backend, which exports nothing.
+        The range is the one :meth:`match` runs for an image whose width scales exactly by
+        ``input_scale``."""
+        if self._runtime is None:
+            return None
+        max_disp = (self._max_disparity_px if max_disparity_px is None
+                    else _check_max_disparity(max_disparity_px))
+        scale = self._input_scale if input_scale is None else _check_input_scale(input_scale)
+        run_max_disp = max(1, math.ceil(max_disp * scale)) if scale != 1.0 else max_disp
+        network_disp = self.network_disparity_px(run_max_disp)
+        return self._runtime.prepare(round_max_disparity(self.variant, network_disp))
+
     def backend_details(self) -> dict[str, Any]:
         """Where the network's forward runs, for reports: the backend and precision, and for
         a runtime backend its version, export cache and the precision each loaded session
