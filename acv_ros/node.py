@@ -110,6 +110,7 @@ class StereoNode(Node):
         self.stats = PipelineStats()
         self._pipeline = build_pipeline(values, matcher=matcher, on_warning=self._warn_camera)
         self.matcher = self._pipeline.matcher
+        self._prepare_backend()
         self._sync_lock = threading.Lock()
         self._sync = StereoSynchronizer(
             approximate=values['approximate_sync'],
@@ -187,6 +188,25 @@ class StereoNode(Node):
             f'{"system default" if values["use_system_default_qos"] else "SensorData"} '
             'input QoS' + (f' (overridden: {"; ".join(overridden)})' if overridden else '')
         )
+
+    def _prepare_backend(self) -> None:
+        """A runtime backend's export made before any image is subscribed to (a first start
+        exports and, for int8, quantises: about 25 s), so that no pair waits for it; where
+        that fails the first pair tries again and counts what it drops."""
+        backend = getattr(self.matcher, 'backend', 'torch')
+        prepare = getattr(self.matcher, 'prepare', None)
+        if backend == 'torch' or prepare is None:
+            return
+        try:
+            seconds = prepare()
+        except AcvError as exc:
+            self.get_logger().warning(
+                f'backend {backend}: the export could not be prepared ({exc}); the first '
+                'pair tries again')
+            return
+        if seconds:
+            self.get_logger().info(f'backend {backend}: export made in {seconds:.1f} s '
+                                   '(cached for the next start)')
 
     def _values(self) -> dict[str, Any]:
         return {p.name: self.get_parameter(p.name).value for p in node_params.PARAMETERS}

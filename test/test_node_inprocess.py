@@ -25,6 +25,8 @@ from test_node_support import (
     stamp_ns,
 )
 
+from acv_core.errors import InputError
+
 rclpy = pytest.importorskip('rclpy')
 
 from acv_ros.node import StereoNode  # noqa: E402
@@ -354,3 +356,44 @@ def test_parameter_change_during_inference_applies_to_the_next_pair(make_harness
     assert in_progress.max_disparity == 192.0 - OFFSET  # started before the change
     _, msg = harness.request_disparity(2_000_000, image, period_s=1.0)
     assert msg.max_disparity == 24.0 - OFFSET
+
+
+class _PreparingMatcher(RampMatcher):
+    """A runtime backend's stand-in: ``prepare`` is what StereoMatcher.prepare does first."""
+
+    backend = 'openvino-int8'
+
+    def __init__(self, fails: bool = False) -> None:
+        super().__init__()
+        self.fails = fails
+        self.prepared = 0
+
+    def prepare(self) -> float:
+        self.prepared += 1
+        assert not self.calls  # before any pair
+        if self.fails:
+            raise InputError('not enough memory to quantise')
+        return 3.5
+
+
+@pytest.mark.parametrize('fails', (False, True))
+def test_a_runtime_backend_is_prepared_before_the_images_come(context: Any, fails: bool) -> None:
+    """The node makes a runtime backend's export as it starts, once; where that fails it
+    starts anyway (the first pair tries again)."""
+    matcher = _PreparingMatcher(fails)
+    name = f'stereo_test_{_PID}_{next(_COUNTER)}'
+    node = StereoNode(name, matcher=matcher, context=context, namespace=f'/{name}_ns')
+    try:
+        assert matcher.prepared == 1 and not matcher.calls
+        assert node.matcher is matcher
+        assert len(list(node.subscriptions)) == 4  # it starts either way
+    finally:
+        node.stop(5)
+        node.destroy_node()
+    ramp = RampMatcher()  # the torch backend, or a matcher without prepare: nothing to do
+    node = StereoNode(f'{name}_torch', matcher=ramp, context=context, namespace=f'/{name}_t')
+    try:
+        assert not ramp.calls and not hasattr(ramp, 'prepared')
+    finally:
+        node.stop(5)
+        node.destroy_node()
