@@ -413,6 +413,13 @@ class StereoMatcher:
         covering = [r for r in self.trained_ranges if r >= max_disparity_px]
         return min(covering) if covering else max_disparity_px
 
+    def _network_range(self, max_disparity_px: int, width_ratio: float) -> int:
+        """The range the network runs at for a request in input pixels, the image's width
+        scaled by ``width_ratio`` (1.0: not resized)."""
+        scaled = (max(1, math.ceil(max_disparity_px * width_ratio)) if width_ratio != 1.0
+                  else max_disparity_px)
+        return self.network_disparity_px(scaled)
+
     def prepare(self, *, max_disparity_px: int | None = None,
                 input_scale: float | None = None) -> float | None:
         """Make the runtime backend's cached export for a maximum disparity and input scale
@@ -426,9 +433,8 @@ class StereoMatcher:
         max_disp = (self._max_disparity_px if max_disparity_px is None
                     else _check_max_disparity(max_disparity_px))
         scale = self._input_scale if input_scale is None else _check_input_scale(input_scale)
-        run_max_disp = max(1, math.ceil(max_disp * scale)) if scale != 1.0 else max_disp
-        network_disp = self.network_disparity_px(run_max_disp)
-        return self._runtime.prepare(round_max_disparity(self.variant, network_disp))
+        return self._runtime.prepare(
+            round_max_disparity(self.variant, self._network_range(max_disp, scale)))
 
     def backend_details(self) -> dict[str, Any]:
         """Where the network's forward runs, for reports: the backend and precision, and for
@@ -500,8 +506,7 @@ class StereoMatcher:
         run_height, run_width = scaled_size(height, width, scale)
         resized = (run_height, run_width) != (height, width)
         # Disparity is horizontal: its scale is the ratio of widths actually used.
-        width_ratio = run_width / width
-        run_max_disp = max(1, math.ceil(max_disp * width_ratio)) if resized else max_disp
+        width_ratio = run_width / width if resized else 1.0
 
         with torch.inference_mode():
             with record_function('preprocess'):
@@ -515,7 +520,7 @@ class StereoMatcher:
                     right_t = F.interpolate(
                         right_t, size=size, mode='bilinear', align_corners=False, antialias=True
                     )
-            network_disp = self.network_disparity_px(run_max_disp)
+            network_disp = self._network_range(max_disp, width_ratio)
             if self._runtime is not None:
                 with record_function('network'):
                     out = self._runtime(left_t, right_t, max_disparity_px=network_disp)
