@@ -16,6 +16,7 @@ from pathlib import Path
 
 from acv_core.errors import InputError
 from acv_core.inference.backends import BACKENDS, cache_dir, cache_files, prune_cache
+from acv_core.nets.builder import VARIANTS
 
 __all__ = ['configure_parser', 'run']
 
@@ -32,7 +33,7 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
                          help="export (and quantise) the network for --backend's first pair")
     prepare.add_argument('--backend', choices=BACKENDS, default='auto',
                          help='the backend to prepare for (default: auto)')
-    prepare.add_argument('--model', choices=('acvnet_fast', 'acvnet'), default='acvnet_fast')
+    prepare.add_argument('--model', choices=VARIANTS, default='acvnet_fast')
     prepare.add_argument('--weights', type=Path, default=None,
                          help='weights (default: the weights shipped for --model)')
     prepare.add_argument('--max-disparity', type=int, default=192, metavar='PX')
