@@ -446,11 +446,12 @@ class RuntimeForward:
         #: Seconds each (size, range) took to export (0: loaded from the cache), for logs.
         self.export_seconds: dict[tuple[int, int, int], float] = {}
 
-    def model_path(self, max_disparity_px: int) -> Path:
-        """The cached export for a rounded range: one dynamic-size file serves every padded
-        size."""
+    def model_path(self, max_disparity_px: int, backend: str | None = None) -> Path:
+        """The cached export for a rounded range (one dynamic-size file serves every padded
+        size), of this backend or of ``backend`` (``onnxruntime``: the ONNX export the
+        others are made from)."""
         return cache_path(self.folder, self.network.variant, self.fingerprint,
-                          (None, None, max_disparity_px), self.backend)
+                          (None, None, max_disparity_px), backend or self.backend)
 
     def prepare(self, max_disparity_px: int) -> float:
         """Make the cached export of a rounded range now where it is not there yet (the
@@ -464,8 +465,7 @@ class RuntimeForward:
         if path.exists():
             return 0.0
         start = time.perf_counter()
-        onnx_file = cache_path(self.folder, self.network.variant, self.fingerprint,
-                               (None, None, max_disparity_px), 'onnxruntime')
+        onnx_file = self.model_path(max_disparity_px, 'onnxruntime')
         if not onnx_file.exists():
             export_onnx(self.network, onnx_file, height=DYNAMIC_TRACE_SIZE[0],
                         width=DYNAMIC_TRACE_SIZE[1], max_disparity_px=max_disparity_px,
