@@ -347,9 +347,9 @@ class FullResolutionRefinement(nn.Module):
             # every view at once: one sampling of the right image at all 34 disparities (the
             # shifts about d, then the candidates) and one of its grey at the wide shifts;
             # their costs and correlations in one tensor each. One view at a time, the
-            # runtimes ran 34 samplings, 68 channel means, window sums of 1-channel tensors
-            # (a sixteenth of their vector lanes) and joins of them: about 0.4 s of OpenVINO's
-            # 1.7 s at 384x1248
+            # runtimes ran 34 samplings (each grid's x and y planes joined by a slow copy)
+            # and 68 channel means: about 0.23 s of OpenVINO's 1.65 s int8 forward at
+            # 384x1248, 0.08 s this way
             views = warp_all_to_left(right, torch.cat(
                 (_shifted(disparity, COST_SHIFTS_PX), candidates), dim=1))  # (B, 3, 34, H, W)
             warped = views[:, :, COST_SHIFTS_PX.index(0.0)]
