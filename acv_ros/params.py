@@ -170,9 +170,10 @@ PARAMETERS: tuple[ParamSpec, ...] = (
         'input_scale',
         1.0,
         'Resize factor applied to the images before the network (0.5 = half width and '
-        'height); outputs stay at input resolution.',
+        'height: faster; 2 = twice: finer disparities where they lie well below the trained '
+        '192 px, at 4 times the cost); outputs stay at input resolution.',
         read_only=False,
-        float_range=(0.1, 1.0),
+        float_range=(0.1, 2.0),  # acv_core.inference.session.MAX_INPUT_SCALE
     ),
     ParamSpec(
         'confidence_threshold',

@@ -23,7 +23,7 @@
     # Changeable at runtime (`ros2 param set`); they apply to the next pair processed.
     max_disparity: 192              # 1..512 input pixels, > min_disparity
     min_disparity: 0                # 0..511; invalid pixels are published as min_disparity - 1
-    input_scale: 1.0                # 0.1..1.0; outputs stay at input resolution
+    input_scale: 1.0                # 0.1..2.0; outputs stay at input resolution
     confidence_threshold: 0.0       # 0..1; less confident pixels are published as invalid
     publish_confidence: true
     publish_depth: true

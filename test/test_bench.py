@@ -92,6 +92,28 @@ def test_json_report(capsys: pytest.CaptureFixture[str]) -> None:
         report['median_ms'] / report['reference']['median_ms'])
 
 
+def test_input_scale_above_one_runs_a_wider_range(capsys: pytest.CaptureFixture[str]) -> None:
+    # 192 px of the 64 x 128 input are 384 px of its enlarged copy, beyond any trained range
+    report = run_json(capsys, '--input-scale', '2', '--max-disparity', '192', '--no-sgbm')
+    assert report['input_scale'] == 2.0 and (report['height'], report['width']) == (64, 128)
+    assert report['max_disparity_px'] == 192 and report['network_max_disparity_px'] == 384
+    assert positive(report['flops']) and positive(report['reference']['median_ms'])
+
+
+def test_backend_auto_reports_what_it_resolved_to(capsys: pytest.CaptureFixture[str],
+                                                   tmp_path: Path,
+                                                   monkeypatch: pytest.MonkeyPatch) -> None:
+    pytest.importorskip('openvino')
+    from acv_core.inference.backends import CACHE_ENV
+
+    monkeypatch.setenv(CACHE_ENV, str(tmp_path))
+    report = run_json(capsys, '--backend', 'auto', '--no-flops', '--no-sgbm', '--no-reference',
+                      '--precision', 'fp32')
+    assert report['backend'] == 'openvino'  # what auto picks in fp32 where it is installed
+    assert list(report['backends']) == ['openvino']
+    assert report['backends']['openvino']['median_ms'] == report['median_ms']
+
+
 def test_every_backend_side_by_side(capsys: pytest.CaptureFixture[str], tmp_path: Path,
                                     monkeypatch: pytest.MonkeyPatch) -> None:
     pytest.importorskip('onnxruntime')

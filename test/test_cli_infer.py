@@ -140,7 +140,7 @@ def test_size_mismatch(
         ('missing/d.npy', (), 'folder'),
         ('d.npy', ('--color', 'c.gif'), "unsupported image format '.gif'"),
         ('d.npy', ('--max-disparity', '0'), 'max_disparity_px must be a positive integer'),
-        ('d.npy', ('--input-scale', '3'), 'input_scale must be in (0, 1]'),
+        ('d.npy', ('--input-scale', '3'), 'input_scale must be in (0, 2]'),
         ('d.npy', ('--device', 'tpu'), "unknown device 'tpu'"),
     ],
 )

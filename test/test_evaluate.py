@@ -66,6 +66,23 @@ def test_sgbm_is_accurate_on_textured_synthetic_scenes() -> None:
     assert disparity_metrics(disp16, pair.disparity)['epe'] < 2.0
 
 
+def test_sgbm_input_scale_matches_resized_views_in_input_pixels() -> None:
+    pair = generate_pair(4, height=96, width=160, max_disparity_px=24, config=TEXTURED)
+    native = sgbm_disparity(pair.left, pair.right, max_disparity_px=32)
+    same = sgbm_disparity(pair.left, pair.right, max_disparity_px=32, input_scale=1.0)
+    np.testing.assert_array_equal(native[0], same[0])
+    for scale, bad3 in ((2.0, 12.0), (0.5, 30.0)):
+        disp, valid = sgbm_disparity(pair.left, pair.right, max_disparity_px=32,
+                                     input_scale=scale)
+        assert disp.shape == valid.shape == pair.disparity.shape and disp.dtype == np.float32
+        assert 0.3 < valid.mean() < 1.0
+        # in the input's pixels, not the resized views' (bad-3 near 100 % if it were those)
+        m = disparity_metrics(disp, pair.disparity)
+        assert m['epe'] < 2.5 and m['bad3'] < bad3, (scale, m)
+    with pytest.raises(InputError, match='input_scale must be a positive number'):
+        sgbm_disparity(pair.left, pair.right, max_disparity_px=32, input_scale=0.0)
+
+
 def _write_pair(folder: Path, pair: object, *, names: tuple[str, str, str] = (
         'left.png', 'right.png', 'disp.pfm')) -> None:
     folder.mkdir(parents=True, exist_ok=True)
@@ -361,6 +378,25 @@ def test_eval_cli_prints_network_and_sgbm_rows(tmp_path: Path,
     assert sgbm['bad1'] >= sgbm['bad2'] >= sgbm['bad3']
 
 
+def test_eval_cli_input_scale_resizes_both_methods(tmp_path: Path) -> None:
+    weights = tmp_path / 'w.safetensors'
+    save_weights(weights, build_model('acvnet_fast', max_disparity_px=64),
+                 WeightsMetadata('acvnet_fast', 64, 'none', 'test-random'))
+    out_json = tmp_path / 'scores.json'
+    assert cli_main(['eval', '--dataset', 'synthetic-val', '--pairs', '1', '--size', '64x128',
+                     '--max-disparity', '64', '--weights', str(weights), '--device', 'cpu',
+                     '--precision', 'fp32', '--threads', '1', '--input-scale', '0.5',
+                     '--json', str(out_json)]) == 0
+    network, sgbm = json.loads(out_json.read_text())['scores']
+    assert network['method'] == 'acvnet_fast (test-random, input scale 0.5)'
+    assert sgbm['method'] == 'OpenCV SGBM (3-way, filled, input scale 0.5)'
+    pair = load_dataset('synthetic-val', pairs=1, size=(64, 128), max_disparity_px=64)[0]
+    disparity, _ = sgbm_disparity(pair.left, pair.right, max_disparity_px=64, input_scale=0.5)
+    direct = disparity_metrics(disparity, pair.disparity)
+    assert sgbm['epe'] == pytest.approx(direct['epe'], rel=1e-6)
+    assert sgbm['bad3'] == pytest.approx(direct['bad3'], rel=1e-6)
+
+
 def test_eval_cli_errors(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     with pytest.raises(SystemExit) as exit_info:
         cli_main(['eval', '--ranges', '48,24', '--methods', 'sgbm'])
@@ -370,3 +406,5 @@ def test_eval_cli_errors(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> 
     assert 'expected network and/or sgbm' in capsys.readouterr().err
     assert cli_main(['eval', '--dataset', str(tmp_path / 'nowhere'), '--methods', 'sgbm']) == 2
     assert 'not one of' in capsys.readouterr().err
+    assert cli_main(['eval', '--methods', 'sgbm', '--input-scale', '3']) == 2
+    assert '--input-scale must be in (0, 2], got 3' in capsys.readouterr().err

@@ -55,7 +55,7 @@ def test_parameter_table_is_consistent() -> None:
         ({'max_disparity': True}, 'got bool'),
         ({'max_disparity': '96'}, 'got str'),
         ({'min_disparity': 192}, 'must be less than max_disparity'),
-        ({'input_scale': float('nan')}, 'a double in [0.1, 1]'),
+        ({'input_scale': float('nan')}, 'a double in [0.1, 2]'),
         ({'confidence_threshold': -0.1}, 'a double in [0, 1]'),
         ({'model': 'psmnet'}, "one of 'acvnet_fast', 'acvnet'"),
         ({'precision': 'int8'}, "one of 'auto', 'fp32', 'bf16', 'fp16'"),
@@ -85,6 +85,9 @@ def test_descriptors_carry_ranges_and_read_only() -> None:
     assert model.read_only and "'acvnet'" in model.additional_constraints
     scale = params.descriptor(params.spec('input_scale'))
     assert scale.floating_point_range[0].from_value == 0.1
+    # the session's own bound (acv_ros.params does not import torch to read it)
+    from acv_core.inference.session import MAX_INPUT_SCALE
+    assert scale.floating_point_range[0].to_value == MAX_INPUT_SCALE
 
 
 @pytest.mark.ros

@@ -9,6 +9,7 @@ from typing import Any
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from acv_core.errors import DeviceError, InputError
@@ -219,6 +220,39 @@ def test_input_scale_rescales_disparity(monkeypatch: pytest.MonkeyPatch) -> None
     assert calls[-1] == {'shape': (1, 3, 64, 96), 'max_disparity_px': 48}
 
 
+def test_input_scale_above_one_enlarges_bicubically(monkeypatch: pytest.MonkeyPatch) -> None:
+    """At 2 the network sees a bicubic enlargement over twice the range; its 10 px come back
+    as 5 px of the input."""
+    seen: list[Tensor] = []
+
+    def fake_run_network(
+        model: nn.Module, left: Tensor, right: Tensor, *, max_disparity_px: int | None = None
+    ) -> StereoOutput:
+        seen.append(left.clone())
+        batch, _, height, width = left.shape
+        disparity = torch.full((batch, height, width), 10.0)
+        disparity[:, :, : width // 2] = 160.0
+        return StereoOutput(disparity, torch.full_like(disparity, 0.5),
+                            disparity <= float(max_disparity_px or 0))
+
+    monkeypatch.setattr(session_mod, 'run_network', fake_run_network)
+    matcher = StereoMatcher(model=nn.Identity(), device='cpu', precision='fp32',
+                            max_disparity_px=64, input_scale=2.0)
+    left, right = _pair(size=(40, 56))
+    result = matcher.match(left, right)
+    assert seen[0].shape == (1, 3, 80, 112)
+    expected = F.interpolate(matcher._to_tensor(left, 'rgb'), size=(80, 112), mode='bicubic',
+                             align_corners=False)
+    torch.testing.assert_close(seen[0], expected)
+    # 64 px of the input are 128 of the enlarged views, a range the network runs as it is
+    assert result.network_max_disparity_px == 64.0
+    assert result.disparity.shape == (40, 56)
+    np.testing.assert_allclose(result.disparity[:, -20:], 5.0)
+    # 80 px of the input: beyond the requested 64, invalid
+    np.testing.assert_allclose(result.disparity[:, :20], 80.0)
+    assert result.valid[:, -20:].all() and not result.valid[:, :20].any()
+
+
 def test_bf16_autocast_runs_on_cpu() -> None:
     model = build_model('acvnet_fast', max_disparity_px=MAX_DISP)
     matcher = StereoMatcher(model=model, device='cpu', precision='bf16', max_disparity_px=MAX_DISP)
@@ -309,10 +343,10 @@ def test_float_images_outside_unit_range(matcher: StereoMatcher) -> None:
         ({'max_disparity_px': -4}, 'got -4'),
         ({'max_disparity_px': 12.5}, 'got 12.5'),
         ({'max_disparity_px': True}, 'got True'),
-        ({'input_scale': 0}, r'input_scale must be in \(0, 1\]: got 0'),
-        ({'input_scale': 1.5}, 'got 1.5'),
+        ({'input_scale': 0}, r'input_scale must be in \(0, 2\]: got 0'),
+        ({'input_scale': 2.5}, 'got 2.5'),
         ({'input_scale': float('nan')}, 'got nan'),
-        ({'input_scale': '0.5'}, "must be a number in \\(0, 1\\]: got '0.5'"),
+        ({'input_scale': '0.5'}, "must be a number in \\(0, 2\\]: got '0.5'"),
         ({'input_scale': 0.25}, r'turns 32 x 64 into 8 x 16, below the 32 x 32 minimum'),
     ],
 )
@@ -325,7 +359,7 @@ def test_bad_settings_are_refused(matcher: StereoMatcher) -> None:
     with pytest.raises(InputError, match='max_disparity_px'):
         matcher.max_disparity_px = 0
     with pytest.raises(InputError, match='input_scale'):
-        matcher.input_scale = 2.0
+        matcher.input_scale = 2.01
     with pytest.raises(InputError, match='threads must be a positive integer: got 0'):
         StereoMatcher(model=nn.Identity(), device='cpu', threads=0)
     with pytest.raises(InputError, match='max_disparity_px'):

@@ -63,7 +63,7 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
                         help="where the network's forward runs; all (default): every "
                              "installed backend side by side, headline: what auto picks")
     parser.add_argument('--input-scale', type=float, default=1.0, metavar='S',
-                        help='run the network on images shrunk by S in (0, 1] (1)')
+                        help='run the network on images resized by S in (0, 2] (1)')
     parser.add_argument('--json', action='store_true', help='print one JSON object')
     parser.add_argument('--markdown', action='store_true',
                         help='the README performance table: 384x1248, 640x480 and 384x1248 '

@@ -61,6 +61,7 @@ from acv_core.evaluation.evaluate import (
     ranges_json,
 )
 from acv_core.inference.backends import BACKENDS
+from acv_core.inference.session import MAX_INPUT_SCALE
 from acv_core.inference.sgbm import sgbm_disparity
 
 __all__ = [
@@ -85,6 +86,11 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
                         help='weights file (default: the weights shipped for --model)')
     parser.add_argument('--max-disparity', type=int, default=192, metavar='PX',
                         help='largest disparity searched by both methods (default: 192)')
+    parser.add_argument('--input-scale', type=float, default=1.0, metavar='S',
+                        help='both methods match copies of the views resized by S in (0, '
+                             f'{MAX_INPUT_SCALE:g}] and are scored at the input size: below 1 '
+                             'faster, above 1 finer disparities where they lie well below '
+                             "the network's trained range (default: 1)")
     parser.add_argument('--device', default='auto', help="'auto', 'cpu', 'cuda' or 'cuda:N'")
     parser.add_argument('--precision', default='auto',
                         help="network arithmetic: 'auto', 'fp32', 'bf16' or 'fp16'")
@@ -149,6 +155,10 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f'--methods: expected network and/or sgbm, got {args.methods!r}')
     if args.pairs < 1:
         raise InputError(f'--pairs must be >= 1, got {args.pairs}')
+    if not (math.isfinite(args.input_scale) and 0.0 < args.input_scale <= MAX_INPUT_SCALE):
+        raise InputError(f'--input-scale must be in (0, {MAX_INPUT_SCALE:g}], '
+                         f'got {args.input_scale:g}')
+    scaled = '' if args.input_scale == 1.0 else f', input scale {args.input_scale:g}'
     pairs = load_dataset(args.dataset, pairs=args.pairs, size=args.size,
                          max_disparity_px=args.max_disparity, split=args.split)
     methods: dict[str, Method] = {}
@@ -160,12 +170,14 @@ def run(args: argparse.Namespace) -> int:
         matcher = StereoMatcher(args.model, weights=args.weights, device=args.device,
                                 precision=args.precision, max_disparity_px=args.max_disparity,
                                 threads=args.threads, sgbm_fusion=not args.no_sgbm_fusion,
-                                backend=args.backend)
+                                backend=args.backend, input_scale=args.input_scale)
         if matcher.metadata is not None:
             fusion_off = (args.no_sgbm_fusion
                           and FUSION_METADATA_KEY in matcher.metadata.extra)
             label = (f'{args.model} ({matcher.metadata.version}'
-                     f'{", without SGBM fusion" if fusion_off else ""})')
+                     f'{", without SGBM fusion" if fusion_off else ""}{scaled})')
+        elif scaled:
+            label = f'{args.model} ({scaled[2:]})'
 
         def network(pair: EvalPair) -> Prediction:
             result = matcher.match(pair.left, pair.right)
@@ -175,10 +187,11 @@ def run(args: argparse.Namespace) -> int:
     if 'sgbm' in wanted:
         def sgbm(pair: EvalPair) -> Prediction:
             disparity, matched = sgbm_disparity(pair.left, pair.right,
-                                                max_disparity_px=args.max_disparity)
+                                                max_disparity_px=args.max_disparity,
+                                                input_scale=args.input_scale)
             return Prediction(disparity, matched.astype(np.float32))
 
-        methods['OpenCV SGBM (3-way, filled)'] = sgbm
+        methods[f'OpenCV SGBM (3-way, filled{scaled})'] = sgbm
     first: dict[str, npt.NDArray[np.float32]] = {}
 
     def remembered(name: str, method: Method) -> Method:

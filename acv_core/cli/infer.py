@@ -62,7 +62,8 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
         type=float,
         default=1.0,
         metavar='S',
-        help='run the network on images shrunk by S in (0, 1] (default: 1)',
+        help='run the network on images resized by S in (0, 2]: below 1 faster, above 1 '
+        'finer disparities where they lie well below 192 px (default: 1)',
     )
     parser.add_argument(
         '--color', type=Path, default=None, metavar='IMAGE', help='also write a colour picture'

@@ -266,11 +266,12 @@ def build_setup(args: argparse.Namespace) -> BenchSetup:
     names = (available_backends() if requested == 'all' else (requested,))
     matchers: dict[str, StereoMatcher] = {}
     for name in names:
-        matchers[name] = StereoMatcher(
+        named = StereoMatcher(
             args.model, weights=weights, device=args.device, precision=args.precision,
             max_disparity_px=args.max_disparity, threads=args.threads, model=model,
             optimize=optimize, backend=name, input_scale=getattr(args, 'input_scale', 1.0),
         )
+        matchers[named.backend] = named  # by what it runs: 'auto' resolved
     first = next(iter(matchers.values()))
     headline = resolve_backend('auto' if requested == 'all' else requested, first.device,
                                first.precision, automatic_precision=args.precision == 'auto')
@@ -334,7 +335,7 @@ def run_benchmark(args: argparse.Namespace, setup: BenchSetup | None = None) -> 
         'runs': args.runs,
         'warmup': args.warmup,
         'max_disparity_px': args.max_disparity,
-        'network_max_disparity_px': _network_range(args, matcher),
+        'network_max_disparity_px': _network_range(args, matcher, left),
         'weights': setup.weights,
         'optimized': not args.no_optimize,
         'channels_last': not (args.no_optimize or args.no_channels_last),
@@ -429,7 +430,7 @@ def _reference(args: argparse.Namespace, matcher: StereoMatcher, left: npt.NDArr
     padded = (1, 3, math.ceil(height / stride) * stride, math.ceil(width / stride) * stride)
     generator = torch.Generator().manual_seed(BENCH_SEED)
     images = torch.randn(padded, generator=generator).to(matcher.device)
-    disparity = _network_range(args, matcher) if matcher.variant == 'acvnet_fast' else 192
+    disparity = _network_range(args, matcher, left) if matcher.variant == 'acvnet_fast' else 192
     network = ReferenceFastACVNet(disparity).to(matcher.device).eval()
     rewritten = optimize_for_inference(network)
     flops = None
@@ -443,10 +444,15 @@ def _reference(args: argparse.Namespace, matcher: StereoMatcher, left: npt.NDArr
             flops)
 
 
-def _network_range(args: argparse.Namespace, matcher: StereoMatcher) -> int:
-    """The disparity range (px) the timed network runs over: the request, or the wider
-    range its weights were trained over (:meth:`StereoMatcher.network_disparity_px`)."""
-    return round_max_disparity(args.model, matcher.network_disparity_px(args.max_disparity))
+def _network_range(args: argparse.Namespace, matcher: StereoMatcher,
+                   left: npt.NDArray[np.uint8]) -> int:
+    """The disparity range (the network's px) the timed network runs over for ``left``: the
+    request at ``input_scale``, or the wider range its weights were trained over
+    (:meth:`StereoMatcher.network_range`)."""
+    width = left.shape[1]
+    run_width = scaled_size(left.shape[0], width, matcher.input_scale)[1]
+    return round_max_disparity(args.model,
+                               matcher.network_range(args.max_disparity, run_width / width))
 
 
 def _add_flops(

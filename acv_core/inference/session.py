@@ -67,6 +67,7 @@ __all__ = [
     'COLOR_ORDERS',
     'IMAGENET_MEAN',
     'IMAGENET_STD',
+    'MAX_INPUT_SCALE',
     'MIN_IMAGE_PX',
     'PRECISIONS',
     'StereoMatcher',
@@ -78,6 +79,10 @@ __all__ = [
 
 #: Smallest image side the networks accept (after ``input_scale``).
 MIN_IMAGE_PX = 32
+#: Largest ``input_scale``. Above 1 the network runs on an enlarged copy, for images whose
+#: disparities lie well below the range it was trained at (docs/networks.md#input-scale);
+#: at 3 Motorcycle (7-60 px) was already worse than at 2, for 2.25 times the pixels.
+MAX_INPUT_SCALE = 2.0
 PRECISIONS = ('auto', 'fp32', 'bf16', 'fp16')
 COLOR_ORDERS = ('rgb', 'bgr')
 _UINT8_MAX = 255.0
@@ -198,10 +203,11 @@ def _check_max_disparity(value: Any) -> int:
 
 def _check_input_scale(value: Any) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
-        raise InputError(f'input_scale must be a number in (0, 1]: got {value!r}')
+        raise InputError(f'input_scale must be a number in (0, {MAX_INPUT_SCALE:g}]: '
+                         f'got {value!r}')
     scale = float(value)
-    if not 0.0 < scale <= 1.0:
-        raise InputError(f'input_scale must be in (0, 1]: got {value!r}')
+    if not 0.0 < scale <= MAX_INPUT_SCALE:
+        raise InputError(f'input_scale must be in (0, {MAX_INPUT_SCALE:g}]: got {value!r}')
     return scale
 
 
@@ -269,6 +275,16 @@ def scaled_size(height: int, width: int, input_scale: float) -> tuple[int, int]:
     return size
 
 
+def _resized(image: Tensor, size: tuple[int, int]) -> Tensor:
+    """A normalised ``1 x 3 x H x W`` image at ``size``: bilinear with antialiasing when it
+    shrinks, bicubic when it grows (sharper texture to match: Motorcycle at ``input_scale`` 2,
+    network alone, bad-2 9.20 % bilinear, 8.95 % bicubic)."""
+    if size[0] <= image.shape[-2] and size[1] <= image.shape[-1]:
+        return F.interpolate(image, size=size, mode='bilinear', align_corners=False,
+                             antialias=True)
+    return F.interpolate(image, size=size, mode='bicubic', align_corners=False)
+
+
 class StereoMatcher:
     """A network on a device, ready to match rectified stereo pairs given as NumPy arrays.
 
@@ -282,7 +298,8 @@ class StereoMatcher:
             backend named is the device's ``auto`` where that runtime computes in it, else
             fp32.
         max_disparity_px: default max disparity in input pixels; each call may override it.
-        input_scale: default factor in (0, 1] to shrink the images by before the network.
+        input_scale: default factor in (0, :data:`MAX_INPUT_SCALE`] to resize the images by
+            before the network: below 1 faster, above 1 finer disparities for small ones.
         threads: CPU threads for PyTorch (process wide); ``None`` leaves the setting alone.
         model: an already built network to use instead of building ``variant`` (its
             ``variant`` attribute wins); ``weights``, if given, are loaded into it strictly.
@@ -391,7 +408,8 @@ class StereoMatcher:
 
     @property
     def input_scale(self) -> float:
-        """Default input scale in (0, 1]; may be changed between frames."""
+        """Default input scale in (0, :data:`MAX_INPUT_SCALE`]; may be changed between
+        frames."""
         return self._input_scale
 
     @input_scale.setter
@@ -413,9 +431,10 @@ class StereoMatcher:
         covering = [r for r in self.trained_ranges if r >= max_disparity_px]
         return min(covering) if covering else max_disparity_px
 
-    def _network_range(self, max_disparity_px: int, width_ratio: float) -> int:
-        """The range the network runs at for a request in input pixels, the image's width
-        scaled by ``width_ratio`` (1.0: not resized)."""
+    def network_range(self, max_disparity_px: int, width_ratio: float = 1.0) -> int:
+        """The range the network runs at (its pixels) for a request in input pixels, the
+        image's width scaled by ``width_ratio`` (1.0: not resized; else the network's width
+        over the input's, :func:`scaled_size`)."""
         scaled = (max(1, math.ceil(max_disparity_px * width_ratio)) if width_ratio != 1.0
                   else max_disparity_px)
         return self.network_disparity_px(scaled)
@@ -434,7 +453,7 @@ class StereoMatcher:
                     else _check_max_disparity(max_disparity_px))
         scale = self._input_scale if input_scale is None else _check_input_scale(input_scale)
         return self._runtime.prepare(
-            round_max_disparity(self.variant, self._network_range(max_disp, scale)))
+            round_max_disparity(self.variant, self.network_range(max_disp, scale)))
 
     def backend_details(self) -> dict[str, Any]:
         """Where the network's forward runs, for reports: the backend and precision, and for
@@ -513,14 +532,9 @@ class StereoMatcher:
                 left_t = self._to_tensor(left, color_order)
                 right_t = self._to_tensor(right, color_order)
                 if resized:
-                    size = (run_height, run_width)
-                    left_t = F.interpolate(
-                        left_t, size=size, mode='bilinear', align_corners=False, antialias=True
-                    )
-                    right_t = F.interpolate(
-                        right_t, size=size, mode='bilinear', align_corners=False, antialias=True
-                    )
-            network_disp = self._network_range(max_disp, width_ratio)
+                    left_t = _resized(left_t, (run_height, run_width))
+                    right_t = _resized(right_t, (run_height, run_width))
+            network_disp = self.network_range(max_disp, width_ratio)
             if self._runtime is not None:
                 with record_function('network'):
                     out = self._runtime(left_t, right_t, max_disparity_px=network_disp)

@@ -78,12 +78,35 @@ def as_uint8(image: npt.NDArray[Any]) -> npt.NDArray[np.uint8]:
 
 
 def sgbm_disparity(left: Image, right: Image, *, max_disparity_px: int,
-                   block_size: int = SGBM_BLOCK_SIZE) -> tuple[FloatImage, npt.NDArray[np.bool_]]:
+                   block_size: int = SGBM_BLOCK_SIZE,
+                   input_scale: float = 1.0) -> tuple[FloatImage, npt.NDArray[np.bool_]]:
     """OpenCV semi-global block matching (3-way mode) with holes filled from row neighbours.
 
     Returns the dense disparity (input pixels) and the mask of pixels SGBM itself judged
-    valid (before filling).
+    valid (before filling). ``input_scale`` other than 1 matches copies of the views resized
+    by that factor (bicubic; area averaging when shrinking) over ``max_disparity_px`` times
+    it, and resizes both results back (the disparity bilinearly, divided by the factor the
+    width changed by; the mask by nearest neighbour), as the network's ``input_scale`` does.
     """
+    if not (math.isfinite(input_scale) and input_scale > 0.0):
+        raise InputError(f'input_scale must be a positive number: got {input_scale!r}')
+    height, width = left.shape[:2]
+    size = (max(1, round(width * input_scale)), max(1, round(height * input_scale)))
+    if size == (width, height):
+        return _sgbm(left, right, max_disparity_px, block_size)
+    shrink = cv2.INTER_AREA if input_scale < 1.0 else cv2.INTER_CUBIC
+    ratio = size[0] / width
+    disparity, valid = _sgbm(cv2.resize(as_uint8(left), size, interpolation=shrink),
+                             cv2.resize(as_uint8(right), size, interpolation=shrink),
+                             max(1, math.ceil(max_disparity_px * ratio)), block_size)
+    back = cv2.resize(disparity, (width, height), interpolation=cv2.INTER_LINEAR) / ratio
+    valid = cv2.resize(valid.astype(np.uint8), (width, height),
+                       interpolation=cv2.INTER_NEAREST) > 0
+    return back.astype(np.float32), valid
+
+
+def _sgbm(left: Image, right: Image, max_disparity_px: int,
+          block_size: int) -> tuple[FloatImage, npt.NDArray[np.bool_]]:
     lu, ru = as_uint8(left), as_uint8(right)
     channels = 1 if lu.ndim == 2 else lu.shape[2]
     num_disp = max(16, math.ceil(max_disparity_px / 16) * 16)
