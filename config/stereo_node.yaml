@@ -9,7 +9,7 @@
     weights: ''                     # empty: the weights shipped for the model
     device: auto                    # auto | cpu | cuda | cuda:N
     precision: auto                 # auto | fp32 | bf16 | fp16 (fp16: CUDA only)
-    backend: torch                  # torch | onnxruntime | openvino | onnxruntime-int8 | auto (exports cached)
+    backend: torch                  # torch | onnxruntime | openvino | onnxruntime-int8 | openvino-int8 | auto (exports cached)
     threads: 0                      # PyTorch CPU threads; 0 keeps the PyTorch default
     sgbm_fusion: true               # keep SGBM's disparity where the weights' fitted choice says
     image_transport: raw            # raw | compressed (CompressedImage on <image topic>/compressed)

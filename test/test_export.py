@@ -417,7 +417,7 @@ def test_backend_choice(monkeypatch: pytest.MonkeyPatch) -> None:
     from acv_core.inference import session
 
     monkeypatch.setattr(session, 'cpu_has_fast_bf16', lambda: True)
-    monkeypatch.setattr(backends, 'cpu_has_int8_dot_product', lambda: False)
+    monkeypatch.setattr(backends, 'cpu_has_fast_int8', lambda: False)
     for backend, precision in (('torch', 'bf16'), ('openvino', 'bf16'),
                                ('onnxruntime', 'fp32'), ('onnxruntime-int8', 'fp32'),
                                ('openvino-int8', 'fp32'), ('auto', 'bf16')):
@@ -433,9 +433,9 @@ def test_backend_choice(monkeypatch: pytest.MonkeyPatch) -> None:
         assert StereoMatcher('acvnet_fast', device='cpu', backend=backend).precision == 'fp32'
     assert StereoMatcher('acvnet_fast', device='cpu', backend='auto').backend == next(
         b for b in backends.AUTO_ORDER if b in installed)
-    # with int8 dot products, auto's own choice of precision runs OpenVINO's int8, and a
+    # with AVX2 or int8 dot products, auto's own choice of precision runs OpenVINO's int8, and a
     # precision asked for is kept
-    monkeypatch.setattr(backends, 'cpu_has_int8_dot_product', lambda: True)
+    monkeypatch.setattr(backends, 'cpu_has_fast_int8', lambda: True)
     for fast_bf16 in (True, False):
         monkeypatch.setattr(session, 'cpu_has_fast_bf16', lambda fast=fast_bf16: fast)
         matcher = StereoMatcher('acvnet_fast', device='cpu', backend='auto')
@@ -455,14 +455,16 @@ def test_cpu_flags(tmp_path: Path) -> None:
     info.write_text('processor\t: 0\nflags\t\t: fpu sse2 avx2 fma avx512_vnni\n\n'
                     'processor\t: 1\nflags\t\t: fpu\n')
     assert backends.cpu_flags(info) == frozenset({'fpu', 'sse2', 'avx2', 'fma', 'avx512_vnni'})
-    assert backends.cpu_has_int8_dot_product(info)
-    info.write_text('flags\t\t: fpu avx2 fma\n')
-    assert not backends.cpu_has_int8_dot_product(info)
-    info.write_text('Features\t: fp asimd\n')  # Arm: no VNNI
+    assert backends.cpu_has_fast_int8(info)
+    info.write_text('flags\t\t: fpu avx2 fma\n')  # AVX2 without VNNI: int8 measured faster too
+    assert backends.cpu_has_fast_int8(info)
+    info.write_text('flags\t\t: fpu sse2 avx fma\n')
+    assert not backends.cpu_has_fast_int8(info)
+    info.write_text('Features\t: fp asimd\n')  # Arm: int8 unmeasured
     assert backends.cpu_flags(info) == frozenset({'fp', 'asimd'})
-    assert not backends.cpu_has_int8_dot_product(info)
+    assert not backends.cpu_has_fast_int8(info)
     assert backends.cpu_flags(tmp_path / 'absent') is None
-    assert not backends.cpu_has_int8_dot_product(tmp_path / 'absent')
+    assert not backends.cpu_has_fast_int8(tmp_path / 'absent')
 
 
 def test_openvino_bf16_keeps_the_stage_inputs_in_f32(

@@ -19,12 +19,13 @@ only ``model(left, right, max_disparity_px=...)`` inside
   are needed) run by OpenVINO's CPU plugin, whose int8 convolutions are faster (1.9x its f32
   forward at 384x1248 on 2 Zen 4 cores) and closer to fp32;
 - ``auto``: the fastest measured whose accuracy holds (``acv-stereo bench --backend all``;
-  docs/performance.md): with ``precision`` ``auto`` on a CPU with int8 dot products
-  (:func:`cpu_has_int8_dot_product`), ``openvino-int8`` where installed (within 0.04 px EPE
-  and 0.2 points of bad-3 of fp32 on the validation sets, the fastest backend on 2 Zen 4
-  cores); otherwise in fp32 :data:`AUTO_ORDER` (on a 2-core AVX2 EPYC), that is
-  installed; PyTorch on a GPU or in another precision (in bf16 OpenVINO and PyTorch were
-  level on the Zen 4 EPYC, and PyTorch's first frame waits for no export).
+  docs/performance.md): with ``precision`` ``auto`` on an x86 CPU with AVX2 or int8 dot
+  products (:func:`cpu_has_fast_int8`), ``openvino-int8`` where installed (within 0.04 px
+  EPE and 0.2 points of bad-3 of fp32 on the validation sets with VNNI and with AVX2 alone,
+  the fastest backend on 2 Zen 4 cores either way); otherwise in fp32 :data:`AUTO_ORDER`
+  (on a 2-core AVX2 EPYC), that is installed; PyTorch on a GPU or in another precision (in
+  bf16 OpenVINO and PyTorch were level on the Zen 4 EPYC, and PyTorch's first frame waits
+  for no export).
 
 Exports are made on first use and cached (:func:`cache_dir`): one file per weights
 (:func:`acv_core.inference.export.state_fingerprint`), disparity range, format and versions
@@ -85,7 +86,7 @@ __all__ = [
     'cache_files',
     'cache_path',
     'cpu_flags',
-    'cpu_has_int8_dot_product',
+    'cpu_has_fast_int8',
     'cpuinfo_field',
     'prune_cache',
     'resolve_backend',
@@ -102,10 +103,11 @@ AUTO_ORDER = ('openvino', 'onnxruntime', 'torch')
 #: The precisions each runtime backend computes in (``torch``: every one).
 RUNTIME_PRECISIONS = {'onnxruntime': ('fp32',), 'openvino': ('fp32', 'bf16'),
                       'onnxruntime-int8': ('fp32',), 'openvino-int8': ('fp32',)}
-#: CPU flags of int8 dot-product instructions (VNNI, AMX), where ``auto`` runs int8: OpenVINO's
-#: int8 took 0.6x its f32 time with VNNI; on an AVX2 CPU without them an int8 OpenVINO model
-#: was slower than fp32 (docs/performance.md#int8).
-INT8_CPU_FLAGS = frozenset({'avx512_vnni', 'avx_vnni', 'amx_int8'})
+#: CPU flags where ``auto`` runs int8 (docs/performance.md#int8): int8 dot products (VNNI,
+#: AMX; OpenVINO's int8 forward took 0.48x its f32 time on 2 Zen 4 cores) or AVX2 without them
+#: (0.72x, the same cores with OpenVINO limited to AVX2, and the same accuracy: the int8 form's
+#: 7-bit ranges cannot saturate AVX2's 16-bit sums).
+INT8_CPU_FLAGS = frozenset({'avx512_vnni', 'avx_vnni', 'amx_int8', 'avx2'})
 #: Overrides the export cache folder.
 CACHE_ENV = 'ACV_ROS_CACHE_DIR'
 _CPUINFO = Path('/proc/cpuinfo')
@@ -143,9 +145,10 @@ def cpu_flags(cpuinfo: Path = _CPUINFO) -> frozenset[str] | None:
     return None
 
 
-def cpu_has_int8_dot_product(cpuinfo: Path = _CPUINFO) -> bool:
-    """Whether this CPU has int8 dot-product instructions (:data:`INT8_CPU_FLAGS`); False
-    where its flags cannot be read."""
+def cpu_has_fast_int8(cpuinfo: Path = _CPUINFO) -> bool:
+    """Whether OpenVINO's int8 forward was measured faster than its f32 one on CPUs like this
+    (one of :data:`INT8_CPU_FLAGS`: x86 with AVX2 or int8 dot products); False where its flags
+    cannot be read (Arm among them: unmeasured)."""
     return bool(INT8_CPU_FLAGS & (cpu_flags(cpuinfo) or frozenset()))
 
 
@@ -164,7 +167,7 @@ def resolve_backend(backend: str, device: torch.device, precision: str, *,
             return 'torch'
         installed = available_backends()
         if (automatic_precision and 'openvino-int8' in installed
-                and cpu_has_int8_dot_product()):
+                and cpu_has_fast_int8()):
             return 'openvino-int8'
         if precision != 'fp32':
             return 'torch'

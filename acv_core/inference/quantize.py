@@ -26,10 +26,10 @@ Runtime backend's time (about OpenVINO fp32's), and the whole output stayed with
 fp32 on the real validation sets but lost 0.09 px EPE and 0.50 points of bad-3 on
 synthetic-val, beyond the bar a default needs. Run by OpenVINO (``openvino-int8``) the same
 file took 0.6x OpenVINO f32's time and stayed within 0.04 px and 0.2 points on every set
-(calibrated at 256x512 and run at each set's size), and ``auto`` picks it on CPUs with int8
-dot products. The quantisation itself needs memory in proportion to the calibration size
-(:data:`QUANTIZATION_BYTES_PER_PIXEL`: 3.3 GB at 256x512, 11.7 GB at 384x1248) and refuses
-where that is not available (:func:`check_quantization_memory`).
+(calibrated at 256x512 and run at each set's size), and ``auto`` picks it on x86 CPUs with
+AVX2 or int8 dot products. The quantisation itself needs memory in proportion to the
+calibration size (:data:`QUANTIZATION_BYTES_PER_PIXEL`: 3.3 GB at 256x512, 11.7 GB at
+384x1248) and refuses where that is not available (:func:`check_quantization_memory`).
 """
 
 from __future__ import annotations

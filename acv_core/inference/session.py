@@ -317,7 +317,8 @@ class StereoMatcher:
             network (the int8 ones quantise it too) on first use of a disparity range, for
             every image size, and cache the export in ``cache_dir`` (default
             :func:`acv_core.inference.backends.cache_dir`); ``auto`` with ``precision``
-            ``auto`` runs int8 on CPUs with int8 dot products (the module's docstring).
+            ``auto`` runs int8 on x86 CPUs with AVX2 or int8 dot products (the module's
+            docstring).
     """
 
     def __init__(
