@@ -94,10 +94,10 @@ def sgbm_disparity(left: Image, right: Image, *, max_disparity_px: int,
     size = (max(1, round(width * input_scale)), max(1, round(height * input_scale)))
     if size == (width, height):
         return _sgbm(left, right, max_disparity_px, block_size)
-    shrink = cv2.INTER_AREA if input_scale < 1.0 else cv2.INTER_CUBIC
+    interpolation = cv2.INTER_AREA if input_scale < 1.0 else cv2.INTER_CUBIC
     ratio = size[0] / width
-    disparity, valid = _sgbm(cv2.resize(as_uint8(left), size, interpolation=shrink),
-                             cv2.resize(as_uint8(right), size, interpolation=shrink),
+    disparity, valid = _sgbm(cv2.resize(as_uint8(left), size, interpolation=interpolation),
+                             cv2.resize(as_uint8(right), size, interpolation=interpolation),
                              max(1, math.ceil(max_disparity_px * ratio)), block_size)
     back = cv2.resize(disparity, (width, height), interpolation=cv2.INTER_LINEAR) / ratio
     valid = cv2.resize(valid.astype(np.uint8), (width, height),
