@@ -124,6 +124,9 @@ class StereoNode(Node):
         self._camera_warnings: tuple[str, ...] = ()
         #: Range (input px) the network ran over for the last processed frame.
         self._network_range_px: float | None = None
+        #: Why max_disparity at input_scale runs the network beyond its trained range, or None.
+        self._range_note: str | None = None
+        self._check_trained_range(values)
         # (pairs, left images, right images) when the pair count last changed.
         self._pairing_mark = (0, 0, 0)
 
@@ -208,6 +211,15 @@ class StereoNode(Node):
             self.get_logger().info(f'backend {backend}: export made in {seconds:.1f} s '
                                    '(cached for the next start)')
 
+    def _check_trained_range(self, values: dict[str, Any]) -> None:
+        """Logs once, when it starts to, that the request runs the network beyond the
+        range its weights were trained over (diagnostics keep saying so)."""
+        check = getattr(self.matcher, 'beyond_trained_range', None)
+        note = None if check is None else check(values['max_disparity'], values['input_scale'])
+        if note is not None and note != self._range_note:
+            self.get_logger().warning(note)
+        self._range_note = note
+
     def _values(self) -> dict[str, Any]:
         return {p.name: self.get_parameter(p.name).value for p in node_params.PARAMETERS}
 
@@ -236,6 +248,7 @@ class StereoNode(Node):
                 pipeline.update(**updates)
                 shown = ', '.join(f'{name}={changed[name]}' for name in changed)
                 self.get_logger().info(f'applies to the next pair: {shown}')
+                self._check_trained_range(candidate)
         return SetParametersResult(successful=True)
 
     # --- input -----------------------------------------------------------------------------
@@ -359,6 +372,7 @@ class StereoNode(Node):
             # Wider than asked when the weights were trained over a wider range.
             ('network_max_disparity_px',
              'none yet' if network_range is None else f'{network_range:g}'),
+            ('beyond_trained_range', self._range_note or 'no'),
             ('queued', str(queued)),
             ('sync_resets', str(resets)),
             ('camera_info_warnings', '; '.join(camera_warnings) or 'none'),

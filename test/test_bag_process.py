@@ -144,12 +144,21 @@ def test_cli_end_to_end_with_weights_file_and_copy_inputs(tmp_path, samples, cap
     assert f'pairs found {PAIRS} (left images), processed {PAIRS}, skipped 0' in err
     # ACVNet-Fast's smallest range is 64 px (round_max_disparity); the summary says so.
     assert 'acv-bag process: max disparity 8 px, network over 64 px\n' in err
+    assert 'warning' not in err
     with BagReader(out) as bag, BagReader(samples['sqlite3']) as source:
         assert set(bag.topics) == {*source.topics, '/disparity'}
         assert bag.message_counts['/gt/disparity'] == PAIRS
     # The copied ground truth makes the output bag scorable on its own.
     assert main(['eval', str(out), '--json']) == 0
     assert '"frames": 3' in capsys.readouterr().out
+    # 40 px at twice the size are 80 px of the network's, beyond the 64 it was trained at
+    assert main(['process', str(samples['sqlite3']), str(tmp_path / 'wide'), '--weights',
+                 str(weights), '--max-disparity', '40', '--input-scale', '2', '--precision',
+                 'fp32', '--device', 'cpu', '--threads', '1', '--no-progress']) == 0
+    assert capsys.readouterr().err.splitlines()[-1] == (
+        'acv-bag process: warning: max_disparity 40 px at input_scale 2 runs the network '
+        'over 80 px, beyond the 64 px its weights were trained over: disparities above 32 px '
+        'are extrapolated')
 
 
 @pytest.mark.parametrize('storage', ['sqlite3', 'mcap'])

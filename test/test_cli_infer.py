@@ -99,6 +99,13 @@ def test_infer_input_scale(
     assert np.load(out).shape == (64, 96)
     # At half scale the network's 64 px cover 128 input pixels.
     assert 'max disparity 64 px (network over 128 px)' in capsys.readouterr().out
+    # Twice the size: 64 px are 128 of the network's, beyond the 64 it was trained at
+    assert _infer(files, out, '--input-scale', '2') == 0
+    captured = capsys.readouterr()
+    assert 'max disparity 64 px (network over 64 px)' in captured.out
+    assert captured.err == (
+        'warning: max_disparity 64 px at input_scale 2 runs the network over 128 px, beyond '
+        'the 64 px its weights were trained over: disparities above 32 px are extrapolated\n')
 
 
 def _error_line(capsys: pytest.CaptureFixture[str]) -> str:

@@ -223,6 +223,24 @@ def test_diagnostics_report_counts_and_timings(make_harness: Any) -> None:
     assert int(values['left_images']) == accounted + int(values['in_progress'])
 
 
+def test_a_request_beyond_the_trained_range_is_reported(make_harness: Any) -> None:
+    """max_disparity at input_scale over the weights' trained range: what the matcher says
+    of it is in diagnostics from the change on, and gone when the request fits again."""
+    harness = make_harness(diagnostics_period_seconds=0.2, max_disparity=64)
+
+    def reported(expected: str) -> bool:
+        status = harness.latest_status()
+        return status is not None and status['beyond_trained_range'] == expected
+
+    assert harness.wait(lambda: reported('no'), 5.0)
+    results = harness.set_params(input_scale=2.0, max_disparity=100)
+    assert all(r.successful for r in results), results
+    assert harness.wait(lambda: reported('over 200 px, trained 192'), 5.0)
+    results = harness.set_params(max_disparity=96)  # 192 px at input_scale 2: covered
+    assert results[0].successful, results[0].reason
+    assert harness.wait(lambda: reported('no'), 5.0)
+
+
 def test_pairs_slower_than_the_diagnostics_period_are_not_reported_unpaired(
     make_harness: Any,
 ) -> None:

@@ -6,6 +6,7 @@ Imported by the other test modules (pytest puts this folder on ``sys.path``); it
 from __future__ import annotations
 
 import array
+import math
 import os
 import random
 import subprocess
@@ -243,6 +244,10 @@ class RampMatcher:
     def __init__(self, delay_s: float = 0.0) -> None:
         self.delay_s = delay_s
         self.calls: list[dict[str, Any]] = []
+
+    def beyond_trained_range(self, max_disparity_px: float, input_scale: float) -> str | None:
+        needed = math.ceil(max_disparity_px * input_scale)
+        return f'over {needed} px, trained 192' if needed > 192 else None
 
     def match(
         self,

@@ -165,6 +165,21 @@ def test_the_network_runs_over_a_range_it_was_trained_at(
     result = single.match(left, right, input_scale=0.5)
     assert calls[-1] == 192
     assert result.network_max_disparity_px == 384.0
+    # Which requests run the network beyond the widest trained range, and what is said of it
+    assert single.beyond_trained_range(192) is None
+    assert single.beyond_trained_range(384, 0.5) is None
+    assert single.beyond_trained_range(96, 2.0) is None
+    assert single.beyond_trained_range(256) == (
+        'max_disparity 256 px at input_scale 1 runs the network over 256 px, beyond the 192 '
+        'px its weights were trained over: disparities above 192 px are extrapolated')
+    assert single.beyond_trained_range(100, 2.0) == (
+        'max_disparity 100 px at input_scale 2 runs the network over 200 px, beyond the 192 '
+        'px its weights were trained over: disparities above 96 px are extrapolated')
+    single.input_scale = 2.0  # the default scale is the matcher's
+    assert '200 px' in (single.beyond_trained_range(100) or '')
+    single.input_scale = 1.0
+    with pytest.raises(InputError, match='input_scale must be in'):
+        single.beyond_trained_range(64, 3.0)
     # Weights trained at several ranges run at the smallest that covers the request.
     multi = StereoMatcher(weights=ranged, device='cpu', precision='fp32', max_disparity_px=64)
     assert multi.trained_ranges == (64, 128, 192)

@@ -8,6 +8,7 @@ writes a colour-mapped picture (invalid pixels black).
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 from acv_core.datasets.files import DISPARITY_SUFFIXES, read_image, write_color, write_disparity
@@ -119,6 +120,9 @@ def run(args: argparse.Namespace) -> int:
         backend=args.backend,
     )
     result = matcher.match(left, right, color_order='rgb')
+    beyond = matcher.beyond_trained_range(args.max_disparity)
+    if beyond is not None:  # after the match, so that an error stays the only line
+        print(f'warning: {beyond}', file=sys.stderr)
     write_disparity(args.output, result.disparity, result.valid)
     if args.color is not None:
         write_color(args.color, result.disparity, result.valid)

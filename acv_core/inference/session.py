@@ -432,6 +432,21 @@ class StereoMatcher:
         covering = [r for r in self.trained_ranges if r >= max_disparity_px]
         return min(covering) if covering else max_disparity_px
 
+    def beyond_trained_range(self, max_disparity_px: float,
+                             input_scale: float | None = None) -> str | None:
+        """Why a request runs the network beyond the widest of :attr:`trained_ranges`, or
+        None where it does not: ``max_disparity_px`` input pixels at ``input_scale`` (default:
+        :attr:`input_scale`) are that many times as many of the network's, and above its
+        widest trained range the network extrapolates."""
+        scale = self._input_scale if input_scale is None else _check_input_scale(input_scale)
+        widest = max(self.trained_ranges, default=0)
+        needed = math.ceil(max_disparity_px * scale)
+        if not widest or needed <= widest:
+            return None
+        return (f'max_disparity {max_disparity_px:g} px at input_scale {scale:g} runs the '
+                f'network over {needed} px, beyond the {widest} px its weights were trained '
+                f'over: disparities above {widest / scale:g} px are extrapolated')
+
     def network_range(self, max_disparity_px: int, width_ratio: float = 1.0) -> int:
         """The range the network runs at (its pixels) for a request in input pixels, the
         image's width scaled by ``width_ratio`` (1.0: not resized; else the network's width
