@@ -21,8 +21,9 @@ only ``model(left, right, max_disparity_px=...)`` inside
 - ``auto``: the fastest measured whose accuracy holds (``acv-stereo bench --backend all``;
   docs/performance.md): with ``precision`` ``auto`` on an x86 CPU with AVX2 or int8 dot
   products (:func:`cpu_has_fast_int8`), ``openvino-int8`` where installed (within 0.04 px
-  EPE and 0.2 points of bad-3 of fp32 on the validation sets with VNNI and with AVX2 alone,
-  the fastest backend on 2 Zen 4 cores either way); otherwise in fp32 :data:`AUTO_ORDER`
+  EPE and 0.2 points of bad-3 of fp32 on the validation sets with VNNI and with AVX2 alone;
+  the fastest backend on 2 Zen 4 cores, level with or faster than OpenVINO f32 on an AVX2-only
+  EPYC); otherwise in fp32 :data:`AUTO_ORDER`
   (on a 2-core AVX2 EPYC), that is installed; PyTorch on a GPU or in another precision (in
   bf16 OpenVINO and PyTorch were level on the Zen 4 EPYC, and PyTorch's first frame waits
   for no export).
@@ -105,8 +106,9 @@ RUNTIME_PRECISIONS = {'onnxruntime': ('fp32',), 'openvino': ('fp32', 'bf16'),
                       'onnxruntime-int8': ('fp32',), 'openvino-int8': ('fp32',)}
 #: CPU flags where ``auto`` runs int8 (docs/performance.md#int8): int8 dot products (VNNI,
 #: AMX; OpenVINO's int8 forward took 0.48x its f32 time on 2 Zen 4 cores) or AVX2 without them
-#: (0.72x, the same cores with OpenVINO limited to AVX2, and the same accuracy: the int8 form's
-#: 7-bit ranges cannot saturate AVX2's 16-bit sums).
+#: (the whole match 0.92x OpenVINO f32's over interleaved passes on a 2-core AVX2-only EPYC,
+#: never slower; the same accuracy: the int8 form's 7-bit ranges cannot saturate AVX2's
+#: 16-bit sums).
 INT8_CPU_FLAGS = frozenset({'avx512_vnni', 'avx_vnni', 'amx_int8', 'avx2'})
 #: Overrides the export cache folder.
 CACHE_ENV = 'ACV_ROS_CACHE_DIR'
