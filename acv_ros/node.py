@@ -126,7 +126,7 @@ class StereoNode(Node):
         self._network_range_px: float | None = None
         #: Why max_disparity at input_scale runs the network beyond its trained range, or None.
         self._range_note: str | None = None
-        self._check_trained_range(values)
+        self._check_trained_range()
         # (pairs, left images, right images) when the pair count last changed.
         self._pairing_mark = (0, 0, 0)
 
@@ -211,11 +211,11 @@ class StereoNode(Node):
             self.get_logger().info(f'backend {backend}: export made in {seconds:.1f} s '
                                    '(cached for the next start)')
 
-    def _check_trained_range(self, values: dict[str, Any]) -> None:
+    def _check_trained_range(self) -> None:
         """Logs once, when it starts to, that the request runs the network beyond the
         range its weights were trained over (diagnostics keep saying so)."""
-        check = getattr(self.matcher, 'beyond_trained_range', None)
-        note = None if check is None else check(values['max_disparity'], values['input_scale'])
+        assert self._pipeline is not None
+        note = self._pipeline.beyond_trained_range()
         if note is not None and note != self._range_note:
             self.get_logger().warning(note)
         self._range_note = note
@@ -248,7 +248,7 @@ class StereoNode(Node):
                 pipeline.update(**updates)
                 shown = ', '.join(f'{name}={changed[name]}' for name in changed)
                 self.get_logger().info(f'applies to the next pair: {shown}')
-                self._check_trained_range(candidate)
+                self._check_trained_range()
         return SetParametersResult(successful=True)
 
     # --- input -----------------------------------------------------------------------------

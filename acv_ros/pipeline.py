@@ -193,6 +193,14 @@ class StereoPipeline:
         self._config = replace(self._config, **changes)
         return self._config
 
+    def beyond_trained_range(self) -> str | None:
+        """Why the config's max disparity at its input scale runs the network beyond the
+        range its weights were trained at (the matcher's ``beyond_trained_range``), or None:
+        where it does not, or for a matcher that cannot say."""
+        check = getattr(self.matcher, 'beyond_trained_range', None)
+        config = self._config
+        return None if check is None else check(config.max_disparity_px, config.input_scale)
+
     def process(
         self,
         left: Any,

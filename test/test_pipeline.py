@@ -117,6 +117,21 @@ def test_runtime_config_applies_to_the_next_frame() -> None:
     assert pipeline.config.max_disparity_px == 12
 
 
+def test_the_current_config_is_checked_against_the_trained_range() -> None:
+    pipeline = StereoPipeline(RampMatcher(), config=PipelineConfig(max_disparity_px=192))
+    assert pipeline.beyond_trained_range() is None
+    pipeline.update(max_disparity_px=100, input_scale=2.0)
+    assert pipeline.beyond_trained_range() == 'over 200 px, trained 192'
+    pipeline.update(input_scale=1.5)  # 150 px
+    assert pipeline.beyond_trained_range() is None
+
+    class Silent:  # a matcher that cannot say: nothing to report
+        def match(self, *args: object, **kwargs: object) -> None: ...
+
+    silent = StereoPipeline(Silent(), config=PipelineConfig(max_disparity_px=512))
+    assert silent.beyond_trained_range() is None
+
+
 @pytest.mark.parametrize(
     ('encoding', 'pixels', 'order', 'dtype'),
     [

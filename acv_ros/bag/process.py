@@ -578,8 +578,7 @@ def run(args: argparse.Namespace) -> int:
     summary.camera_warnings = {**warnings, **summary.camera_warnings}
     for line in summary.lines(args.output):
         print(f'acv-bag process: {line}', file=sys.stderr)
-    check = getattr(pipeline.matcher, 'beyond_trained_range', None)
-    beyond = None if check is None else check(values['max_disparity'], values['input_scale'])
+    beyond = pipeline.beyond_trained_range()
     if beyond is not None:
         print(f'acv-bag process: warning: {beyond}', file=sys.stderr)
     return EXIT_INTERRUPTED if summary.interrupted else 0
