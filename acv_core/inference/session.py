@@ -432,7 +432,7 @@ class StereoMatcher:
         covering = [r for r in self.trained_ranges if r >= max_disparity_px]
         return min(covering) if covering else max_disparity_px
 
-    def beyond_trained_range(self, max_disparity_px: float,
+    def beyond_trained_range(self, max_disparity_px: int,
                              input_scale: float | None = None) -> str | None:
         """Why a request runs the network beyond the widest of :attr:`trained_ranges`, or
         None where it does not: ``max_disparity_px`` input pixels at ``input_scale`` (default:
@@ -440,7 +440,7 @@ class StereoMatcher:
         widest trained range the network extrapolates."""
         scale = self._input_scale if input_scale is None else _check_input_scale(input_scale)
         widest = max(self.trained_ranges, default=0)
-        needed = math.ceil(max_disparity_px * scale)
+        needed = self.network_range(max_disparity_px, scale)
         if not widest or needed <= widest:
             return None
         return (f'max_disparity {max_disparity_px:g} px at input_scale {scale:g} runs the '
