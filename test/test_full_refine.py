@@ -45,6 +45,7 @@ from acv_core.nets.refinement import (
     window_correlation,
 )
 from acv_core.training import refinement as tr
+from acv_core.training.refinement_export import export_weights
 
 SHIPPED_WEIGHTS = default_weights_path('acvnet_fast')
 
@@ -650,7 +651,7 @@ def test_train_resume_and_export(cached_run: Path, tmp_path: Path,
         tr.train_refinement(_cfg(moved, photographic_scenes=1), quiet=True)
 
     out = tmp_path / 'w.safetensors'
-    version = tr.export_weights(_cfg(resumed_dir), second['head'], out, second)
+    version = export_weights(_cfg(resumed_dir), second['head'], out, second)
     model, meta = load_model('acvnet_fast', out)
     assert meta is not None and meta.version == version and version.endswith('+fullres4')
     recipe = json.loads(meta.extra['full_refinement_recipe'])
@@ -673,7 +674,7 @@ def test_train_resume_and_export(cached_run: Path, tmp_path: Path,
             torch.testing.assert_close(tuned['head'].state_dict()[key], value, rtol=0,
                                        atol=1e-6, msg=key)
     tuned_out = tmp_path / 'tuned.safetensors'
-    assert tr.export_weights(tuned_cfg, tuned['head'], tuned_out, tuned).endswith('+fullres6')
+    assert export_weights(tuned_cfg, tuned['head'], tuned_out, tuned).endswith('+fullres6')
     tuned_meta = load_weights(tuned_out, variant='acvnet_fast')[1]
     assert tuned_meta is not None
     assert json.loads(tuned_meta.extra['full_refinement_recipe'])['init_refinement'] == version
@@ -711,7 +712,7 @@ def test_a_run_with_wide_correlations_exports_weights_that_load_with_them(
     assert float(stem[:, 104:].abs().sum()) > 0  # learnt from zero
     assert float((stem[:, :104] - narrow.stem[0].weight.detach()).abs().max()) < 0.01  # continued
     out = tmp_path / 'wide.safetensors'
-    tr.export_weights(cfg, head, out, result)
+    export_weights(cfg, head, out, result)
     model, meta = load_model('acvnet_fast', out)
     refine = getattr(model, 'refine_full', None)
     assert isinstance(refine, FullResolutionRefinement) and refine.wide_correlations

@@ -23,6 +23,7 @@ from acv_core.inference import weights as weights_mod
 from acv_core.inference.weights import load_model, load_weights, save_weights
 from acv_core.training import refinement as tr
 from acv_core.training.refinement_data import DATA_DIR, RealPair, load_sources, real_crop
+from acv_core.training.refinement_export import export_weights
 
 CROP = (32, 64)  # the tiny trees' pairs are 48x96
 
@@ -187,7 +188,7 @@ def test_train_with_data_resumes_exactly_and_records_the_sources(
 
     # weights whose refinement came from another network's run (as attach_full_refinement
     # writes them): the exported one is this network's own
-    shipped_state, shipped_meta = load_weights(tr._source(None), variant='acvnet_fast')
+    shipped_state, shipped_meta = load_weights(tr.source_weights(None), variant='acvnet_fast')
     assert shipped_meta is not None
     donor = tmp_path / 'donor.safetensors'
     clause = 'full-resolution refinement trained on kitti2012-train and synthetic scenes'
@@ -195,7 +196,7 @@ def test_train_with_data_resumes_exactly_and_records_the_sources(
         shipped_meta, extra={**shipped_meta.extra, 'full_refinement_from': 'other+fullres9'},
         training_data=f'synthetic scenes; {clause}. Data licences: x'))
     out = tmp_path / 'w.safetensors'
-    version = tr.export_weights(_cfg(resumed_dir, kitti, weights=str(donor)), second['head'],
+    version = export_weights(_cfg(resumed_dir, kitti, weights=str(donor)), second['head'],
                                 out, second)
     model, meta = load_model('acvnet_fast', out)
     assert meta is not None and version.endswith('+fullres4')
@@ -231,7 +232,7 @@ def test_a_family_new_to_the_weights_adds_its_licence(tmp_path: Path) -> None:
                               val_pairs=1, data=(f'middlebury={root}:1',), synthetic_weight=0)
     result = tr.train_refinement(cfg, quiet=True)
     out = tmp_path / 'w.safetensors'
-    tr.export_weights(cfg, result['head'], out, result)
+    export_weights(cfg, result['head'], out, result)
     meta = load_weights(out, variant='acvnet_fast')[1]
     assert meta is not None
     assert meta.extra['data_licence'].split('; ')[-1].startswith('Middlebury stereo')

@@ -12,7 +12,8 @@ import torch
 
 from acv_core.datasets.sources import parse_source
 from acv_core.errors import InputError
-from acv_core.training.refinement import RefinementConfig, export_weights, train_refinement
+from acv_core.training.refinement import RefinementConfig, train_refinement
+from acv_core.training.refinement_export import export_weights
 
 __all__ = [
     'configure_parser',
@@ -81,6 +82,10 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
                         metavar='W',
                         help="the synthetic scenes' share of the crops, relative to the "
                              "--data sources' weights (default: %(default)s)")
+    parser.add_argument('--without-half-aggregation', action='store_true',
+                        help="leave out the network's half-resolution aggregation: the module "
+                             "refines the attention's peak estimate, and --out holds no "
+                             'aggregation (about 45 %% less arithmetic in the network)')
     parser.add_argument('--threads', type=int, default=None, help='CPU threads')
     parser.add_argument('--quiet', action='store_true', help='no progress bars')
 
@@ -102,7 +107,8 @@ def run(args: argparse.Namespace) -> int:
         wide_correlations=args.wide_correlations, edge_weight=args.edge_weight,
         data=tuple(parse_source(t).text() for t in args.data),
         val_data=tuple(parse_source(t).text() for t in args.val_data),
-        synthetic_weight=args.synthetic_weight)
+        synthetic_weight=args.synthetic_weight,
+        half_aggregation=not args.without_half_aggregation)
     result = train_refinement(cfg, quiet=args.quiet)
     if result['stopped']:
         print(f'stopped at step {result["step"]} of {cfg.steps}; the same command resumes',

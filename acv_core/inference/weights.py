@@ -43,6 +43,7 @@ __all__ = [
     'DISPARITY_RANGES_KEY',
     'FULL_REFINEMENT_PREFIX',
     'FUSION_VERSION_SUFFIX',
+    'HALF_AGGREGATION_PREFIXES',
     'REFINEMENT_VERSION_MARK',
     'SAFETENSORS_SUFFIX',
     'WeightsMetadata',
@@ -53,6 +54,7 @@ __all__ = [
     'fit_full_refinement',
     'full_refinement_state',
     'has_full_refinement',
+    'has_half_aggregation',
     'load_model',
     'load_state_dict_strict',
     'load_weights',
@@ -62,6 +64,7 @@ __all__ = [
     'with_refinement_steps',
     'without_full_refinement',
     'without_fusion_suffix',
+    'without_half_aggregation',
 ]
 
 SAFETENSORS_SUFFIX = '.safetensors'
@@ -77,6 +80,9 @@ KEYS_SHOWN = 5
 PRETRAINED_DIR = Path(__file__).resolve().parents[1] / 'pretrained'
 #: Key prefix of ACVNet-Fast's optional full-resolution refinement (acv_core.nets.refinement).
 FULL_REFINEMENT_PREFIX = 'refine_full.'
+#: Key prefixes of ACVNet-Fast's half-resolution sparse volume and aggregation, which weights
+#: may leave out (:func:`without_half_aggregation`).
+HALF_AGGREGATION_PREFIXES = ('concatconv.', 'dres0.', 'dres1.', 'classif.')
 #: Default max disparity when neither the caller nor the weights say otherwise.
 DEFAULT_MAX_DISPARITY_PX = 192
 
@@ -479,7 +485,8 @@ def build_for_weights(variant: str, state: Mapping[str, Tensor], *, max_disparit
 
     check_full_refinement_layout(state, source=source)
     model = build_model(variant, max_disparity_px=max_disparity_px,
-                        full_refinement=has_full_refinement(state))
+                        full_refinement=has_full_refinement(state),
+                        half_aggregation=variant != 'acvnet_fast' or has_half_aggregation(state))
     fit_full_refinement(model, state)
     return model
 
@@ -494,6 +501,19 @@ def full_refinement_state(state: Mapping[str, Tensor]) -> dict[str, Tensor]:
 def without_full_refinement(state: Mapping[str, Tensor]) -> dict[str, Tensor]:
     """``state`` less the full-resolution refinement's entries."""
     return {k: v for k, v in state.items() if not k.startswith(FULL_REFINEMENT_PREFIX)}
+
+
+def has_half_aggregation(state: Mapping[str, Tensor]) -> bool:
+    """Whether an ACVNet-Fast state dict holds the half-resolution sparse volume and
+    aggregation (keys under :data:`HALF_AGGREGATION_PREFIXES`)."""
+    return any(key.startswith(HALF_AGGREGATION_PREFIXES) for key in state)
+
+
+def without_half_aggregation(state: Mapping[str, Tensor]) -> dict[str, Tensor]:
+    """An ACVNet-Fast ``state`` less its half-resolution sparse volume and aggregation: the
+    network it loads into outputs the attention's peak estimate, and a full-resolution
+    refinement the state holds corrects that instead."""
+    return {k: v for k, v in state.items() if not k.startswith(HALF_AGGREGATION_PREFIXES)}
 
 
 def default_weights_path(variant: str) -> Path | None:

@@ -112,6 +112,12 @@ Further details:
   ones do). In eval it corrects the upsampled d at the input resolution from the two images;
   the confidence stays the attention mass of the network's d. Train-mode outputs are the
   network's without it: ``acv_core.training.refinement`` trains it on the frozen network.
+* Without the half-resolution aggregation (``half_aggregation=False``, not in the paper):
+  rows 3 and 7-11 are not built, d is the attention's peak estimate (upsampled as d_att) and
+  the full-resolution refinement corrects it. On the shipped weights the aggregation moved
+  d_att little (:doc:`docs/weights.md`, "What limits the weights") and costs about 45 % of
+  the network's arithmetic; :func:`acv_core.inference.weights.load_model` builds a network
+  without it for weights that hold none of its keys. Only the attention stage trains then.
 * Input limits: H and W multiples of 32 (two stride-2 levels below 1/8), maximum
   disparity a multiple of 64 (the 1/8 hourglass bottleneck has D/32 bins, window 2).
   :func:`acv_core.nets.builder.run_network` pads images and rounds the disparity range.
@@ -136,6 +142,7 @@ import torch
 from torch import Tensor, nn
 from torch.profiler import record_function
 
+from acv_core.errors import InputError
 from acv_core.nets.base import StereoNetwork
 from acv_core.nets.heads import (
     DisparityPrediction,
@@ -220,6 +227,7 @@ class ACVNetFast(StereoNetwork):
         attention_only: bool = False,
         freeze_attention: bool = False,
         full_refinement: bool = False,
+        half_aggregation: bool = True,
     ) -> None:
         super().__init__(
             max_disparity_px=max_disparity_px,
@@ -238,14 +246,19 @@ class ACVNetFast(StereoNetwork):
         #: :func:`acv_core.inference.rewrites.to_channels_last`, whose channels-last
         #: aggregation would otherwise reorder the whole volume first).
         self.channels_last_volume = False
+        #: Whether the half-resolution sparse volume and its aggregation (rows 3 and 7-11 of
+        #: the module docstring) are built; without them d is the attention's peak estimate,
+        #: which the full-resolution refinement then corrects (module docstring, last note).
+        self.half_aggregation = half_aggregation
         width = aggregation_channels
 
         self.feature_extraction = FeatureTrunk(layer_blocks=layer_blocks, layer3_stride=2)
-        self.concatconv = nn.Sequential(
-            conv_bn_2d(32, 32),
-            nn.ReLU(inplace=True),
-            nn.Conv2d(32, concat_channels, kernel_size=1, padding=0, stride=1, bias=False),
-        )
+        if half_aggregation:
+            self.concatconv = nn.Sequential(
+                conv_bn_2d(32, 32),
+                nn.ReLU(inplace=True),
+                nn.Conv2d(32, concat_channels, kernel_size=1, padding=0, stride=1, bias=False),
+            )
         self.add_patch_matching()
 
         self.dres1_att = conv_pair_3d(NUM_GROUPS, width, final_relu=False)
@@ -254,15 +267,17 @@ class ACVNetFast(StereoNetwork):
         )
         self.classif_att = classifier_head(width)
 
-        self.dres0 = conv_pair_3d(2 * concat_channels, width, final_relu=True)
-        self.dres1 = Hourglass3d(
-            width, stride=(1, 2, 2), window=aggregation_window, official_mask=False
-        )
-        self.classif = classifier_head(width)
+        if half_aggregation:
+            self.dres0 = conv_pair_3d(2 * concat_channels, width, final_relu=True)
+            self.dres1 = Hourglass3d(
+                width, stride=(1, 2, 2), window=aggregation_window, official_mask=False
+            )
+            self.classif = classifier_head(width)
         init_weights(self)
-        head = self.classif[2]
-        assert isinstance(head, nn.Conv3d)
-        nn.init.zeros_(head.weight)  # d starts at the hypotheses' centre (module docstring)
+        if half_aggregation:
+            head = self.classif[2]
+            assert isinstance(head, nn.Conv3d)
+            nn.init.zeros_(head.weight)  # d starts at the hypotheses' centre (docstring)
         #: Optional, not in the paper: :mod:`acv_core.nets.refinement`, applied in inference
         #: only (``acv_core.training.refinement`` trains it on the frozen network's output).
         self.refine_full = FullResolutionRefinement() if full_refinement else None
@@ -271,6 +286,9 @@ class ACVNetFast(StereoNetwork):
         self, left: Tensor, right: Tensor, *, max_disparity_px: int | None = None
     ) -> DisparityPrediction | FastTrainOutput:
         max_disp = self.check_inputs(left, right, max_disparity_px)
+        if self.training and not (self.half_aggregation or self.attention_only):
+            raise InputError('this ACVNet-Fast has no half-resolution aggregation: only its '
+                             'attention branch trains (the attention stage)')
         height, width = left.shape[-2:]
         half_size = (height // CONCAT_SCALE, width // CONCAT_SCALE)
         half_bins = max_disp // CONCAT_SCALE
@@ -292,15 +310,20 @@ class ACVNetFast(StereoNetwork):
                           else peak_disparity(att_prob, self.peak_radius))
                 assert centre is not None
 
-        if self.attention_only:
+        if self.attention_only or not self.half_aggregation:
             d_att_peak = upsample_disparity(centre, (height, width))
             if self.training:
                 assert d_att_half is not None  # regressed in training
                 return FastTrainOutput(d_att=upsample_disparity(d_att_half, (height, width)),
                                        d=None, attention_logits=attention_logits,
                                        d_att_peak=d_att_peak)
-            confidence = window_mass(att_prob, centre, self.confidence_radius)
-            return DisparityPrediction(d_att_peak, upsample_map(confidence, (height, width)))
+            confidence = upsample_map(window_mass(att_prob, centre, self.confidence_radius),
+                                      (height, width))
+            if self.attention_only or self.refine_full is None:
+                return DisparityPrediction(d_att_peak, confidence)
+            with record_function('full_refinement'):
+                d = self.refine_full(left, right, d_att_peak, confidence)
+            return DisparityPrediction(d, confidence)
 
         with record_function('features'):
             concat_left, concat_right = self.both_sides(
@@ -343,9 +366,11 @@ def acvnet_fast(
     attention_only: bool = False,
     freeze_attention: bool = False,
     full_refinement: bool = False,
+    half_aggregation: bool = True,
 ) -> ACVNetFast:
     """ACVNet-Fast with every hyperparameter spelled out; ``full_refinement`` adds the
-    optional :class:`~acv_core.nets.refinement.FullResolutionRefinement` (not in the paper)."""
+    optional :class:`~acv_core.nets.refinement.FullResolutionRefinement` (not in the paper),
+    ``half_aggregation=False`` leaves out the half-resolution sparse volume and aggregation."""
     return ACVNetFast(
         max_disparity_px=max_disparity_px,
         layer_blocks=(3, 4, 3, 3),
@@ -359,4 +384,5 @@ def acvnet_fast(
         attention_only=attention_only,
         freeze_attention=freeze_attention,
         full_refinement=full_refinement,
+        half_aggregation=half_aggregation,
     )

@@ -96,18 +96,23 @@ def round_max_disparity(variant: str, max_disparity_px: int) -> int:
 
 
 def build_model(variant: str, *, max_disparity_px: int = 192,
-                full_refinement: bool = False) -> StereoNetwork:
+                full_refinement: bool = False, half_aggregation: bool = True) -> StereoNetwork:
     """A freshly initialised network (train mode, random weights).
 
     ``max_disparity_px`` becomes the network's default, rounded up with
     :func:`round_max_disparity`. ``full_refinement`` adds ACVNet-Fast's optional
     full-resolution refinement (:mod:`acv_core.nets.refinement`); ACVNet has none.
+    ``half_aggregation=False`` builds ACVNet-Fast without its half-resolution sparse volume and
+    aggregation (d is then the attention's peak estimate, refined at full resolution).
     """
     max_disp = round_max_disparity(variant, max_disparity_px)
     if variant == 'acvnet_fast':
-        return _acvnet_fast.acvnet_fast(max_disparity_px=max_disp, full_refinement=full_refinement)
+        return _acvnet_fast.acvnet_fast(max_disparity_px=max_disp, full_refinement=full_refinement,
+                                        half_aggregation=half_aggregation)
     if full_refinement:
         raise InputError(f'{variant}: has no full-resolution refinement (acvnet_fast only)')
+    if not half_aggregation:
+        raise InputError(f'{variant}: its aggregation cannot be left out (acvnet_fast only)')
     return _acvnet.acvnet(max_disparity_px=max_disp)
 
 

@@ -45,8 +45,12 @@ output, which does not change while it trains, so the network runs once per scen
 4. *Weights.* ``--out`` gets the network's weights with the module's under ``refine_full.``
    and the network's metadata, its version suffixed ``+fullres<steps>`` and the recipe (the
    sources without their folders) and validation figures added; ``--data`` families join
-   the training data's description and the data licences. Every loader builds the module
-   when those keys are there.
+   the training data's description and the data licences
+   (:func:`acv_core.training.refinement_export.export_weights`). Every loader builds the
+   module when those keys are there. With ``--without-half-aggregation`` the network runs,
+   and ``--out`` is written, without its half-resolution aggregation
+   (:func:`~acv_core.inference.weights.without_half_aggregation`): the module then refines the
+   attention's peak estimate.
 """
 
 from __future__ import annotations
@@ -99,10 +103,10 @@ __all__ = [
     'MANIFEST_NAME',
     'RefinementConfig',
     'cache_scenes',
-    'export_weights',
     'load_network',
     'refinement_batch',
     'refinement_loss',
+    'source_weights',
     'train_refinement',
 ]
 
@@ -141,6 +145,8 @@ class RefinementConfig:
     data: tuple[str, ...] = ()
     val_data: tuple[str, ...] = ()
     synthetic_weight: float = 1.0
+    #: False: the network without its half-resolution aggregation (module docstring, 4).
+    half_aggregation: bool = True
 
     @property
     def layout(self) -> Layout:
@@ -195,7 +201,8 @@ def _normalised(images: npt.NDArray[np.uint8]) -> Tensor:
     return torch.stack([normalise_image(image) for image in images])
 
 
-def _source(weights: str | None) -> Path | str:
+def source_weights(weights: str | None) -> Path | str:
+    """The weights file a run refines: ``weights``, or the shipped ones when None."""
     from acv_core.inference.weights import default_weights_path
 
     source = weights if weights is not None else default_weights_path('acvnet_fast')
@@ -210,7 +217,7 @@ def _given_refinement(weights: str | None, to: Layout = LAYOUT) -> dict[str, Ten
     one)."""
     from acv_core.inference.weights import full_refinement_state, load_weights
 
-    source = _source(weights)
+    source = source_weights(weights)
     given = full_refinement_state(load_weights(source, variant='acvnet_fast')[0])
     if not given:
         raise InputError(f'{source}: holds no full-resolution refinement to start from '
@@ -233,12 +240,26 @@ def _given_refinement(weights: str | None, to: Layout = LAYOUT) -> dict[str, Ten
     return upgraded
 
 
-def load_network(weights: str | None) -> torch.nn.Module:
+def load_network(weights: str | None, *, half_aggregation: bool = True) -> torch.nn.Module:
     """ACVNet-Fast from ``weights`` (None: the shipped ones), in eval mode, without any
-    full-resolution refinement they hold: the network a new one is trained for."""
-    from acv_core.inference.weights import load_model
+    full-resolution refinement they hold: the network a new one is trained for; with
+    ``half_aggregation=False``, without its half-resolution aggregation too."""
+    from acv_core.inference.weights import (
+        build_for_weights,
+        load_model,
+        load_state_dict_strict,
+        without_half_aggregation,
+    )
 
-    return load_model('acvnet_fast', weights, full_refinement=False)[0]
+    model = load_model('acvnet_fast', weights, full_refinement=False)[0]
+    if half_aggregation or not getattr(model, 'half_aggregation', False):
+        return model
+    state = without_half_aggregation(model.state_dict())
+    stripped = build_for_weights('acvnet_fast', state,
+                                 max_disparity_px=int(cast(Any, model).max_disparity_px),
+                                 source=str(source_weights(weights)))
+    load_state_dict_strict(stripped, state, source=str(source_weights(weights)))
+    return stripped.eval()
 
 
 def _network_outputs(model: torch.nn.Module, pairs: Iterator[Any]) -> dict[str, npt.NDArray[Any]]:
@@ -487,7 +508,7 @@ def train_refinement(cfg: RefinementConfig, *, quiet: bool = False) -> dict[str,
     cfg.validate()
     run_dir = Path(cfg.run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
-    model = load_network(cfg.weights)
+    model = load_network(cfg.weights, half_aggregation=cfg.half_aggregation)
     max_disp = float(getattr(model, 'max_disparity_px', 192))
     cache_scenes(cfg, model, quiet=quiet)
     del model
@@ -573,77 +594,3 @@ def train_refinement(cfg: RefinementConfig, *, quiet: bool = False) -> dict[str,
     if not figures:  # resumed after the last step
         figures = _validate(head, val, real_val)
     return {'step': step, 'stopped': step < cfg.steps, 'head': head, **figures}
-
-
-def export_weights(cfg: RefinementConfig, head: FullResolutionRefinement, out: Path,
-                   figures: dict[str, Any]) -> str:
-    """Write the network's weights plus the module's (module docstring, 4); its version."""
-    from acv_core.inference.fusion import METADATA_KEY as FUSION_METADATA_KEY
-    from acv_core.inference.weights import (
-        FULL_REFINEMENT_PREFIX,
-        WeightsMetadata,
-        load_weights,
-        refinement_steps_of,
-        save_weights,
-        with_refinement_steps,
-        without_full_refinement,
-    )
-
-    source = _source(cfg.weights)
-    state, meta = load_weights(source, variant='acvnet_fast')
-    if meta is None:
-        raise InputError(f'{source}: has no metadata (not written by acv-stereo train)')
-    state = without_full_refinement(state)
-    for key, value in head.state_dict().items():
-        state[FULL_REFINEMENT_PREFIX + key] = value
-    recipe: dict[str, Any] = {k: v for k, v in asdict(cfg).items()
-                              if k not in ('run_dir', 'weights', 'data', 'val_data')}
-    sources = cfg.sources()
-    for key, training in (('data', True), ('val_data', False)):
-        if any(t == training for _, t in sources):
-            recipe[key] = [spec.portable_text() for spec, t in sources if t == training]
-    extra = dict(meta.extra)
-    # a fusion was fitted on the output of the refinement replaced here: it does not carry over
-    extra.pop(FUSION_METADATA_KEY, None)
-    extra.pop('sgbm_fusion_recipe', None)
-    # the refinement is now this network's own (trained on its output), not another's
-    extra.pop('full_refinement_from', None)
-    base_version, before = refinement_steps_of(meta.version)
-    # A refinement replaced starts the count again; one continued (--init-refinement) adds to
-    # it, and the recipe it started from is kept beside the new one.
-    steps = cfg.steps
-    if cfg.init_refinement:
-        steps += before or 0
-        recipe['init_refinement'] = meta.version
-        if 'full_refinement_recipe' in meta.extra:
-            extra['full_refinement_init_recipe'] = meta.extra['full_refinement_recipe']
-    else:
-        extra.pop('full_refinement_init_recipe', None)
-    extra['full_refinement_recipe'] = json.dumps(recipe, sort_keys=True)
-    extra['full_refinement_validation'] = json.dumps(
-        {k: round(float(v), 4) for k, v in figures.items() if k.startswith('val_')},
-        sort_keys=True)
-    version = with_refinement_steps(base_version, steps)
-    training_data = meta.training_data
-    trained_on = [spec for spec, t in sources if t]
-    if trained_on:
-        from acv_core.datasets.sources import LICENCES
-
-        names = ', '.join(spec.name for spec in trained_on)
-        also = ' and synthetic scenes' if cfg.synthetic_weight > 0 else ''
-        licences = [lic for lic in extra.get('data_licence', LICENCES['synthetic']).split('; ')
-                    if lic]
-        for spec in trained_on:
-            if LICENCES[spec.family()] not in licences:
-                licences.append(LICENCES[spec.family()])
-        extra['data_licence'] = '; '.join(licences)
-        network_data = training_data.partition('. Data licences: ')[0]
-        clause = f'full-resolution refinement trained on {names}{also}'
-        if clause not in network_data.split('; '):  # a continuation says it once
-            network_data = f'{network_data}; {clause}'
-        training_data = f'{network_data}. Data licences: {extra["data_licence"]}'
-    save_weights(out, state, WeightsMetadata(variant=meta.variant,
-                                             max_disparity_px=meta.max_disparity_px,
-                                             training_data=training_data,
-                                             version=version, extra=extra))
-    return version
