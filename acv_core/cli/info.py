@@ -13,6 +13,7 @@ from acv_core.inference.weights import (
     WeightsMetadata,
     default_weights_path,
     full_refinement_state,
+    has_half_aggregation,
     load_weights,
     refinement_steps_of,
 )
@@ -48,13 +49,16 @@ def describe() -> dict[str, Any]:
     """What ``info`` prints, as data: per variant its parameters and default weights."""
     variants: dict[str, Any] = {}
     for variant in VARIANTS:
-        model = build_model(variant)
         path = default_weights_path(variant)
         state, metadata = load_weights(path, variant=variant) if path is not None else ({}, None)
+        # the network the shipped weights build (without its aggregation when they hold none)
+        aggregation = variant != 'acvnet_fast' or not state or has_half_aggregation(state)
+        model = build_model(variant, half_aggregation=aggregation)
         given = full_refinement_state(state)
         refinement = count_parameters(refinement_for(given)) if given else 0
         variants[variant] = {
             'parameters': count_parameters(model),
+            'half_aggregation': aggregation,
             'full_refinement_parameters': refinement,
             'default_max_disparity_px': int(model.max_disparity_px),
             'stride_px': int(model.stride),
@@ -113,6 +117,8 @@ def summary_lines(variant: str, entry: dict[str, Any]) -> list[str]:
 
     lines = [f'{variant}: {TITLES.get(variant, variant)}']
     params = f'{entry["parameters"]:,}'
+    if not entry.get('half_aggregation', True):
+        params += ' (without the half-resolution aggregation)'
     if entry['full_refinement_parameters']:
         params += f' + {entry["full_refinement_parameters"]:,} in the full-resolution refinement'
     lines.append(row('parameters', params))
