@@ -25,8 +25,9 @@ from acv_core.inference.weights import (
 )
 from acv_core.nets.acvnet_fast import FastTrainOutput, acvnet_fast
 from acv_core.nets.builder import build_model, run_network
+from acv_core.nets.refinement import FullResolutionRefinement
 from acv_core.training import refinement as tr
-from acv_core.training.refinement_export import NO_AGGREGATION_VERSION_MARK
+from acv_core.training.refinement_export import NO_AGGREGATION_VERSION_MARK, export_weights
 
 META = WeightsMetadata(variant='acvnet_fast', max_disparity_px=64, training_data='test',
                        version='t1+fullres5')
@@ -123,27 +124,26 @@ def test_weights_without_its_keys_load_into_a_network_without_it(tmp_path: Path)
 
 def test_train_refinement_without_it_writes_weights_without_it(
         tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    shipped = tr.source_weights(None)
-    shipped_state, shipped_meta = load_weights(shipped, variant='acvnet_fast')
-    assert shipped_meta is not None and has_half_aggregation(shipped_state)
-    network = tr.load_network(None, half_aggregation=False)
+    start = tmp_path / 'start.safetensors'  # a network with its aggregation, and a refinement
+    save_weights(start, _full_model().state_dict(), META)
+    start_state = load_weights(start, variant='acvnet_fast')[0]
+    network = tr.load_network(str(start), half_aggregation=False)
     assert network.half_aggregation is False
     assert getattr(network, 'refine_full', None) is None
     out = tmp_path / 'lean.safetensors'
-    code = cli_main(['train-refinement', '--run-dir', str(tmp_path / 'run'), '--out', str(out),
-                     '--scenes', '2', '--steps', '2', '--crop', '64x128', '--val-pairs', '1',
-                     '--validate-every', '2', '--init-refinement', '--wide-correlations',
-                     '--without-half-aggregation', '--threads', '2', '--quiet'])
+    args = ['train-refinement', '--run-dir', str(tmp_path / 'run'), '--out', str(out),
+            '--weights', str(start), '--scenes', '2', '--steps', '2', '--crop', '64x128',
+            '--val-pairs', '1', '--validate-every', '2', '--init-refinement', '--threads', '2',
+            '--quiet']
+    code = cli_main([*args, '--without-half-aggregation'])
     assert code == 0, capsys.readouterr().err
     capsys.readouterr()
     state, meta = load_weights(out, variant='acvnet_fast')
     assert meta is not None and not has_half_aggregation(state)
-    base = shipped_meta.version.split('+fullres')[0]
-    steps = int(shipped_meta.version.split('+fullres')[1].split('+')[0])
-    assert meta.version == f'{base}{NO_AGGREGATION_VERSION_MARK}+fullres{steps + 2}'
-    for key, value in state.items():  # the network's tensors are the shipped ones
+    assert meta.version == f't1{NO_AGGREGATION_VERSION_MARK}+fullres7'  # 5 + 2 steps
+    for key, value in state.items():  # the network's tensors are the ones it started from
         if not key.startswith('refine_full.'):
-            assert torch.equal(value, shipped_state[key]), key
+            assert torch.equal(value, start_state[key]), key
     model, _ = load_model('acvnet_fast', out)
     assert model.half_aggregation is False
     # the cache holds the lean network's output: its d is the attention's estimate
@@ -153,12 +153,14 @@ def test_train_refinement_without_it_writes_weights_without_it(
         d = run_network(network, tr._normalised(left), tr._normalised(right)).disparity
     assert float(np.abs(d.numpy() - cached.astype(np.float32)).max()) < 0.1
     # a run directory is one network: the same command with the aggregation is refused
-    code = cli_main(['train-refinement', '--run-dir', str(tmp_path / 'run'), '--out', str(out),
-                     '--scenes', '2', '--steps', '2', '--crop', '64x128', '--val-pairs', '1',
-                     '--validate-every', '2', '--init-refinement', '--wide-correlations',
-                     '--threads', '2', '--quiet'])
-    assert code == 2
-    assert 'half_aggregation' in capsys.readouterr().err
+    assert cli_main(args) == 2
+    assert 'made for a different network than this run' in capsys.readouterr().err
+    # weights already without it keep one mark when refined again
+    again = tmp_path / 'again.safetensors'
+    cfg = tr.RefinementConfig(run_dir=str(tmp_path / 'run2'), weights=str(out), steps=3,
+                              init_refinement=True, half_aggregation=False)
+    export_weights(cfg, FullResolutionRefinement(), again, {})
+    assert load_weights(again, variant='acvnet_fast')[1].version == 't1-noagg+fullres10'
 
 
 @pytest.mark.parametrize('backend', ('onnxruntime', 'openvino'))
