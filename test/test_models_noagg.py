@@ -16,6 +16,7 @@ from acv_core.errors import InputError, WeightsError
 from acv_core.inference.session import StereoMatcher
 from acv_core.inference.weights import (
     HALF_AGGREGATION_PREFIXES,
+    NO_AGGREGATION_VERSION_MARK,
     WeightsMetadata,
     has_half_aggregation,
     load_model,
@@ -27,7 +28,7 @@ from acv_core.nets.acvnet_fast import FastTrainOutput, acvnet_fast
 from acv_core.nets.builder import build_model, run_network
 from acv_core.nets.refinement import FullResolutionRefinement
 from acv_core.training import refinement as tr
-from acv_core.training.refinement_export import NO_AGGREGATION_VERSION_MARK, export_weights
+from acv_core.training.refinement_export import export_weights
 
 META = WeightsMetadata(variant='acvnet_fast', max_disparity_px=64, training_data='test',
                        version='t1+fullres5')
@@ -197,3 +198,24 @@ def test_info_counts_the_network_shipped_weights_without_it_build(
     assert cli_main(['info']) == 0
     assert (f'parameters       {count_parameters(lean):,} (without the half-resolution '
             'aggregation) + ') in capsys.readouterr().out
+
+
+def test_train_fusion_without_it_fits_and_writes_weights_without_it(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from acv_core.inference.fusion import METADATA_KEY
+
+    start = tmp_path / 'start.safetensors'
+    save_weights(start, _full_model().state_dict(), META)
+    out = tmp_path / 'fused.safetensors'
+    code = cli_main(['train-fusion', '--weights', str(start), '--out', str(out), '--scenes', '2',
+                     '--photographic-scenes', '0', '--size', '128x256', '--max-disparity', '64',
+                     '--without-half-aggregation', '--threads', '2', '--quiet'])
+    assert code == 0, capsys.readouterr().err
+    state, meta = load_weights(out, variant='acvnet_fast')
+    assert meta is not None and not has_half_aggregation(state)
+    assert meta.version.startswith(f't1{NO_AGGREGATION_VERSION_MARK}+fullres5+sgbm-')
+    assert METADATA_KEY in meta.extra
+    assert set(state) == set(without_half_aggregation(_full_model().state_dict()))
+    matcher = StereoMatcher('acvnet_fast', weights=out, device='cpu', precision='fp32',
+                            max_disparity_px=64)
+    assert matcher.fusion is not None and matcher.model.half_aggregation is False

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import tempfile
 from pathlib import Path
 
 from acv_core.errors import InputError
@@ -61,6 +62,9 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
                              "acv-stereo eval --precision fp32 and CPUs without fast bf16 "
                              'run, and the same on every machine; bf16 fits the fusion to '
                              "bf16's output)")
+    parser.add_argument('--without-half-aggregation', action='store_true',
+                        help='fit on the network without its half-resolution aggregation '
+                             'and write --out without it (version mark -noagg)')
     parser.add_argument('--threads', type=int, default=None, help='CPU threads')
     parser.add_argument('--quiet', action='store_true', help='no progress bar')
 
@@ -79,6 +83,8 @@ def run(args: argparse.Namespace) -> int:
         default_weights_path,
         load_weights,
         save_weights,
+        without_aggregation_version,
+        without_half_aggregation,
     )
     from acv_core.training.fusion import fit_fusion, fusion_sample
 
@@ -96,9 +102,15 @@ def run(args: argparse.Namespace) -> int:
     state, meta = load_weights(source, variant='acvnet_fast')
     if meta is None:
         raise InputError(f'{source}: has no metadata (not written by acv-stereo train)')
-    matcher = StereoMatcher('acvnet_fast', weights=source, max_disparity_px=args.max_disparity,
-                            threads=args.threads, precision=args.precision,
-                            sgbm_fusion=False)
+    with tempfile.TemporaryDirectory(prefix='acv-fusion-') as scratch:
+        if args.without_half_aggregation:
+            state = without_half_aggregation(state)
+            meta = replace(meta, version=without_aggregation_version(meta.version))
+            source = Path(scratch) / f'network{SAFETENSORS_SUFFIX}'
+            save_weights(source, state, meta)
+        matcher = StereoMatcher('acvnet_fast', weights=source,
+                                max_disparity_px=args.max_disparity, threads=args.threads,
+                                precision=args.precision, sgbm_fusion=False)
     height, width = args.size
     seeds = [(args.seed + i, SceneConfig()) for i in range(args.scenes)]
     seeds += [(args.seed + PHOTOGRAPHIC_SEED_OFFSET + i, SceneConfig.photographic())

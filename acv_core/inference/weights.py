@@ -44,6 +44,7 @@ __all__ = [
     'FULL_REFINEMENT_PREFIX',
     'FUSION_VERSION_SUFFIX',
     'HALF_AGGREGATION_PREFIXES',
+    'NO_AGGREGATION_VERSION_MARK',
     'REFINEMENT_VERSION_MARK',
     'SAFETENSORS_SUFFIX',
     'WeightsMetadata',
@@ -62,6 +63,7 @@ __all__ = [
     'save_weights',
     'with_fusion_suffix',
     'with_refinement_steps',
+    'without_aggregation_version',
     'without_full_refinement',
     'without_fusion_suffix',
     'without_half_aggregation',
@@ -83,6 +85,8 @@ FULL_REFINEMENT_PREFIX = 'refine_full.'
 #: Key prefixes of ACVNet-Fast's half-resolution sparse volume and aggregation, which weights
 #: may leave out (:func:`without_half_aggregation`).
 HALF_AGGREGATION_PREFIXES = ('concatconv.', 'dres0.', 'dres1.', 'classif.')
+#: Added to the network's version in weights without its half-resolution aggregation.
+NO_AGGREGATION_VERSION_MARK = '-noagg'
 #: Default max disparity when neither the caller nor the weights say otherwise.
 DEFAULT_MAX_DISPARITY_PX = 192
 
@@ -125,6 +129,17 @@ def refinement_steps_of(version: str) -> tuple[str, int | None]:
     the version before it and the refinement's steps in all, None where it has none."""
     base, marked, after = without_fusion_suffix(version).partition(REFINEMENT_VERSION_MARK)
     return base, (int(after) if marked and after.isdigit() else None)
+
+
+def without_aggregation_version(version: str) -> str:
+    """``version`` of weights whose network lost its half-resolution aggregation
+    (:func:`without_half_aggregation`): :data:`NO_AGGREGATION_VERSION_MARK` after the
+    network's own version, once; a refinement's steps and any fusion suffix are dropped
+    (whoever writes the new weights adds their own)."""
+    base, steps = refinement_steps_of(version)
+    if not base.endswith(NO_AGGREGATION_VERSION_MARK):
+        base += NO_AGGREGATION_VERSION_MARK
+    return base if steps is None else with_refinement_steps(base, steps)
 
 
 def with_refinement_steps(base: str, steps: int) -> str:

@@ -14,12 +14,8 @@ from acv_core.nets.refinement import FullResolutionRefinement
 from acv_core.training.refinement import RefinementConfig, source_weights
 
 __all__ = [
-    'NO_AGGREGATION_VERSION_MARK',
     'export_weights',
 ]
-
-#: Added to the network's version when ``--without-half-aggregation`` left its aggregation out.
-NO_AGGREGATION_VERSION_MARK = '-noagg'
 
 
 def export_weights(cfg: RefinementConfig, head: FullResolutionRefinement, out: Path,
@@ -33,6 +29,7 @@ def export_weights(cfg: RefinementConfig, head: FullResolutionRefinement, out: P
         refinement_steps_of,
         save_weights,
         with_refinement_steps,
+        without_aggregation_version,
         without_full_refinement,
         without_half_aggregation,
     )
@@ -58,9 +55,8 @@ def export_weights(cfg: RefinementConfig, head: FullResolutionRefinement, out: P
     extra.pop('sgbm_fusion_recipe', None)
     # the refinement is now this network's own (trained on its output), not another's
     extra.pop('full_refinement_from', None)
-    base_version, before = refinement_steps_of(meta.version)
-    if not cfg.half_aggregation and not base_version.endswith(NO_AGGREGATION_VERSION_MARK):
-        base_version += NO_AGGREGATION_VERSION_MARK
+    base_version, before = refinement_steps_of(
+        meta.version if cfg.half_aggregation else without_aggregation_version(meta.version))
     # A refinement replaced starts the count again; one continued (--init-refinement) adds to
     # it, and the recipe it started from is kept beside the new one.
     steps = cfg.steps
