@@ -15,6 +15,7 @@ from acv_core.datasets.synthetic import generate_pair
 from acv_core.errors import InputError, WeightsError
 from acv_core.inference.session import StereoMatcher
 from acv_core.inference.weights import (
+    AGGREGATION_REMOVED_KEY,
     HALF_AGGREGATION_PREFIXES,
     NO_AGGREGATION_VERSION_MARK,
     WeightsMetadata,
@@ -142,6 +143,7 @@ def test_train_refinement_without_it_writes_weights_without_it(
     state, meta = load_weights(out, variant='acvnet_fast')
     assert meta is not None and not has_half_aggregation(state)
     assert meta.version == f't1{NO_AGGREGATION_VERSION_MARK}+fullres7'  # 5 + 2 steps
+    assert meta.extra[AGGREGATION_REMOVED_KEY] == 't1+fullres5'
     for key, value in state.items():  # the network's tensors are the ones it started from
         if not key.startswith('refine_full.'):
             assert torch.equal(value, start_state[key]), key
@@ -187,8 +189,11 @@ def test_info_counts_the_network_shipped_weights_without_it_build(
     from acv_core.nets.builder import count_parameters
 
     full = _full_model()
+    removed = WeightsMetadata(variant='acvnet_fast', max_disparity_px=64, training_data='test',
+                              version='t1-noagg+fullres5',
+                              extra={AGGREGATION_REMOVED_KEY: 't1+fullres5'})
     save_weights(tmp_path / 'acvnet_fast.safetensors',
-                 without_half_aggregation(full.state_dict()), META)
+                 without_half_aggregation(full.state_dict()), removed)
     monkeypatch.setattr(weights_mod, 'PRETRAINED_DIR', tmp_path)
     lean = build_model('acvnet_fast', half_aggregation=False)
     assert count_parameters(lean) < count_parameters(build_model('acvnet_fast'))
@@ -196,8 +201,11 @@ def test_info_counts_the_network_shipped_weights_without_it_build(
     fast = json.loads(capsys.readouterr().out)['variants']['acvnet_fast']
     assert fast['parameters'] == count_parameters(lean) and fast['half_aggregation'] is False
     assert cli_main(['info']) == 0
+    out = capsys.readouterr().out
     assert (f'parameters       {count_parameters(lean):,} (without the half-resolution '
-            'aggregation) + ') in capsys.readouterr().out
+            'aggregation) + ') in out
+    assert ('  aggregation      left out of t1+fullres5: the validation figures above were '
+            'measured with it\n') in out
 
 
 def test_train_fusion_without_it_fits_and_writes_weights_without_it(
@@ -214,7 +222,7 @@ def test_train_fusion_without_it_fits_and_writes_weights_without_it(
     state, meta = load_weights(out, variant='acvnet_fast')
     assert meta is not None and not has_half_aggregation(state)
     assert meta.version.startswith(f't1{NO_AGGREGATION_VERSION_MARK}+fullres5+sgbm-')
-    assert METADATA_KEY in meta.extra
+    assert METADATA_KEY in meta.extra and meta.extra[AGGREGATION_REMOVED_KEY] == 't1+fullres5'
     assert set(state) == set(without_half_aggregation(_full_model().state_dict()))
     matcher = StereoMatcher('acvnet_fast', weights=out, device='cpu', precision='fp32',
                             max_disparity_px=64)

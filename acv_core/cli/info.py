@@ -10,6 +10,7 @@ from acv_core import __version__
 from acv_core.inference.fusion import METADATA_KEY as FUSION_METADATA_KEY
 from acv_core.inference.fusion import SgbmFusion
 from acv_core.inference.weights import (
+    AGGREGATION_REMOVED_KEY,
     WeightsMetadata,
     default_weights_path,
     full_refinement_state,
@@ -170,6 +171,9 @@ def summary_lines(variant: str, entry: dict[str, Any]) -> list[str]:
                 lines.append(row('', f'(before the refinement: {before})'))
     elif (shown := _figures(extra) or _figures(extra, '_att')) is not None:
         lines.append(row('validation', f'synthetic validation: {shown}'))
+    if removed := extra.get(AGGREGATION_REMOVED_KEY):
+        lines.append(row('aggregation', f'left out of {removed}: the validation figures above '
+                                        'were measured with it'))
     if FUSION_METADATA_KEY in extra:
         fitted = _json_field(extra, 'sgbm_fusion_recipe')
         scenes = int(fitted.get('scenes', 0)) + int(fitted.get('photographic_scenes', 0))

@@ -79,6 +79,7 @@ def run(args: argparse.Namespace) -> int:
     from acv_core.inference.fusion import METADATA_KEY
     from acv_core.inference.session import StereoMatcher
     from acv_core.inference.weights import (
+        AGGREGATION_REMOVED_KEY,
         SAFETENSORS_SUFFIX,
         default_weights_path,
         load_weights,
@@ -105,7 +106,8 @@ def run(args: argparse.Namespace) -> int:
     with tempfile.TemporaryDirectory(prefix='acv-fusion-') as scratch:
         if args.without_half_aggregation:
             state = without_half_aggregation(state)
-            meta = replace(meta, version=without_aggregation_version(meta.version))
+            meta = replace(meta, version=without_aggregation_version(meta.version),
+                           extra={AGGREGATION_REMOVED_KEY: meta.version, **meta.extra})
             source = Path(scratch) / f'network{SAFETENSORS_SUFFIX}'
             save_weights(source, state, meta)
         matcher = StereoMatcher('acvnet_fast', weights=source,

@@ -37,6 +37,7 @@ from torch import Tensor, nn
 from acv_core.errors import InputError, WeightsError
 
 __all__ = [
+    'AGGREGATION_REMOVED_KEY',
     'BLEND_13_VERSION_SUFFIX',
     'BLEND_VERSION_SUFFIX',
     'CHECKPOINT_SUFFIXES',
@@ -87,6 +88,9 @@ FULL_REFINEMENT_PREFIX = 'refine_full.'
 HALF_AGGREGATION_PREFIXES = ('concatconv.', 'dres0.', 'dres1.', 'classif.')
 #: Added to the network's version in weights without its half-resolution aggregation.
 NO_AGGREGATION_VERSION_MARK = '-noagg'
+#: Metadata key: the version whose network the half-resolution aggregation was taken out of
+#: (its validation figures in the metadata were measured with it).
+AGGREGATION_REMOVED_KEY = 'half_aggregation_removed_from'
 #: Default max disparity when neither the caller nor the weights say otherwise.
 DEFAULT_MAX_DISPARITY_PX = 192
 

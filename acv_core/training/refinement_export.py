@@ -23,8 +23,10 @@ def export_weights(cfg: RefinementConfig, head: FullResolutionRefinement, out: P
     """Write the network's weights plus the module's (module docstring, 4); its version."""
     from acv_core.inference.fusion import METADATA_KEY as FUSION_METADATA_KEY
     from acv_core.inference.weights import (
+        AGGREGATION_REMOVED_KEY,
         FULL_REFINEMENT_PREFIX,
         WeightsMetadata,
+        has_half_aggregation,
         load_weights,
         refinement_steps_of,
         save_weights,
@@ -39,8 +41,10 @@ def export_weights(cfg: RefinementConfig, head: FullResolutionRefinement, out: P
     if meta is None:
         raise InputError(f'{source}: has no metadata (not written by acv-stereo train)')
     state = without_full_refinement(state)
-    if not cfg.half_aggregation:
+    extra = dict(meta.extra)
+    if not cfg.half_aggregation and has_half_aggregation(state):
         state = without_half_aggregation(state)
+        extra[AGGREGATION_REMOVED_KEY] = meta.version
     for key, value in head.state_dict().items():
         state[FULL_REFINEMENT_PREFIX + key] = value
     recipe: dict[str, Any] = {k: v for k, v in asdict(cfg).items()
@@ -49,7 +53,6 @@ def export_weights(cfg: RefinementConfig, head: FullResolutionRefinement, out: P
     for key, training in (('data', True), ('val_data', False)):
         if any(t == training for _, t in sources):
             recipe[key] = [spec.portable_text() for spec, t in sources if t == training]
-    extra = dict(meta.extra)
     # a fusion was fitted on the output of the refinement replaced here: it does not carry over
     extra.pop(FUSION_METADATA_KEY, None)
     extra.pop('sgbm_fusion_recipe', None)
