@@ -405,7 +405,8 @@ def test_info_counts_a_shipped_refinement(capsys: pytest.CaptureFixture[str]) ->
         FullResolutionRefinement(wide_correlations=True))  # the shipped layout
     assert main(['info']) == 0
     out = capsys.readouterr().out
-    assert '4,632,176 + 48,250 in the full-resolution refinement' in out
+    assert ('3,331,984 (without the half-resolution aggregation) + 48,250 in the '
+            'full-resolution refinement') in out
     assert ('  SGBM fusion      far choice and near blend over 16 measures fitted on 48 '
             'synthetic scenes and kitti2012-train (43 pairs);') in out
     # the refinement's own validation, on the whole held-out frames, before the synthetic
@@ -413,4 +414,6 @@ def test_info_counts_a_shipped_refinement(capsys: pytest.CaptureFixture[str]) ->
             '                   (before the refinement: EPE 1.56 px, D1 8.10 %, bad-3 8.51 %)\n'
             '  validation       synthetic validation, 16 pairs: EPE 5.66 px') in out
     assert '  refinement ' not in out  # trained on this network's output
+    assert ('  aggregation      left out of kitti2012-step8220+fullres30000+sgbm-blend16: the '
+            'validation figures above were measured with it\n') in out
     assert 'data licence     KITTI 2012, CC BY-NC-SA 3.0 (non-commercial)' in out
