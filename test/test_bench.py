@@ -14,6 +14,7 @@ from torch.profiler import record_function
 
 from acv_core.cli import main
 from acv_core.evaluation import bench
+from acv_core.inference.weights import has_half_aggregation
 
 TINY = ['--height', '64', '--width', '128', '--max-disparity', '64', '--threads', '1',
         '--backend', 'torch']
@@ -61,9 +62,13 @@ def test_json_report(capsys: pytest.CaptureFixture[str]) -> None:
         'regression', 'full_refinement', 'postprocess', 'sgbm_fusion',
     )
     assert report['stages']['network'] == 0.0  # a runtime backend's forward, one stage
+    lean = shipped and not has_half_aggregation(
+        bench.load_weights(bench.default_weights_path('acvnet_fast'), variant='acvnet_fast')[0])
     for name in bench.STAGES[2:]:
-        # random weights have no refinement and no fusion; the shipped ones both
-        if name in ('full_refinement', 'sgbm_fusion') and not shipped:
+        # random weights have no refinement and no fusion; the shipped ones both, and no
+        # half-resolution aggregation
+        if ((name in ('full_refinement', 'sgbm_fusion') and not shipped)
+                or (name in ('aggregation', 'regression') and lean)):
             assert report['stages'][name] == 0.0
             continue
         assert positive(report['stages'][name]), name

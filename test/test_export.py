@@ -214,7 +214,10 @@ def test_int8_backend_quantises_the_export_and_stays_close(
         assert zero_point.dtype == (np.uint8 if after_relu else np.int8), node.name
         assert after_relu or int(zero_point) == 0
         signs.add(after_relu)
-    assert len(transposed) == 4 and signs == {True, False}
+    # two in each hourglass: the attention branch's, and the half-resolution aggregation's
+    # where the network has it (the shipped one does not)
+    hourglasses = 2 if getattr(matcher.model, 'half_aggregation', True) else 1
+    assert len(transposed) == 2 * hourglasses and signs == {True, False}
     # matrix products: the projections (weight operands) int8, the attention's products of
     # two activations fp32
     initialised = {i.name for i in graph.initializer}
@@ -228,7 +231,7 @@ def test_int8_backend_quantises_the_export_and_stays_close(
                              and s.input[0] in initialised for s in sources)
             (weighted if has_weight else products).append(node.name)
             assert all(quantised) if has_weight else not any(quantised), node.name
-    assert len(weighted) == 2 and len(products) == 4
+    assert len(weighted) == hourglasses and len(products) == 2 * hourglasses
     ov = import_openvino()
     ov_model = ov.Core().read_model(str(files[0]))
     ov_model.reshape({name: [1, 3, *SIZES[0]] for name in INPUT_NAMES})
@@ -237,7 +240,7 @@ def test_int8_backend_quantises_the_export_and_stays_close(
     runs = [op.get_rt_info()['runtimePrecision'].astype(str)
             for op in compiled.get_runtime_model().get_ops()
             if op.get_rt_info()['layerType'].astype(str) == 'Deconvolution']
-    assert len(runs) == 4 and all(run.lower() in ('i8', 'u8') for run in runs), runs
+    assert len(runs) == 2 * hourglasses and all(run.lower() in ('i8', 'u8') for run in runs), runs
     # the cache holds it: a second matcher loads it and quantises nothing
     again = StereoMatcher('acvnet_fast', device='cpu', max_disparity_px=MAX_DISPARITY,
                           backend='onnxruntime-int8', cache_dir=cache)
