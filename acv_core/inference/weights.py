@@ -548,11 +548,14 @@ def load_model(
     *,
     max_disparity_px: int | None = None,
     full_refinement: bool = True,
+    half_aggregation: bool = True,
 ) -> tuple[nn.Module, WeightsMetadata | None]:
     """Build ``variant``, load ``weights`` strictly and return it in eval mode.
 
     A full-resolution refinement the weights hold is built and loaded too, or, with
     ``full_refinement=False``, left out (the network alone, as a new one is trained for).
+    ``half_aggregation=False`` leaves out ACVNet-Fast's half-resolution aggregation
+    (:func:`without_half_aggregation`) where the weights hold it.
 
     ``weights=None`` uses the shipped default weights of the variant, or raises
     :class:`WeightsError` when none are shipped. ``max_disparity_px=None`` takes the value
@@ -574,6 +577,8 @@ def load_model(
         )
     if not full_refinement:
         state = without_full_refinement(state)
+    if not half_aggregation:
+        state = without_half_aggregation(state)
     model = build_for_weights(variant, state, max_disparity_px=max_disparity_px,
                               source=str(weights))
     load_state_dict_strict(model, state, source=str(weights))

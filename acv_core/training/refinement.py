@@ -244,22 +244,10 @@ def load_network(weights: str | None, *, half_aggregation: bool = True) -> torch
     """ACVNet-Fast from ``weights`` (None: the shipped ones), in eval mode, without any
     full-resolution refinement they hold: the network a new one is trained for; with
     ``half_aggregation=False``, without its half-resolution aggregation too."""
-    from acv_core.inference.weights import (
-        build_for_weights,
-        load_model,
-        load_state_dict_strict,
-        without_half_aggregation,
-    )
+    from acv_core.inference.weights import load_model
 
-    model = load_model('acvnet_fast', weights, full_refinement=False)[0]
-    if half_aggregation or not getattr(model, 'half_aggregation', False):
-        return model
-    state = without_half_aggregation(model.state_dict())
-    stripped = build_for_weights('acvnet_fast', state,
-                                 max_disparity_px=int(cast(Any, model).max_disparity_px),
-                                 source=str(source_weights(weights)))
-    load_state_dict_strict(stripped, state, source=str(source_weights(weights)))
-    return stripped.eval()
+    return load_model('acvnet_fast', weights, full_refinement=False,
+                      half_aggregation=half_aggregation)[0]
 
 
 def _network_outputs(model: torch.nn.Module, pairs: Iterator[Any]) -> dict[str, npt.NDArray[Any]]:
