@@ -79,13 +79,11 @@ def run(args: argparse.Namespace) -> int:
     from acv_core.inference.fusion import METADATA_KEY
     from acv_core.inference.session import StereoMatcher
     from acv_core.inference.weights import (
-        AGGREGATION_REMOVED_KEY,
         SAFETENSORS_SUFFIX,
         default_weights_path,
         load_weights,
         save_weights,
-        without_aggregation_version,
-        without_half_aggregation,
+        strip_half_aggregation,
     )
     from acv_core.training.fusion import fit_fusion, fusion_sample
 
@@ -105,9 +103,7 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f'{source}: has no metadata (not written by acv-stereo train)')
     with tempfile.TemporaryDirectory(prefix='acv-fusion-') as scratch:
         if args.without_half_aggregation:
-            state = without_half_aggregation(state)
-            meta = replace(meta, version=without_aggregation_version(meta.version),
-                           extra={AGGREGATION_REMOVED_KEY: meta.version, **meta.extra})
+            state, meta = strip_half_aggregation(state, meta)
             source = Path(scratch) / f'network{SAFETENSORS_SUFFIX}'
             save_weights(source, state, meta)
         matcher = StereoMatcher('acvnet_fast', weights=source,

@@ -25,7 +25,7 @@ import re
 import tempfile
 import warnings
 from collections.abc import Iterable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -62,6 +62,7 @@ __all__ = [
     'load_weights',
     'refinement_steps_of',
     'save_weights',
+    'strip_half_aggregation',
     'with_fusion_suffix',
     'with_refinement_steps',
     'without_aggregation_version',
@@ -533,6 +534,19 @@ def without_half_aggregation(state: Mapping[str, Tensor]) -> dict[str, Tensor]:
     network it loads into outputs the attention's peak estimate, and a full-resolution
     refinement the state holds corrects that instead."""
     return {k: v for k, v in state.items() if not k.startswith(HALF_AGGREGATION_PREFIXES)}
+
+
+def strip_half_aggregation(state: Mapping[str, Tensor], meta: WeightsMetadata
+                           ) -> tuple[dict[str, Tensor], WeightsMetadata]:
+    """Weights (``state`` and ``meta``) without ACVNet-Fast's half-resolution aggregation:
+    its keys dropped, the version marked (:func:`without_aggregation_version`) and the version
+    it was taken out of recorded under :data:`AGGREGATION_REMOVED_KEY`; weights already
+    without it come back as they are."""
+    if not has_half_aggregation(state):
+        return dict(state), meta
+    extra = {**meta.extra, AGGREGATION_REMOVED_KEY: meta.version}
+    return without_half_aggregation(state), replace(
+        meta, version=without_aggregation_version(meta.version), extra=extra)
 
 
 def default_weights_path(variant: str) -> Path | None:

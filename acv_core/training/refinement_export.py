@@ -23,17 +23,14 @@ def export_weights(cfg: RefinementConfig, head: FullResolutionRefinement, out: P
     """Write the network's weights plus the module's (module docstring, 4); its version."""
     from acv_core.inference.fusion import METADATA_KEY as FUSION_METADATA_KEY
     from acv_core.inference.weights import (
-        AGGREGATION_REMOVED_KEY,
         FULL_REFINEMENT_PREFIX,
         WeightsMetadata,
-        has_half_aggregation,
         load_weights,
         refinement_steps_of,
         save_weights,
+        strip_half_aggregation,
         with_refinement_steps,
-        without_aggregation_version,
         without_full_refinement,
-        without_half_aggregation,
     )
 
     source = source_weights(cfg.weights)
@@ -41,10 +38,9 @@ def export_weights(cfg: RefinementConfig, head: FullResolutionRefinement, out: P
     if meta is None:
         raise InputError(f'{source}: has no metadata (not written by acv-stereo train)')
     state = without_full_refinement(state)
+    if not cfg.half_aggregation:
+        state, meta = strip_half_aggregation(state, meta)
     extra = dict(meta.extra)
-    if not cfg.half_aggregation and has_half_aggregation(state):
-        state = without_half_aggregation(state)
-        extra[AGGREGATION_REMOVED_KEY] = meta.version
     for key, value in head.state_dict().items():
         state[FULL_REFINEMENT_PREFIX + key] = value
     recipe: dict[str, Any] = {k: v for k, v in asdict(cfg).items()
@@ -58,8 +54,7 @@ def export_weights(cfg: RefinementConfig, head: FullResolutionRefinement, out: P
     extra.pop('sgbm_fusion_recipe', None)
     # the refinement is now this network's own (trained on its output), not another's
     extra.pop('full_refinement_from', None)
-    base_version, before = refinement_steps_of(
-        meta.version if cfg.half_aggregation else without_aggregation_version(meta.version))
+    base_version, before = refinement_steps_of(meta.version)
     # A refinement replaced starts the count again; one continued (--init-refinement) adds to
     # it, and the recipe it started from is kept beside the new one.
     steps = cfg.steps
