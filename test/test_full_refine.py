@@ -602,8 +602,9 @@ def test_edge_weight_counts_the_pixels_at_depth_edges_that_many_times() -> None:
     assert refined.grad[0, 0].abs().sum().item() == 0.0
 
 
+@pytest.mark.parametrize('signum', [signal.SIGINT, signal.SIGTERM])
 def test_train_resume_and_export(cached_run: Path, tmp_path: Path,
-                                 monkeypatch: pytest.MonkeyPatch) -> None:
+                                 monkeypatch: pytest.MonkeyPatch, signum: int) -> None:
     straight_dir, resumed_dir = tmp_path / 'straight', tmp_path / 'resumed'
     for d in (straight_dir, resumed_dir):
         shutil.copytree(cached_run / 'cache', d / 'cache')
@@ -616,12 +617,14 @@ def test_train_resume_and_export(cached_run: Path, tmp_path: Path,
     def interrupting(*args: object, **kwargs: object):  # type: ignore[no-untyped-def]
         calls['n'] += 1
         if calls['n'] == 2:
-            signal.raise_signal(signal.SIGINT)  # Ctrl-C during step 2: it ends, then stops
+            signal.raise_signal(signum)  # Ctrl-C or SIGTERM in step 2: it ends, then stops
         return batch(*args, **kwargs)  # type: ignore[arg-type]
 
     monkeypatch.setattr(tr, 'refinement_batch', interrupting)
+    handlers = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
     first = tr.train_refinement(_cfg(resumed_dir), quiet=True)
     assert first['stopped'] and first['step'] == 2
+    assert {sig: signal.getsignal(sig) for sig in handlers} == handlers
     monkeypatch.setattr(tr, 'refinement_batch', batch)
     second = tr.train_refinement(_cfg(resumed_dir), quiet=True)
     assert second['step'] == 4 and not second['stopped']

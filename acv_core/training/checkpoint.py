@@ -5,15 +5,18 @@ lineage and metadata, and the export of a run's best weights.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import os
 import random
 import shutil
+import signal
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import FrameType
 from typing import Any, NamedTuple, cast
 
 import numpy as np
@@ -33,6 +36,7 @@ from acv_core.training.losses import stage_loss_weights
 
 __all__ = [
     'Lineage',
+    'StopSignals',
     'atomic_save',
     'attach_full_refinement',
     'distributed_env',
@@ -301,3 +305,26 @@ def _read_variant(path: Path) -> str:
     with safe_open(str(path), framework='pt') as fh:
         meta = fh.metadata() or {}
     return str(meta.get('acv.variant', 'acvnet_fast'))
+
+
+class StopSignals:
+    """Turns SIGINT and SIGTERM into a stop request (``requested``) that a training loop reads
+    at its next step boundary, so that it ends with a checkpoint; the previous handlers come
+    back on exit. Outside the main thread it installs nothing."""
+
+    def __init__(self) -> None:
+        self.requested = False
+        self._previous: dict[int, Any] = {}
+
+    def _handle(self, signum: int, _frame: FrameType | None) -> None:
+        self.requested = True
+
+    def __enter__(self) -> StopSignals:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            with contextlib.suppress(ValueError):  # not the main thread
+                self._previous[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)

@@ -50,12 +50,10 @@ from __future__ import annotations
 import contextlib
 import csv
 import math
-import signal
 import sys
 import time
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
-from types import FrameType
 from typing import Any, cast
 
 import numpy as np
@@ -76,6 +74,7 @@ from acv_core.inference.session import (
 from acv_core.nets.base import StereoNetwork
 from acv_core.training.checkpoint import (
     Lineage,
+    StopSignals,
     TrainResult,
     atomic_save,
     distributed_env,
@@ -249,27 +248,6 @@ class _Logger:
             csv.DictWriter(fh, LOG_COLUMNS).writerow(out)
 
 
-class _Stopper:
-    """Turns SIGINT / SIGTERM into a stop request at the next step boundary."""
-
-    def __init__(self) -> None:
-        self.requested = False
-        self._previous: dict[int, Any] = {}
-
-    def _handle(self, signum: int, _frame: FrameType | None) -> None:
-        self.requested = True
-
-    def __enter__(self) -> _Stopper:
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            with contextlib.suppress(ValueError):  # not the main thread
-                self._previous[sig] = signal.signal(sig, self._handle)
-        return self
-
-    def __exit__(self, *_exc: object) -> None:
-        for sig, handler in self._previous.items():
-            signal.signal(sig, handler)
-
-
 def train(cfg: TrainConfig, *, model: nn.Module | None = None) -> TrainResult:
     """Train (or resume) the run in ``cfg.run_dir``; see the module docstring."""
     cfg.validate()
@@ -422,7 +400,7 @@ def train(cfg: TrainConfig, *, model: nn.Module | None = None) -> TrainResult:
                 f'{k}={v:.3f}' for k, v in figures.items()))
 
     stopped = False
-    with _Stopper() as stopper:
+    with StopSignals() as stopper:
         while step < total:
             stage_index, _ = stage_at(cfg.stages, step)
             kind = cfg.stages[stage_index].kind

@@ -35,7 +35,8 @@ output, which does not change while it trains, so the network runs once per scen
    (:data:`~acv_core.nets.refinement.WIDE_LAYOUT`), and ``--init-refinement`` starts it from the
    refinement ``--weights`` hold, continued into that layout when it is of an earlier one.
 3. *Checkpoints and log.* ``last.pt`` (module, optimiser, schedule, random state, step) every
-   ``--checkpoint-minutes`` and at the end or on Ctrl-C, loaded with ``weights_only=True``:
+   ``--checkpoint-minutes``, at the end and on Ctrl-C or SIGTERM, loaded with
+   ``weights_only=True``:
    a resumed run goes on exactly. One with other settings is refused, naming them (a setting
    the checkpoint predates counts as its default; the run directory may move and
    ``--checkpoint-minutes`` change). ``log.csv`` holds the running loss, and EPE, D1 and
@@ -59,7 +60,6 @@ import csv
 import hashlib
 import json
 import math
-import signal
 import sys
 import time
 from collections.abc import Iterator, Sequence
@@ -85,6 +85,7 @@ from acv_core.nets.refinement import (
     layout_words,
     upgrade_state,
 )
+from acv_core.training.checkpoint import StopSignals
 from acv_core.training.config import ADAM_BETAS, CHECKPOINT_NAME, LOG_NAME, changed_fields
 from acv_core.training.data import normalise_image
 from acv_core.training.refinement_data import (
@@ -538,47 +539,42 @@ def train_refinement(cfg: RefinementConfig, *, quiet: bool = False) -> dict[str,
 
     log_path = run_dir / LOG_NAME
     new_log = not log_path.is_file()
-    stop = {'now': False}
-    previous = signal.signal(signal.SIGINT, lambda *_: stop.update(now=True))
     figures: dict[str, float] = {}
-    try:
-        with open(log_path, 'a', newline='') as log_file, \
+    with StopSignals() as stop, open(log_path, 'a', newline='') as log_file, \
                 tqdm(total=cfg.steps, initial=step, unit='step', disable=quiet) as progress:
-            log = csv.DictWriter(log_file, fieldnames=cfg.log_columns())
-            if new_log:
-                log.writeheader()
-            last_save = time.monotonic()
-            head.train()
-            while step < cfg.steps and not stop['now']:
-                left, right, d, c, g = refinement_batch(rng, scenes, cfg.batch_size, cfg.crop,
-                                                        real=real, shares=shares)
-                mask = (g > 0) & (g < max_disp) & ((d - g).abs() < cfg.span_px)
-                loss = refinement_loss(head(left, right, d, c), g, mask, cfg.edge_weight)
-                optimizer.zero_grad()
-                loss.backward()  # type: ignore[no-untyped-call]
-                optimizer.step()
-                schedule.step()
-                step += 1
-                value = loss.item()
-                running = value if math.isnan(running) else 0.98 * running + 0.02 * value
-                progress.update(1)
-                progress.set_postfix(loss=f'{running:.3f}')
-                row: dict[str, Any] = {'time': round(time.time(), 1), 'step': step,
-                                       'lr': schedule.get_last_lr()[0], 'loss': running}
-                if step % cfg.validate_every == 0 or step == cfg.steps:
-                    figures = _validate(head, val, real_val)
-                    row.update(figures)
-                    progress.write(f'step {step}: ' + ', '.join(
-                        f'{k} {v:.3f}' for k, v in figures.items()))
-                if step % 50 == 0 or 'val_epe' in row:
-                    log.writerow(row)
-                    log_file.flush()
-                if time.monotonic() - last_save > 60 * cfg.checkpoint_minutes:
-                    save()
-                    last_save = time.monotonic()
-            save()
-    finally:
-        signal.signal(signal.SIGINT, previous)
+        log = csv.DictWriter(log_file, fieldnames=cfg.log_columns())
+        if new_log:
+            log.writeheader()
+        last_save = time.monotonic()
+        head.train()
+        while step < cfg.steps and not stop.requested:
+            left, right, d, c, g = refinement_batch(rng, scenes, cfg.batch_size, cfg.crop,
+                                                    real=real, shares=shares)
+            mask = (g > 0) & (g < max_disp) & ((d - g).abs() < cfg.span_px)
+            loss = refinement_loss(head(left, right, d, c), g, mask, cfg.edge_weight)
+            optimizer.zero_grad()
+            loss.backward()  # type: ignore[no-untyped-call]
+            optimizer.step()
+            schedule.step()
+            step += 1
+            value = loss.item()
+            running = value if math.isnan(running) else 0.98 * running + 0.02 * value
+            progress.update(1)
+            progress.set_postfix(loss=f'{running:.3f}')
+            row: dict[str, Any] = {'time': round(time.time(), 1), 'step': step,
+                                   'lr': schedule.get_last_lr()[0], 'loss': running}
+            if step % cfg.validate_every == 0 or step == cfg.steps:
+                figures = _validate(head, val, real_val)
+                row.update(figures)
+                progress.write(f'step {step}: ' + ', '.join(
+                    f'{k} {v:.3f}' for k, v in figures.items()))
+            if step % 50 == 0 or 'val_epe' in row:
+                log.writerow(row)
+                log_file.flush()
+            if time.monotonic() - last_save > 60 * cfg.checkpoint_minutes:
+                save()
+                last_save = time.monotonic()
+        save()
     if not figures:  # resumed after the last step
         figures = _validate(head, val, real_val)
     return {'step': step, 'stopped': step < cfg.steps, 'head': head, **figures}
