@@ -76,8 +76,10 @@ def test_fuse_applies_both_regressions_to_the_whole_image_features() -> None:
     weight = [0.0] * count
     weight[NAMES.index('correlation_gain')] = 4.0
     weight[NAMES.index('cost_gain')] = 3.0
-    fusion = replace(_rule('correlation_gain', 1.0),
-                     near=LogisticChoice(tuple(weight), -0.5, (0.0,) * count, (1.0,) * count))
+    # means and scales of every feature's own size, as a fit leaves them
+    fusion = replace(_rule('correlation_gain', 1.0), near=LogisticChoice(
+        tuple(weight), -0.5, tuple(0.02 * k for k in range(count)),
+        tuple(0.5 + 0.1 * k for k in range(count))))
     fused, fused_confidence, taken = fusion.fuse(scene.left, scene.right, network, confidence,
                                                 max_disparity_px=64)
     far = matched & (np.abs(network - sgbm) >= fusion.min_gap_px)
@@ -88,15 +90,19 @@ def test_fuse_applies_both_regressions_to_the_whole_image_features() -> None:
     p_near = fusion.near.probability(full)
     kept = far & (p_far > 0.5)
     assert 0 < kept.sum() < far.sum()
-    np.testing.assert_array_equal(taken, kept | (near & (p_near > 0.5)))
-    np.testing.assert_array_equal(fused[kept], sgbm[kept])
-    np.testing.assert_array_equal(fused_confidence[kept], p_far[kept])
+    # fuse folds the regressions' means and scales into their weights and sums map by map:
+    # the same probabilities within float rounding (pixels within it of 0.5 may go either way)
+    clear = (np.abs(p_far - 0.5) > 1e-5) & (np.abs(p_near - 0.5) > 1e-5)
+    np.testing.assert_array_equal(taken[clear], (kept | (near & (p_near > 0.5)))[clear])
+    np.testing.assert_array_equal(fused[kept & clear], sgbm[kept & clear])
+    np.testing.assert_allclose(fused_confidence[kept & clear], p_far[kept & clear], rtol=0,
+                               atol=1e-6)
     np.testing.assert_allclose(fused[near], (network + p_near * (sgbm - network))[near],
                                rtol=0, atol=1e-5)
     assert np.abs(fused - network)[near].mean() > 0.05  # the blend moved them
-    rest = ~kept & ~near
+    rest = ~kept & ~near & clear
     np.testing.assert_array_equal(fused[rest], network[rest])
-    np.testing.assert_array_equal(fused_confidence[~kept], confidence[~kept])
+    np.testing.assert_array_equal(fused_confidence[~kept & clear], confidence[~kept & clear])
 
 
 def test_features_of_a_pair_whose_disparity_is_known() -> None:

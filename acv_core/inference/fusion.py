@@ -123,6 +123,15 @@ def fusion_features(left: npt.NDArray[Any], right: npt.NDArray[Any], disparity: 
     order: :func:`acv_core.inference.sgbm.as_uint8`) and the network's disparity and
     confidence and SGBM's (filled) disparity at their resolution, with where SGBM matched
     (None: everywhere)."""
+    return np.stack(_feature_planes(left, right, disparity, confidence, sgbm, matched=matched,
+                                    names=names), axis=-1)
+
+
+def _feature_planes(left: npt.NDArray[Any], right: npt.NDArray[Any], disparity: FloatImage,
+                    confidence: FloatImage, sgbm: FloatImage, *,
+                    matched: npt.NDArray[np.bool_] | None,
+                    names: tuple[str, ...]) -> list[FloatImage]:
+    """:func:`fusion_features` as one H x W float32 map per name."""
     from acv_core.nets.refinement import warp_to_left, window_correlation
 
     unknown = _unknown_features(names)
@@ -173,7 +182,7 @@ def fusion_features(left: npt.NDArray[Any], right: npt.NDArray[Any], disparity: 
         'network_roughness': lambda: roughness(network),
         'sgbm_density': lambda: cv2.blur(where_matched, (_DENSITY_WINDOW_PX,) * 2),
     }
-    return np.stack([columns_of[name]() for name in names], axis=-1).astype(np.float32)
+    return [np.asarray(columns_of[name](), dtype=np.float32) for name in names]
 
 
 def _numbers(value: Any, count: int, name: str) -> tuple[float, ...]:
@@ -189,6 +198,24 @@ def _logistic(features: FloatImage, weight: tuple[float, ...], bias: float,
     z = ((features - np.asarray(mean, np.float32)) / np.asarray(scale, np.float32)
          ) @ np.asarray(weight, np.float32) + np.float32(bias)
     return (1.0 / (1.0 + np.exp(-np.clip(z, -60.0, 60.0)))).astype(np.float32)
+
+
+def _planar_logistic(planes: Sequence[FloatImage], weight: tuple[float, ...], bias: float,
+                     mean: tuple[float, ...], scale: tuple[float, ...]) -> FloatImage:
+    """:func:`_logistic` of the features given as one map per feature (the same within float
+    rounding): ``(f - mean) / scale . weight + bias`` folded into one factor a map and one
+    constant, summed map by map, with no pixel-by-feature array made or gathered."""
+    factors = np.asarray(weight, np.float64) / np.asarray(scale, np.float64)
+    z = np.full(planes[0].shape, bias - float(factors @ np.asarray(mean, np.float64)),
+                np.float32)
+    term = np.empty_like(z)
+    for plane, factor in zip(planes, factors, strict=True):
+        z += np.multiply(plane, np.float32(factor), out=term)
+    np.clip(z, -60.0, 60.0, out=z)
+    np.negative(z, out=z)
+    np.exp(z, out=z)
+    z += 1.0
+    return np.reciprocal(z, out=z)
 
 
 def _regression_json(weight: tuple[float, ...], bias: float, mean: tuple[float, ...],
@@ -308,29 +335,29 @@ class SgbmFusion:
         :class:`~acv_core.inference.session.StereoMatcher` takes them), and where SGBM's value
         prevails: kept by the far choice, or weighing more than half in the near blend."""
         sgbm = _Sgbm.of(left, right, disparity, max_disparity_px, self.min_gap_px)
-        candidates = sgbm.matched if self.near is not None else sgbm.considered
-        taken = np.zeros_like(sgbm.considered)
-        if not candidates.any():
-            return disparity, confidence, taken
-        ys, xs = np.nonzero(candidates)
-        # over the whole image, as the fit saw them: on a 370x1226 frame that took 66 ms, and
-        # evaluating the windows at 1 % of the pixels only (from integral images) 69 ms
-        features = sgbm.features(disparity, confidence, self.features)[ys, xs]
-        far = sgbm.considered[ys, xs]
-        fused = np.array(disparity, dtype=np.float32, copy=True)
+        network = np.asarray(disparity, dtype=np.float32)
+        fused = np.array(network, copy=True)
         fused_confidence = np.array(confidence, dtype=np.float32, copy=True)
-        p = self.probability(features[far])
-        keep = p > 0.5
-        fy, fx = ys[far][keep], xs[far][keep]
-        fused[fy, fx] = sgbm.disparity[fy, fx]
-        fused_confidence[fy, fx] = p[keep]
-        taken[fy, fx] = True
-        if self.near is not None and not far.all():
-            ny, nx = ys[~far], xs[~far]
-            q = self.near.probability(features[~far])
-            network = fused[ny, nx]
-            fused[ny, nx] = network + q * (sgbm.disparity[ny, nx] - network)
-            taken[ny, nx] = q > 0.5
+        near = sgbm.matched & ~sgbm.considered if self.near is not None else None
+        taken = np.zeros_like(sgbm.considered)
+        if not (sgbm.considered.any() or (near is not None and near.any())):
+            return fused, fused_confidence, taken
+        # over the whole image, as the fit saw them (the windows at 1 % of the pixels only,
+        # from integral images, took as long on a 370 x 1226 frame), one map per feature
+        planes = _feature_planes(sgbm.left, sgbm.right, network, confidence, sgbm.disparity,
+                                 matched=sgbm.matched, names=self.features)
+        if sgbm.considered.any():
+            p = _planar_logistic(planes, self.weight, self.bias, self.mean, self.scale)
+            keep = sgbm.considered & (p > 0.5)
+            fused[keep] = sgbm.disparity[keep]
+            fused_confidence[keep] = p[keep]
+            taken |= keep
+        if self.near is not None and near is not None and near.any():
+            q = _planar_logistic(planes, self.near.weight, self.near.bias, self.near.mean,
+                                 self.near.scale)
+            blend = network + q * (sgbm.disparity - network)
+            fused[near] = blend[near]
+            taken |= near & (q > 0.5)
         return fused, fused_confidence, taken
 
 
