@@ -281,6 +281,8 @@ def test_weights_file_is_loaded_into_the_session(tmp_path: Path) -> None:
     meta = WeightsMetadata('acvnet_fast', MAX_DISP, 'random', 'test')
     path = tmp_path / 'w.safetensors'
     save_weights(path, source, meta)
+    assert path.stat().st_mode & 0o777 == 0o644  # not the temp file's 0600
+    assert [p.name for p in tmp_path.iterdir()] == ['w.safetensors']
     matcher = StereoMatcher('acvnet_fast', weights=path, device='cpu', precision='fp32')
     assert matcher.metadata == meta
     for key, value in source.state_dict().items():

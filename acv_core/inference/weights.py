@@ -441,7 +441,8 @@ def save_weights(
     model_or_state_dict: nn.Module | Mapping[str, Tensor],
     metadata: WeightsMetadata,
 ) -> None:
-    """Write weights and metadata as ``.safetensors`` (atomically: a temp file, then rename)."""
+    """Write weights and metadata as ``.safetensors`` (atomically: a temp file, then rename),
+    readable by everyone (mode 0644, as the export cache's files; the temp file's own is 0600)."""
     file = Path(path)
     if file.suffix.lower() != SAFETENSORS_SUFFIX:
         raise WeightsError(f'{file}: weights are saved as {SAFETENSORS_SUFFIX} files only')
@@ -460,6 +461,7 @@ def save_weights(
     os.close(fd)
     try:
         save_file(tensors, tmp_name, metadata=metadata.to_header())
+        os.chmod(tmp_name, 0o644)
         os.replace(tmp_name, file)
     finally:
         if os.path.exists(tmp_name):
