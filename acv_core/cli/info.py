@@ -14,7 +14,7 @@ from acv_core.inference.weights import (
     WeightsMetadata,
     default_weights_path,
     full_refinement_state,
-    has_half_aggregation,
+    half_aggregation_for,
     load_weights,
     refinement_steps_of,
 )
@@ -52,8 +52,7 @@ def describe() -> dict[str, Any]:
     for variant in VARIANTS:
         path = default_weights_path(variant)
         state, metadata = load_weights(path, variant=variant) if path is not None else ({}, None)
-        # the network the shipped weights build (without its aggregation when they hold none)
-        aggregation = variant != 'acvnet_fast' or not state or has_half_aggregation(state)
+        aggregation = half_aggregation_for(variant, state)  # the one the shipped weights build
         model = build_model(variant, half_aggregation=aggregation)
         given = full_refinement_state(state)
         refinement = count_parameters(refinement_for(given)) if given else 0

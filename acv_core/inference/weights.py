@@ -55,6 +55,7 @@ __all__ = [
     'default_weights_path',
     'fit_full_refinement',
     'full_refinement_state',
+    'half_aggregation_for',
     'has_full_refinement',
     'has_half_aggregation',
     'load_model',
@@ -508,7 +509,7 @@ def build_for_weights(variant: str, state: Mapping[str, Tensor], *, max_disparit
     check_full_refinement_layout(state, source=source)
     model = build_model(variant, max_disparity_px=max_disparity_px,
                         full_refinement=has_full_refinement(state),
-                        half_aggregation=variant != 'acvnet_fast' or has_half_aggregation(state))
+                        half_aggregation=half_aggregation_for(variant, state))
     fit_full_refinement(model, state)
     return model
 
@@ -529,6 +530,13 @@ def has_half_aggregation(state: Mapping[str, Tensor]) -> bool:
     """Whether an ACVNet-Fast state dict holds the half-resolution sparse volume and
     aggregation (keys under :data:`HALF_AGGREGATION_PREFIXES`)."""
     return any(key.startswith(HALF_AGGREGATION_PREFIXES) for key in state)
+
+
+def half_aggregation_for(variant: str, state: Mapping[str, Tensor]) -> bool:
+    """Whether ``variant`` built for ``state`` has the half-resolution aggregation: ACVNet
+    always, ACVNet-Fast where the state holds it (an empty state: the default network, with
+    it)."""
+    return variant != 'acvnet_fast' or not state or has_half_aggregation(state)
 
 
 def without_half_aggregation(state: Mapping[str, Tensor]) -> dict[str, Tensor]:
