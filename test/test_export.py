@@ -65,9 +65,14 @@ def test_export_forms_equal_the_ordinary_ones() -> None:
 @pytest.mark.parametrize('wide', (False, True))
 def test_the_refinements_export_form_gives_its_stem_the_same_input(wide: bool) -> None:
     """Exported, the refinement correlates every warped view in one tensor; its stem's
-    114 (or fewer) input channels are the ordinary forward's, in the same order."""
+    114 (or fewer) input channels are the ordinary forward's, in the same order; and its
+    softmax-weighted sum of the candidates, spelled out, is the softmax's, also where the
+    logits are far beyond what exp takes in float32 (a selection head of random weights)."""
     generator = torch.Generator().manual_seed(3)
     module = refinement.FullResolutionRefinement(wide_correlations=wide).eval()
+    with torch.no_grad():
+        module.select.weight.normal_(0.0, 2.0, generator=generator)
+        module.select.bias.add_(200.0)  # the same softmax; exp(200) is inf in float32
     left = torch.randn(1, 3, 40, 72, generator=generator)
     right = torch.roll(left, shifts=-3, dims=3) + 0.05 * torch.randn(1, 3, 40, 72,
                                                                     generator=generator)
@@ -82,6 +87,12 @@ def test_the_refinements_export_form_gives_its_stem_the_same_input(wide: bool) -
     hook.remove()
     assert seen[0].shape == seen[1].shape == (1, module.stem[0].in_channels, 40, 72)
     torch.testing.assert_close(seen[1], seen[0], rtol=0, atol=1e-4)
+    with torch.no_grad():
+        logits = module.select(module.blocks(module.stem(seen[0])))
+    assert logits.amin() > 100.0
+    assert (logits.softmax(1).amax(1) < 0.9).float().mean() > 0.1  # mixtures, not one-hot
+    # the residual head is zero: the output is the candidates' mixture, in their range
+    assert torch.isfinite(exported).all() and exported.min() > 0.5 and exported.std() > 0.1
     torch.testing.assert_close(exported, ordinary, rtol=0, atol=1e-4)
 
 

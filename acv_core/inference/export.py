@@ -99,8 +99,9 @@ OPSET = 17
 #: change of the graph a network exports as matters to how it runs (its speed, not only its
 #: values), so that cached exports of an older form are made afresh. 2: the refinement's
 #: correlations of every view in one tensor; 3: its warped views in one sampling too, and
-#: the attention logits upsampled separably.
-GRAPH_REVISION = 3
+#: the attention logits upsampled separably; 4: the refinement's softmax-weighted sum of its
+#: candidates spelled out (no planar reorder of its logits in OpenVINO).
+GRAPH_REVISION = 4
 #: Prefix of the metadata keys (ONNX ``metadata_props``, OpenVINO ``rt_info``).
 METADATA_PREFIX = 'acv_'
 

@@ -382,9 +382,18 @@ class FullResolutionRefinement(nn.Module):
         else:
             x = torch.cat(parts, dim=1)
         features = self.blocks(self.stem(x))
-        weights = torch.softmax(self.select(features).float(), dim=1)
+        logits = self.select(features).float()
+        if exporting():
+            # the softmax's weighted sum spelled out: OpenVINO's Softmax wants its input
+            # planar and reordered the channels-last logits for it (37 of the refinement's
+            # 455 ms at 480x640, int8); these element-wise steps and reductions take them
+            # as they come
+            shifted = torch.exp(logits - logits.amax(1, keepdim=True))
+            chosen = (shifted * candidates).sum(1) / shifted.sum(1)
+        else:
+            chosen = (torch.softmax(logits, dim=1) * candidates).sum(1)
         residual = self.residual(features).squeeze(1).float()
-        return F.relu((weights * candidates).sum(1) + residual * RESIDUAL_SCALE_PX)
+        return F.relu(chosen + residual * RESIDUAL_SCALE_PX)
 
 
 def _channels_last_cat(parts: list[Tensor]) -> Tensor:
