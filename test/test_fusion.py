@@ -88,21 +88,21 @@ def test_fuse_applies_both_regressions_to_the_whole_image_features() -> None:
     p_far = fusion.probability(full)
     assert fusion.near is not None
     p_near = fusion.near.probability(full)
+    # the regression as written, against its folded, map-by-map evaluation
+    z = ((full - np.asarray(fusion.near.mean)) / np.asarray(fusion.near.scale)
+         ) @ np.asarray(fusion.near.weight) + fusion.near.bias
+    np.testing.assert_allclose(p_near, 1.0 / (1.0 + np.exp(-z)), rtol=0, atol=1e-6)
     kept = far & (p_far > 0.5)
     assert 0 < kept.sum() < far.sum()
-    # fuse folds the regressions' means and scales into their weights and sums map by map:
-    # the same probabilities within float rounding (pixels within it of 0.5 may go either way)
-    clear = (np.abs(p_far - 0.5) > 1e-5) & (np.abs(p_near - 0.5) > 1e-5)
-    np.testing.assert_array_equal(taken[clear], (kept | (near & (p_near > 0.5)))[clear])
-    np.testing.assert_array_equal(fused[kept & clear], sgbm[kept & clear])
-    np.testing.assert_allclose(fused_confidence[kept & clear], p_far[kept & clear], rtol=0,
-                               atol=1e-6)
+    np.testing.assert_array_equal(taken, kept | (near & (p_near > 0.5)))
+    np.testing.assert_array_equal(fused[kept], sgbm[kept])
+    np.testing.assert_array_equal(fused_confidence[kept], p_far[kept])
     np.testing.assert_allclose(fused[near], (network + p_near * (sgbm - network))[near],
                                rtol=0, atol=1e-5)
     assert np.abs(fused - network)[near].mean() > 0.05  # the blend moved them
-    rest = ~kept & ~near & clear
+    rest = ~kept & ~near
     np.testing.assert_array_equal(fused[rest], network[rest])
-    np.testing.assert_array_equal(fused_confidence[~kept & clear], confidence[~kept & clear])
+    np.testing.assert_array_equal(fused_confidence[~kept], confidence[~kept])
 
 
 def test_features_of_a_pair_whose_disparity_is_known() -> None:

@@ -195,16 +195,18 @@ def _numbers(value: Any, count: int, name: str) -> tuple[float, ...]:
 
 def _logistic(features: FloatImage, weight: tuple[float, ...], bias: float,
               mean: tuple[float, ...], scale: tuple[float, ...]) -> FloatImage:
-    z = ((features - np.asarray(mean, np.float32)) / np.asarray(scale, np.float32)
-         ) @ np.asarray(weight, np.float32) + np.float32(bias)
-    return (1.0 / (1.0 + np.exp(-np.clip(z, -60.0, 60.0)))).astype(np.float32)
+    """``sigmoid(((features - mean) / scale) . weight + bias)`` of features N x K (or any
+    shape ending in K): :func:`_planar_logistic` of their K columns, as :meth:`SgbmFusion.fuse`
+    evaluates them."""
+    return _planar_logistic([features[..., k] for k in range(features.shape[-1])], weight,
+                            bias, mean, scale)
 
 
 def _planar_logistic(planes: Sequence[FloatImage], weight: tuple[float, ...], bias: float,
                      mean: tuple[float, ...], scale: tuple[float, ...]) -> FloatImage:
-    """:func:`_logistic` of the features given as one map per feature (the same within float
-    rounding): ``(f - mean) / scale . weight + bias`` folded into one factor a map and one
-    constant, summed map by map, with no pixel-by-feature array made or gathered."""
+    """The regression of features given as one map per feature: ``(f - mean) / scale .
+    weight + bias`` folded into one factor a map and one constant, summed map by map (no
+    pixel-by-feature array made or gathered), through the sigmoid."""
     factors = np.asarray(weight, np.float64) / np.asarray(scale, np.float64)
     z = np.full(planes[0].shape, bias - float(factors @ np.asarray(mean, np.float64)),
                 np.float32)
