@@ -340,9 +340,10 @@ class SgbmFusion:
         network = np.asarray(disparity, dtype=np.float32)
         fused = np.array(network, copy=True)
         fused_confidence = np.array(confidence, dtype=np.float32, copy=True)
-        near = sgbm.matched & ~sgbm.considered if self.near is not None else None
+        near = sgbm.matched & ~sgbm.considered
+        near_fit = self.near if near.any() else None  # the near blend, where it has pixels
         taken = np.zeros_like(sgbm.considered)
-        if not (sgbm.considered.any() or (near is not None and near.any())):
+        if not (sgbm.considered.any() or near_fit is not None):
             return fused, fused_confidence, taken
         # over the whole image, as the fit saw them (the windows at 1 % of the pixels only,
         # from integral images, took as long on a 370 x 1226 frame), one map per feature
@@ -354,9 +355,9 @@ class SgbmFusion:
             fused[keep] = sgbm.disparity[keep]
             fused_confidence[keep] = p[keep]
             taken |= keep
-        if self.near is not None and near is not None and near.any():
-            q = _planar_logistic(planes, self.near.weight, self.near.bias, self.near.mean,
-                                 self.near.scale)
+        if near_fit is not None:
+            q = _planar_logistic(planes, near_fit.weight, near_fit.bias, near_fit.mean,
+                                 near_fit.scale)
             blend = network + q * (sgbm.disparity - network)
             fused[near] = blend[near]
             taken |= near & (q > 0.5)
