@@ -4,6 +4,8 @@ at full resolution, weights without the aggregation's keys, ``train-refinement
 
 from __future__ import annotations
 
+import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -143,7 +145,9 @@ def test_train_refinement_without_it_writes_weights_without_it(
     state, meta = load_weights(out, variant='acvnet_fast')
     assert meta is not None and not has_half_aggregation(state)
     assert meta.version == f't1{NO_AGGREGATION_VERSION_MARK}+fullres7'  # 5 + 2 steps
-    assert meta.extra[AGGREGATION_REMOVED_KEY] == 't1+fullres5'
+    # trained and scored on the network without it: no caveat that its figures had it
+    assert AGGREGATION_REMOVED_KEY not in meta.extra
+    assert json.loads(meta.extra['full_refinement_recipe'])['half_aggregation'] is False
     for key, value in state.items():  # the network's tensors are the ones it started from
         if not key.startswith('refine_full.'):
             assert torch.equal(value, start_state[key]), key
@@ -163,7 +167,14 @@ def test_train_refinement_without_it_writes_weights_without_it(
     cfg = tr.RefinementConfig(run_dir=str(tmp_path / 'run2'), weights=str(out), steps=3,
                               init_refinement=True, half_aggregation=False)
     export_weights(cfg, FullResolutionRefinement(), again, {})
-    assert load_weights(again, variant='acvnet_fast')[1].version == 't1-noagg+fullres10'
+    again_meta = load_weights(again, variant='acvnet_fast')[1]
+    assert again_meta is not None and again_meta.version == 't1-noagg+fullres10'
+    # the same without the flag: weights without it are refined without it, and say so
+    cfg = replace(cfg, half_aggregation=True)
+    export_weights(cfg, FullResolutionRefinement(), again, {})
+    again_meta = load_weights(again, variant='acvnet_fast')[1]
+    assert again_meta is not None and again_meta.version == 't1-noagg+fullres10'
+    assert json.loads(again_meta.extra['full_refinement_recipe'])['half_aggregation'] is False
 
 
 @pytest.mark.parametrize('backend', ('onnxruntime', 'openvino'))
@@ -183,8 +194,6 @@ def test_runtime_backends_run_weights_without_it(backend: str, tmp_path: Path) -
 def test_info_counts_the_network_shipped_weights_without_it_build(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
         capsys: pytest.CaptureFixture[str]) -> None:
-    import json
-
     from acv_core.inference import weights as weights_mod
     from acv_core.nets.builder import count_parameters
 

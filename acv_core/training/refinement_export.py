@@ -23,8 +23,10 @@ def export_weights(cfg: RefinementConfig, head: FullResolutionRefinement, out: P
     """Write the network's weights plus the module's (module docstring, 4); its version."""
     from acv_core.inference.fusion import METADATA_KEY as FUSION_METADATA_KEY
     from acv_core.inference.weights import (
+        AGGREGATION_REMOVED_KEY,
         FULL_REFINEMENT_PREFIX,
         WeightsMetadata,
+        has_half_aggregation,
         load_weights,
         refinement_steps_of,
         save_weights,
@@ -41,10 +43,17 @@ def export_weights(cfg: RefinementConfig, head: FullResolutionRefinement, out: P
     if not cfg.half_aggregation:
         state, meta = strip_half_aggregation(state, meta)
     extra = dict(meta.extra)
+    trained_with_aggregation = has_half_aggregation(state)
+    if not trained_with_aggregation:
+        # the module was trained and scored on the network without it (--without-half-
+        # aggregation, or weights that already lack it), so the caveat that the figures were
+        # measured with the aggregation no longer holds; the version keeps its mark
+        extra.pop(AGGREGATION_REMOVED_KEY, None)
     for key, value in head.state_dict().items():
         state[FULL_REFINEMENT_PREFIX + key] = value
     recipe: dict[str, Any] = {k: v for k, v in asdict(cfg).items()
                               if k not in ('run_dir', 'weights', 'data', 'val_data')}
+    recipe['half_aggregation'] = trained_with_aggregation  # what the network had, not the flag
     sources = cfg.sources()
     for key, training in (('data', True), ('val_data', False)):
         if any(t == training for _, t in sources):
