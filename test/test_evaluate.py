@@ -397,6 +397,26 @@ def test_eval_cli_input_scale_resizes_both_methods(tmp_path: Path) -> None:
     assert sgbm['bad3'] == pytest.approx(direct['bad3'], rel=1e-6)
 
 
+def test_eval_cli_names_a_runtime_backend(tmp_path: Path,
+                                          monkeypatch: pytest.MonkeyPatch) -> None:
+    pytest.importorskip('openvino')
+    monkeypatch.setenv('ACV_ROS_CACHE_DIR', str(tmp_path / 'cache'))
+    weights = tmp_path / 'w.safetensors'
+    save_weights(weights, build_model('acvnet_fast', max_disparity_px=64),
+                 WeightsMetadata('acvnet_fast', 64, 'none', 'test-random'))
+    common = ['eval', '--dataset', 'synthetic-val', '--pairs', '1', '--size', '64x128',
+              '--max-disparity', '64', '--weights', str(weights), '--device', 'cpu',
+              '--precision', 'fp32', '--threads', '1', '--methods', 'network']
+    scores = {}
+    for backend in ('torch', 'openvino'):
+        out_json = tmp_path / f'{backend}.json'
+        assert cli_main([*common, '--backend', backend, '--json', str(out_json)]) == 0
+        scores[backend] = json.loads(out_json.read_text())['scores'][0]
+    assert scores['torch']['method'] == 'acvnet_fast (test-random)'
+    assert scores['openvino']['method'] == 'acvnet_fast (test-random, openvino)'
+    assert scores['openvino']['epe'] == pytest.approx(scores['torch']['epe'], abs=0.05)
+
+
 def test_eval_cli_errors(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     with pytest.raises(SystemExit) as exit_info:
         cli_main(['eval', '--ranges', '48,24', '--methods', 'sgbm'])

@@ -171,13 +171,17 @@ def run(args: argparse.Namespace) -> int:
                                 precision=args.precision, max_disparity_px=args.max_disparity,
                                 threads=args.threads, sgbm_fusion=not args.no_sgbm_fusion,
                                 backend=args.backend, input_scale=args.input_scale)
-        if matcher.metadata is not None:
-            fusion_off = (args.no_sgbm_fusion
-                          and FUSION_METADATA_KEY in matcher.metadata.extra)
-            label = (f'{args.model} ({matcher.metadata.version}'
-                     f'{", without SGBM fusion" if fusion_off else ""}{scaled})')
-        elif scaled:
-            label = f'{args.model} ({scaled[2:]})'
+        # what ran, beside the model: weights version, a runtime backend, fusion left out, scale
+        parts = [] if matcher.metadata is None else [matcher.metadata.version]
+        if matcher.backend != 'torch':
+            parts.append(matcher.backend)
+        if (args.no_sgbm_fusion and matcher.metadata is not None
+                and FUSION_METADATA_KEY in matcher.metadata.extra):
+            parts.append('without SGBM fusion')
+        if scaled:
+            parts.append(scaled[2:])
+        if parts:
+            label = f'{args.model} ({", ".join(parts)})'
 
         def network(pair: EvalPair) -> Prediction:
             result = matcher.match(pair.left, pair.right)
