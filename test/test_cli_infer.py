@@ -410,10 +410,10 @@ def test_info_counts_a_shipped_refinement(capsys: pytest.CaptureFixture[str]) ->
     assert ('  SGBM fusion      far choice and near blend over 16 measures fitted on 48 '
             'synthetic scenes and kitti2012-train (43 pairs);') in out
     # the refinement's own validation, on the whole held-out frames, before the synthetic
-    assert ('validation       kitti2012-val: EPE 1.06 px, D1 4.93 %, bad-3 5.18 %\n'
-            '                   (before the refinement: EPE 1.56 px, D1 8.10 %, bad-3 8.51 %)\n'
-            '  validation       synthetic validation, 16 pairs: EPE 5.66 px') in out
+    assert ('validation       kitti2012-val: EPE 1.05 px, D1 4.77 %, bad-3 5.02 %\n'
+            '                   (before the refinement: EPE 1.58 px, D1 8.31 %, bad-3 8.72 %)\n'
+            '  validation       synthetic validation, 16 pairs: EPE 5.54 px') in out
     assert '  refinement ' not in out  # trained on this network's output
-    assert ('  aggregation      left out of kitti2012-step8220+fullres30000+sgbm-blend16: the '
-            'validation figures above were measured with it\n') in out
+    # ... which is the network without the aggregation: no caveat about figures measured with it
+    assert '  aggregation ' not in out
     assert 'data licence     KITTI 2012, CC BY-NC-SA 3.0 (non-commercial)' in out
