@@ -172,11 +172,11 @@ def run(args: argparse.Namespace) -> int:
                                 threads=args.threads, sgbm_fusion=not args.no_sgbm_fusion,
                                 backend=args.backend, input_scale=args.input_scale)
         # what ran, beside the model: weights version, a runtime backend, fusion left out, scale
-        parts = [] if matcher.metadata is None else [matcher.metadata.version]
+        meta = matcher.metadata
+        parts = [] if meta is None else [meta.version]
         if matcher.backend != 'torch':
             parts.append(matcher.backend)
-        if (args.no_sgbm_fusion and matcher.metadata is not None
-                and FUSION_METADATA_KEY in matcher.metadata.extra):
+        if args.no_sgbm_fusion and meta is not None and FUSION_METADATA_KEY in meta.extra:
             parts.append('without SGBM fusion')
         if scaled:
             parts.append(scaled[2:])
